@@ -1,0 +1,116 @@
+"""Profiles as dataclasses, loaded from ``experiments/profiles/<name>.yaml``.
+
+A profile changes data volume, epochs, seeds and precision, never the architectures.
+Loading is strict: an unknown key or a value of the wrong type is refused with a
+one-line error naming the file and the key, before any work starts.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+EXPERIMENTS = REPO_ROOT / "experiments"
+PROFILES_DIR = EXPERIMENTS / "profiles"
+
+
+class ConfigError(ValueError):
+    """A bad profile or stage file; the message names the file and the key."""
+
+
+@dataclass
+class DataConfig:
+    """What the simulator writes for this profile (frames per split)."""
+
+    train: int = 400
+    val: int = 120
+    test: int = 120
+    seed: int = 0  # the world's seed: same seed, byte-identical dataset
+    maps_train: int = 4
+    maps_val: int = 2
+    maps_test: int = 2
+
+
+@dataclass
+class TrainConfig:
+    """Trainer settings shared by every stage unless a stage file overrides them."""
+
+    batch_size: int = 32
+    epochs: int = 2
+    samples_per_bin: int = 64  # K: examples drawn per steering bin and epoch
+    precision: str = "32-true"
+    channels_last: bool = False
+    accelerator: str = "cpu"
+    devices: int | str = 1
+    num_nodes: int = 1
+    strategy: str = "auto"
+    num_workers: int = 0
+    eval_batch_size: int = 128
+
+
+@dataclass
+class Profile:
+    name: str = "tiny"
+    seeds: list[int] = field(default_factory=lambda: [0])
+    data: DataConfig = field(default_factory=DataConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+
+def _type_ok(value: object, tp: object) -> bool:
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        return any(_type_ok(value, t) for t in typing.get_args(tp))
+    if origin is list:
+        (inner,) = typing.get_args(tp)
+        return isinstance(value, list) and all(_type_ok(v, inner) for v in value)
+    if tp is float:
+        return isinstance(value, int | float) and not isinstance(value, bool)
+    if tp is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    return isinstance(value, tp)  # type: ignore[arg-type]
+
+
+def from_dict(cls: type, raw: object, where: str) -> object:
+    """Build dataclass ``cls`` from a mapping, refusing unknown keys and wrong types."""
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{where}: expected a mapping, got {type(raw).__name__}")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    kwargs = {}
+    for key, value in raw.items():
+        if key not in names:
+            raise ConfigError(f"{where}: unknown key {key!r} (expected one of {sorted(names)})")
+        tp = hints[key]
+        if dataclasses.is_dataclass(tp):
+            kwargs[key] = from_dict(tp, value, f"{where}.{key}")
+        elif not _type_ok(value, tp):
+            raise ConfigError(f"{where}.{key}: {value!r} is not of type {getattr(tp, '__name__', tp)}")
+        else:
+            kwargs[key] = value
+    return cls(**kwargs)
+
+
+def list_profiles() -> list[str]:
+    return sorted(p.stem for p in PROFILES_DIR.glob("*.yaml"))
+
+
+def load_profile(name: str) -> Profile:
+    path = PROFILES_DIR / f"{name}.yaml"
+    if not path.is_file():
+        raise ConfigError(f"unknown PROFILE {name!r}: expected one of {list_profiles()} (files in {PROFILES_DIR})")
+    try:
+        raw = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{path}: malformed YAML ({str(e).splitlines()[0]})") from None
+    raw.setdefault("name", name)
+    profile = from_dict(Profile, raw, str(path))
+    assert isinstance(profile, Profile)
+    if profile.name != name:
+        raise ConfigError(f"{path}: name {profile.name!r} differs from the file name {name!r}")
+    return profile
