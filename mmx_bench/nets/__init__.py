@@ -1,0 +1,35 @@
+"""Plain ``nn.Module`` networks and their registry.
+
+Importing this package registers every network family; iterate with
+:func:`list_networks` / :func:`flop_rows` instead of listing networks by hand.
+"""
+
+# isort: off
+# Registration order is Table III's row order.
+from mmx_bench.nets import references  # noqa: F401
+from mmx_bench.nets import fusion  # noqa: F401
+from mmx_bench.nets import experts  # noqa: F401
+# isort: on
+from mmx_bench.nets.base import (
+    FlopRow,
+    NetworkSpec,
+    SteeringNet,
+    check_inputs,
+    create_network,
+    flop_rows,
+    list_networks,
+    network_spec,
+    register_network,
+)
+
+__all__ = [
+    "FlopRow",
+    "NetworkSpec",
+    "SteeringNet",
+    "check_inputs",
+    "create_network",
+    "flop_rows",
+    "list_networks",
+    "network_spec",
+    "register_network",
+]

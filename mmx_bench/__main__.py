@@ -1,0 +1,5 @@
+import sys
+
+from mmx_bench.cli import main
+
+sys.exit(main())

@@ -1,0 +1,129 @@
+"""What every network shares: the raw-batch interface, input checks, the head, the registry.
+
+Every network takes the raw batch of DESIGN.md section 1, ``cams uint8 [B, 3, 3, 120, 192]``
+and ``lidar float [B, 2, 16, 450]``, and normalises inside, so failure masks (zeros in the
+raw input) mean the same to every network. ``forward`` returns the steering ``[B]``;
+``forward_aux`` also returns what the figures and gate metrics need (gate outputs, routes).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from mmx_bench.sensors import CAMS_SHAPE, LIDAR_SHAPE
+
+HEAD_HIDDEN = 64  # the paper gives no head sizes; 64 keeps every head under 0.1% of its network's FLOPs
+
+
+def check_inputs(cams: torch.Tensor, lidar: torch.Tensor) -> None:
+    """Refuse a wrong shape or dtype with a message naming the expected layout."""
+    if not isinstance(cams, torch.Tensor) or cams.dim() != 5 or tuple(cams.shape[1:]) != CAMS_SHAPE:
+        got = tuple(cams.shape) if isinstance(cams, torch.Tensor) else type(cams).__name__
+        want = ", ".join(map(str, CAMS_SHAPE))
+        raise ValueError(f"cams: got shape {got}, expected [B, {want}] (B, camera, RGB, H, W)")
+    if cams.dtype != torch.uint8:
+        raise ValueError(f"cams: got dtype {cams.dtype}, expected torch.uint8 (raw pixels; networks normalise inside)")
+    if not isinstance(lidar, torch.Tensor) or lidar.dim() != 4 or tuple(lidar.shape[1:]) != LIDAR_SHAPE:
+        got = tuple(lidar.shape) if isinstance(lidar, torch.Tensor) else type(lidar).__name__
+        want = ", ".join(map(str, LIDAR_SHAPE))
+        raise ValueError(f"lidar: got shape {got}, expected [B, {want}] (B, range/reflectivity, ring, column)")
+    if not lidar.is_floating_point():
+        raise ValueError(f"lidar: got dtype {lidar.dtype}, expected a floating dtype (values in [0, 1])")
+    if cams.shape[0] != lidar.shape[0]:
+        raise ValueError(f"batch sizes differ: cams has {cams.shape[0]} samples, lidar {lidar.shape[0]}")
+
+
+def camera_input(cams: torch.Tensor, i: int) -> torch.Tensor:
+    """Camera ``i`` as float in [0, 1]; a disabled camera stays exactly zero."""
+    return cams[:, i].float().div_(255.0)
+
+
+class Head(nn.Module):
+    """The fully-connected network F that maps a feature to the steering command."""
+
+    def __init__(self, in_dim: int, hidden: int = HEAD_HIDDEN) -> None:
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(in_dim, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, 1))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(x).squeeze(-1)
+
+
+class SteeringNet(nn.Module):
+    """Base class: subclasses implement ``forward_aux`` returning at least ``{"steer": [B]}``."""
+
+    def forward(self, cams: torch.Tensor, lidar: torch.Tensor) -> torch.Tensor:
+        return self.forward_aux(cams, lidar)["steer"]
+
+    def forward_aux(self, cams: torch.Tensor, lidar: torch.Tensor) -> dict[str, torch.Tensor]:
+        raise NotImplementedError
+
+
+# --- the registry (timm style): one place lists every network ------------------------
+@dataclass(frozen=True)
+class FlopRow:
+    """One row of the paper's Table III: a network, or one route of MMEN."""
+
+    id: str
+    paper_row: str
+    paper_mflops: float
+    route: int | None = None  # MMEN only: the sensor index the main gate is forced to pick
+
+
+@dataclass(frozen=True)
+class NetworkSpec:
+    id: str
+    cls: Callable[..., SteeringNet]
+    stage: str  # the training stage that produces it (DESIGN.md section 5), or end_to_end
+    multimodal: bool  # evaluated under failure cases 1-5 (else only case 0)
+    rows: tuple[FlopRow, ...]
+    summary: str
+
+
+_REGISTRY: dict[str, NetworkSpec] = {}
+
+
+def register_network(
+    id: str,
+    *,
+    stage: str = "end_to_end",
+    multimodal: bool = False,
+    paper_row: str | None = None,
+    paper_mflops: float | None = None,
+    rows: tuple[FlopRow, ...] = (),
+) -> Callable[[type[SteeringNet]], type[SteeringNet]]:
+    """Class decorator adding a network to the registry under ``id``."""
+    if paper_row is not None and paper_mflops is not None:
+        rows = (FlopRow(id, paper_row, paper_mflops), *rows)
+
+    def wrap(cls: type[SteeringNet]) -> type[SteeringNet]:
+        if id in _REGISTRY:
+            raise ValueError(f"network id {id!r} registered twice")
+        summary = (cls.__doc__ or "").strip().splitlines()[0] if cls.__doc__ else ""
+        _REGISTRY[id] = NetworkSpec(id, cls, stage, multimodal, rows, summary)
+        return cls
+
+    return wrap
+
+
+def list_networks() -> list[str]:
+    return list(_REGISTRY)
+
+
+def network_spec(id: str) -> NetworkSpec:
+    if id not in _REGISTRY:
+        raise ValueError(f"unknown network {id!r}: expected one of {list_networks()}")
+    return _REGISTRY[id]
+
+
+def create_network(id: str, **kwargs: object) -> SteeringNet:
+    return network_spec(id).cls(**kwargs)
+
+
+def flop_rows() -> list[tuple[FlopRow, NetworkSpec]]:
+    """Every Table III row, in registry order."""
+    return [(row, spec) for spec in _REGISTRY.values() for row in spec.rows]

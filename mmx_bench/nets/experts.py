@@ -1,0 +1,140 @@
+"""The paper's gated experts: the stage networks (1.1, 1.3, 2.1) and MMEN itself.
+
+Stage 1.1 (``s11``) learns which LiDAR window matters with five window experts and a soft
+gate; 1.2 distils that gate into G^L; 1.3 (``lidar_gating``) crops with the frozen G^L.
+Stage 2.1 (``s21``) learns which sensor matters with a soft gate over the four sensor
+features; 2.2 distils it into the main gate G^M. Stage 3 (``mmen``) joins them and runs,
+per sample, only the expert the main gate picks (equations 1-5 of the paper).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from mmx_bench.nets.base import FlopRow, Head, SteeringNet, camera_input, check_inputs, register_network
+from mmx_bench.nets.extractors import CAMERA_EXPERT, LIDAR_EXPERT, Extractor
+from mmx_bench.nets.fusion import FEAT, N_SENSORS, FourSensorFeatures
+from mmx_bench.nets.gates import GateMLP, LidarGate, MainGate
+from mmx_bench.sensors import LIDAR, N_CAMS, WINDOW, WINDOW_STARTS, crop_lidar
+
+
+@register_network("s11", stage="s11")
+class LidarWindowExperts(SteeringNet):
+    """Stage 1.1: five LiDAR experts on overlapping 60-degree windows, soft gate, head.
+
+    The gated features are scaled by the gate and concatenated into the head.
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.experts = nn.ModuleList(Extractor(LIDAR_EXPERT) for _ in WINDOW_STARTS)
+        self.gate = GateMLP(len(WINDOW_STARTS) * FEAT, len(WINDOW_STARTS))
+        self.head = Head(len(WINDOW_STARTS) * FEAT)
+
+    def forward_aux(self, cams: torch.Tensor, lidar: torch.Tensor) -> dict[str, torch.Tensor]:
+        check_inputs(cams, lidar)
+        lidar = lidar.float()
+        f = torch.stack([ex(lidar[..., s : s + WINDOW]) for ex, s in zip(self.experts, WINDOW_STARTS, strict=True)], 1)
+        logits = self.gate(f.flatten(1))
+        g = logits.softmax(-1)
+        return {"steer": self.head((f * g[:, :, None]).flatten(1)), "gate": g, "gate_logits": logits}
+
+
+def lidar_branch(gate: LidarGate, expert: Extractor, lidar: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Equations 3-4: g_L = G^L(x4), crop x4 at g_L, v4 = [E4(x4'), g_L] (513 values)."""
+    _, g_l = gate(lidar)
+    v = expert(crop_lidar(lidar, g_l))
+    return torch.cat([v, g_l[:, None]], 1), g_l
+
+
+@register_network("lidar_gating", stage="s13", paper_row="LiDAR with gating (step 1.3)", paper_mflops=28.15)
+class LidarGating(SteeringNet):
+    """Stage 1.3, "LiDAR with gating": frozen G^L, crop, LiDAR expert, head on [v, g_L]."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.lidar_gate = LidarGate()
+        self.lidar_expert = Extractor(LIDAR_EXPERT)
+        self.head = Head(LIDAR_EXPERT.out_dim + 1)
+
+    def forward_aux(self, cams: torch.Tensor, lidar: torch.Tensor) -> dict[str, torch.Tensor]:
+        check_inputs(cams, lidar)
+        feat, g_l = lidar_branch(self.lidar_gate, self.lidar_expert, lidar.float())
+        return {"steer": self.head(feat), "g_l": g_l}
+
+
+@register_network("s21", stage="s21", multimodal=True)
+class SensorExperts(SteeringNet):
+    """Stage 2.1: three camera experts and LiDAR_full, soft gate over the four, head.
+
+    The four features feed the gate and, scaled by it and concatenated, the head.
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.features = FourSensorFeatures()
+        self.gate = GateMLP(N_SENSORS * FEAT, N_SENSORS)
+        self.head = Head(N_SENSORS * FEAT)
+
+    def forward_aux(self, cams: torch.Tensor, lidar: torch.Tensor) -> dict[str, torch.Tensor]:
+        check_inputs(cams, lidar)
+        f = self.features(cams, lidar)
+        logits = self.gate(f.flatten(1))
+        g = logits.softmax(-1)
+        return {"steer": self.head((f * g[:, :, None]).flatten(1)), "gate": g, "gate_logits": logits}
+
+
+@register_network(
+    "mmen",
+    stage="s3",
+    multimodal=True,
+    rows=(
+        FlopRow("mmen_lidar", "Ours, chosen sensor LiDAR", 35.71, route=LIDAR),
+        FlopRow("mmen_camera", "Ours, chosen sensor camera", 58.15, route=1),
+    ),
+)
+class MMEN(SteeringNet):
+    """The multi-modal experts network ("Ours"): main gate, then only the chosen expert.
+
+    The main gate runs on every sample; G^L and the LiDAR expert only on samples routed to
+    LiDAR, a camera expert only on samples routed to that camera. The batch is grouped by
+    route (gather, run each expert once on its sub-batch, scatter back), so there is no
+    per-sample Python loop. The head sees [sum_i g^M_i v_i, g^M] (517 values), g^M one-hot.
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.main_gate = MainGate()
+        self.lidar_gate = LidarGate()
+        self.lidar_expert = Extractor(LIDAR_EXPERT)
+        self.cam_experts = nn.ModuleList(Extractor(CAMERA_EXPERT) for _ in range(N_CAMS))
+        self.head = Head(FEAT + 1 + N_SENSORS)
+
+    def forward_aux(
+        self, cams: torch.Tensor, lidar: torch.Tensor, route: torch.Tensor | None = None
+    ) -> dict[str, torch.Tensor]:
+        """``route`` (``[B]`` sensor indices) overrides the main gate's choice (FLOP counting)."""
+        check_inputs(cams, lidar)
+        lidar = lidar.float()
+        cam_f = [camera_input(cams, i) for i in range(N_CAMS)]
+        gate_logits = self.main_gate(cam_f, lidar)
+        if route is None:
+            route = gate_logits.argmax(1)
+        b = lidar.shape[0]
+        v = lidar.new_zeros(b, FEAT + 1)  # v_i = [E_i(x_i), 0] for a camera, [E_4(x4'), g_L] for LiDAR
+        g_l = lidar.new_full((b,), float("nan"))  # NaN where G^L did not run
+        for r in range(N_SENSORS):
+            idx = (route == r).nonzero().squeeze(1)
+            if idx.numel() == 0:
+                continue
+            if r == LIDAR:
+                feat, g = lidar_branch(self.lidar_gate, self.lidar_expert, lidar.index_select(0, idx))
+                g_l = g_l.index_copy(0, idx, g)
+            else:
+                e = self.cam_experts[r](cam_f[r].index_select(0, idx))
+                feat = torch.cat([e, e.new_zeros(e.shape[0], 1)], 1)
+            v = v.index_copy(0, idx, feat)
+        onehot = nn.functional.one_hot(route, N_SENSORS).to(v.dtype)
+        steer = self.head(torch.cat([v, onehot], 1))
+        return {"steer": steer, "route": route, "gate_logits": gate_logits, "g_l": g_l}

@@ -1,0 +1,60 @@
+"""Gating networks: the soft gate of the training stages and the paper's G^L and G^M."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from mmx_bench.nets.extractors import CAMERA_GATE, LIDAR_GATE, Extractor
+from mmx_bench.sensors import N_CAMS, WINDOW_R
+
+GATE_HIDDEN = 64
+
+
+class GateMLP(nn.Module):
+    """The "fully-connected network that realizes the gating mechanism" on expert features.
+
+    Used by stages 1.1 and 2.1 (on their experts' features) and by NetGated; returns logits.
+    """
+
+    def __init__(self, in_dim: int, n_experts: int, hidden: int = GATE_HIDDEN) -> None:
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(in_dim, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, n_experts))
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        return self.net(features)
+
+
+class LidarGate(nn.Module):
+    """G^L: the appendix's LiDAR gating extractor and an FC layer to 5 window logits.
+
+    g_L = sum_i softmax(o)_i r_i with r = [-1, -0.5, 0, 0.5, 1] (DESIGN.md section 3), so the
+    distillation of step 1.2 matches a 5-way distribution and g_L lies in [-1, 1].
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.extractor = Extractor(LIDAR_GATE)
+        self.fc = nn.Linear(LIDAR_GATE.out_dim, len(WINDOW_R))
+        self.register_buffer("r", torch.tensor(WINDOW_R), persistent=False)
+
+    def forward(self, lidar: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        logits = self.fc(self.extractor(lidar))
+        return logits, (logits.softmax(-1) * self.r).sum(-1)
+
+
+class MainGate(nn.Module):
+    """G^M: three camera gate extractors, its own LiDAR gate extractor, one FC to 4 logits.
+
+    Its LiDAR extractor is a separate instance from G^L's (DESIGN.md section 4).
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.cams = nn.ModuleList(Extractor(CAMERA_GATE) for _ in range(N_CAMS))
+        self.lidar = Extractor(LIDAR_GATE)
+        self.fc = nn.Linear((N_CAMS * CAMERA_GATE.out_dim) + LIDAR_GATE.out_dim, N_CAMS + 1)
+
+    def forward(self, cams: list[torch.Tensor], lidar: torch.Tensor) -> torch.Tensor:
+        feats = [ex(x) for ex, x in zip(self.cams, cams, strict=True)] + [self.lidar(lidar)]
+        return self.fc(torch.cat(feats, 1))

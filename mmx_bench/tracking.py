@@ -1,0 +1,127 @@
+"""The one place that talks to MLflow: tracking URI, tags, runs, queries.
+
+The tracking URI is always passed explicitly (MLflow 3 refuses the old ``./mlruns``
+file store that some integrations fall back to): ``MLFLOW_TRACKING_URI`` if set, else
+``sqlite:///<repo>/mlflow.db``. Tags follow DESIGN.md section 6.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import subprocess
+import time
+import urllib.error
+import urllib.request
+from collections.abc import Mapping
+from functools import cache
+from pathlib import Path
+
+from mmx_bench.config import REPO_ROOT
+
+DEFAULT_DB = REPO_ROOT / "mlflow.db"
+FLOPS_EXPERIMENT = "mmx-flops"
+BENCH_EXPERIMENT = "mmx-bench"
+
+
+class TrackingError(RuntimeError):
+    """The tracking store cannot be used; the message names the URI."""
+
+
+def tracking_uri() -> str:
+    return os.environ.get("MLFLOW_TRACKING_URI") or f"sqlite:///{DEFAULT_DB}"
+
+
+def experiment_name(profile: str) -> str:
+    return f"mmx-{profile}"
+
+
+def check_tracking_uri(uri: str | None = None, timeout_s: float = 5.0) -> str:
+    """Fail fast, before any long work, when the store cannot be reached or written."""
+    uri = uri or tracking_uri()
+    if uri.startswith("sqlite:///"):
+        db = Path(uri.removeprefix("sqlite:///"))
+        folder = db.parent if str(db.parent) else Path(".")
+        if not folder.is_dir() or not os.access(folder, os.W_OK):
+            raise TrackingError(f"MLFLOW_TRACKING_URI={uri}: folder {folder} does not exist or is not writable")
+    elif uri.startswith(("http://", "https://")):
+        try:
+            with urllib.request.urlopen(uri.rstrip("/") + "/health", timeout=timeout_s) as r:
+                if r.status != 200:
+                    raise TrackingError(f"MLFLOW_TRACKING_URI={uri}: /health answered HTTP {r.status}")
+        except (urllib.error.URLError, OSError) as e:
+            raise TrackingError(f"MLFLOW_TRACKING_URI={uri}: unreachable ({e})") from None
+    elif uri.startswith("file:") or "://" not in uri:
+        raise TrackingError(
+            f"MLFLOW_TRACKING_URI={uri}: a file store; MLflow 3 needs a database or server, e.g. sqlite:///mlflow.db"
+        )
+    return uri
+
+
+@cache
+def git_commit() -> str:
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO_ROOT, capture_output=True, text=True, check=True)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=REPO_ROOT,
+                               capture_output=True, text=True, check=True).stdout.strip()
+        return out.stdout.strip() + ("-dirty" if dirty else "")
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def run_tags(kind: str, stage: str, network: str, profile: str = "-", seed: int | str = "-",
+             dataset: str = "-") -> dict[str, str]:
+    """The tags every run carries (DESIGN.md section 6)."""
+    return {
+        "mmx.kind": kind,
+        "mmx.stage": stage,
+        "mmx.network": network,
+        "mmx.profile": profile,
+        "mmx.seed": str(seed),
+        "mmx.dataset": dataset,
+        "mlflow.source.git.commit": git_commit(),
+    }
+
+
+def client(uri: str | None = None):  # -> mlflow.MlflowClient (imported lazily: mlflow is slow to import)
+    logging.getLogger("alembic").setLevel(logging.WARNING)
+    from mlflow import MlflowClient
+
+    return MlflowClient(tracking_uri=uri or tracking_uri())
+
+
+def experiment_id(c, name: str) -> str:
+    exp = c.get_experiment_by_name(name)
+    return exp.experiment_id if exp is not None else c.create_experiment(name)
+
+
+def log_finished_run(
+    experiment: str,
+    run_name: str,
+    tags: Mapping[str, str],
+    params: Mapping[str, object] = {},  # noqa: B006 (read-only)
+    metrics: Mapping[str, float] = {},  # noqa: B006
+    artifacts: tuple[Path, ...] = (),
+    uri: str | None = None,
+) -> str:
+    """Log a complete run in one go (FLOP counts, benchmarks); returns its run id."""
+    from mlflow.entities import Metric, Param, RunTag
+
+    c = client(uri)
+    now = int(time.time() * 1000)
+    run = c.create_run(experiment_id(c, experiment), run_name=run_name, tags=dict(tags))
+    rid = run.info.run_id
+    try:
+        c.log_batch(
+            rid,
+            metrics=[Metric(k, float(v), now, 0) for k, v in metrics.items()],
+            params=[Param(k, str(v)) for k, v in params.items()],
+            tags=[RunTag("mlflow.runName", run_name)],
+        )
+        for a in artifacts:
+            c.log_artifact(rid, str(a))
+    except BaseException:
+        c.set_terminated(rid, "FAILED")
+        raise
+    c.set_terminated(rid, "FINISHED")
+    return rid

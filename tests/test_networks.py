@@ -1,0 +1,148 @@
+"""Every registered network: forward on the raw batch, input checks, MMEN's conditional routing."""
+
+import pytest
+import torch
+
+from mmx_bench.nets import create_network, list_networks
+from mmx_bench.nets.base import check_inputs
+from mmx_bench.nets.fusion import sample_sensor_subsets
+from mmx_bench.sensors import CAMS_SHAPE, LIDAR, LIDAR_SHAPE
+
+
+def batch(b: int = 3, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    cams = torch.randint(0, 256, (b, *CAMS_SHAPE), dtype=torch.uint8, generator=g)
+    return cams, torch.rand(b, *LIDAR_SHAPE, generator=g)
+
+
+@pytest.mark.parametrize("nid", list_networks())
+def test_forward_gives_one_finite_steer_per_sample(nid: str) -> None:
+    net = create_network(nid).eval()
+    with torch.no_grad():
+        out = net(*batch())
+    assert out.shape == (3,) and torch.isfinite(out).all()
+
+
+@pytest.mark.parametrize("nid", list_networks())
+def test_training_step_reaches_every_trainable_parameter(nid: str) -> None:
+    torch.manual_seed(0)
+    net = create_network(nid).train()
+    net(*batch(4)).pow(2).sum().backward()
+    # MMEN trains only the experts its gate routes to; everyone else trains every parameter.
+    missing = [n for n, p in net.named_parameters() if p.grad is None]
+    if nid == "mmen":
+        assert all(n.startswith(("main_gate.", "lidar_gate.", "lidar_expert.", "cam_experts.")) for n in missing)
+        assert not any(n.startswith("head.") for n in missing)
+    else:
+        assert missing == []
+
+
+def test_wrong_shape_names_the_expected_shape() -> None:
+    cams, lidar = batch()
+    with pytest.raises(ValueError, match=r"cams: got shape \(3, 3, 120, 192\), expected \[B, 3, 3, 120, 192\]"):
+        check_inputs(cams[:, 0], lidar)
+    with pytest.raises(ValueError, match=r"lidar: got shape \(3, 2, 16, 449\), expected \[B, 2, 16, 450\]"):
+        create_network("lidar_only")(cams, lidar[..., :449])
+    with pytest.raises(ValueError, match="cams: got dtype torch.float32, expected torch.uint8"):
+        create_network("baseline")(cams.float(), lidar)
+    with pytest.raises(ValueError, match="batch sizes differ"):
+        create_network("mmen")(cams[:2], lidar)
+
+
+def test_unknown_network_is_refused_with_the_known_ids() -> None:
+    with pytest.raises(ValueError, match=r"unknown network 'nope': expected one of \['lidar_only'"):
+        create_network("nope")
+
+
+def count_calls(net: torch.nn.Module, names: list[str]) -> dict[str, list[int]]:
+    calls: dict[str, list[int]] = {n: [] for n in names}
+    for n in names:
+        net.get_submodule(n).register_forward_hook(lambda m, i, o, n=n: calls[n].append(i[-1].shape[0]))
+    return calls
+
+
+MMEN_PARTS = ["main_gate", "lidar_gate", "lidar_expert", "cam_experts.0", "cam_experts.1", "cam_experts.2"]
+
+
+@pytest.mark.parametrize("route", [0, 1, 2, LIDAR])
+def test_mmen_runs_only_the_selected_expert(route: int) -> None:
+    net = create_network("mmen").eval()
+    calls = count_calls(net, MMEN_PARTS)
+    cams, lidar = batch(5)
+    with torch.no_grad():
+        out = net.forward_aux(cams, lidar, route=torch.full((5,), route))
+    assert calls["main_gate"] == [5]  # the main gate runs on every sample
+    expected = {"lidar_gate": [5] if route == LIDAR else [], "lidar_expert": [5] if route == LIDAR else []}
+    expected |= {f"cam_experts.{i}": [5] if route == i else [] for i in range(3)}
+    assert {k: v for k, v in calls.items() if k != "main_gate"} == expected
+    assert torch.isnan(out["g_l"]).all() == (route != LIDAR)
+
+
+def test_mmen_mixed_batch_runs_each_expert_once_on_its_sub_batch_and_matches_per_sample() -> None:
+    net = create_network("mmen").eval()
+    cams, lidar = batch(7, seed=1)
+    route = torch.tensor([3, 0, 3, 2, 2, 3, 0])
+    calls = count_calls(net, MMEN_PARTS)
+    with torch.no_grad():
+        mixed = net.forward_aux(cams, lidar, route=route)
+    assert calls["lidar_gate"] == [3] and calls["lidar_expert"] == [3]
+    assert calls["cam_experts.0"] == [2] and calls["cam_experts.1"] == [] and calls["cam_experts.2"] == [2]
+    with torch.no_grad():
+        single = torch.cat([net.forward_aux(cams[i : i + 1], lidar[i : i + 1], route=route[i : i + 1])["steer"]
+                            for i in range(7)])
+    torch.testing.assert_close(mixed["steer"], single, rtol=1e-5, atol=1e-6)
+
+
+def test_mmen_follows_its_main_gate_when_not_forced() -> None:
+    net = create_network("mmen").eval()
+    with torch.no_grad():
+        net.main_gate.fc.bias.copy_(torch.tensor([0.0, 0.0, 0.0, 1e4]))  # the gate always picks LiDAR
+        out = net.forward_aux(*batch(4))
+    assert out["route"].tolist() == [LIDAR] * 4 and torch.isfinite(out["g_l"]).all()
+
+
+def test_mmen_feature_for_a_camera_has_zero_gl_slot_and_one_hot_gate() -> None:
+    net = create_network("mmen").eval()
+    seen = []
+    net.head.register_forward_hook(lambda m, i, o: seen.append(i[0]))
+    with torch.no_grad():
+        net.forward_aux(*batch(2), route=torch.tensor([1, 3]))
+    x = seen[0]
+    assert x.shape == (2, 517)
+    assert x[0, 512] == 0 and x[0, 513:].tolist() == [0, 1, 0, 0] and x[1, 513:].tolist() == [0, 0, 0, 1]
+    assert -1 <= x[1, 512] <= 1
+
+
+def test_lidar_gate_output_is_a_convex_combination_of_the_window_values() -> None:
+    net = create_network("lidar_gating").eval()
+    with torch.no_grad():
+        logits, g = net.lidar_gate(torch.rand(6, *LIDAR_SHAPE))
+    expected = (logits.softmax(-1) * torch.tensor([-1, -0.5, 0, 0.5, 1])).sum(-1)
+    torch.testing.assert_close(g, expected)
+    assert ((g >= -1) & (g <= 1)).all()
+
+
+def test_main_gate_lidar_extractor_is_not_lidar_gate() -> None:
+    net = create_network("mmen")
+    assert net.main_gate.lidar is not net.lidar_gate.extractor
+    assert {id(p) for p in net.main_gate.parameters()}.isdisjoint(id(p) for p in net.lidar_gate.parameters())
+
+
+def test_sensor_dropout_subsets_are_nonempty_and_cover_all_15() -> None:
+    keep = sample_sensor_subsets(3000, torch.Generator().manual_seed(0))
+    assert (keep.sum(1) >= 1).all()
+    codes = (keep * torch.tensor([1, 2, 4, 8])).sum(1).long()
+    counts = torch.bincount(codes, minlength=16)
+    assert counts[0] == 0 and (counts[1:] > 120).all()  # uniform: 200 expected each
+
+
+def test_sensor_dropout_rescales_kept_blocks() -> None:
+    net = create_network("sensor_dropout").eval()
+    seen = []
+    net.head.register_forward_hook(lambda m, i, o: seen.append(i[0]))
+    cams, lidar = batch(1)
+    with torch.no_grad():
+        net.forward_aux(cams, lidar, keep=torch.tensor([[1.0, 0, 0, 1]]))
+    full, dropped = seen[0].view(4, 512), seen[1].view(4, 512)
+    torch.testing.assert_close(dropped[0], 2 * full[0])
+    assert (dropped[1:3] == 0).all()
