@@ -2,25 +2,51 @@
 #   make table2            the paper's Table II (PROFILE=cpu by default)
 #   make test              the test suite (what CI runs)
 # Variables: PROFILE (tiny | cpu | paper), SEEDS ("0 1 2"), DATA (a dataset folder),
-# LAUNCH (prefix for every stage command, e.g. "srun --gres=gpu:1"),
-# MLFLOW_TRACKING_URI (default sqlite:///mlflow.db), TORCH_SPEC (the torch to install).
+# LAUNCH (prefix for every stage command, e.g. "srun --gres=gpu:1"), MMX_THREADS
+# (torch threads per stage; use 1 with make -j2), MLFLOW_TRACKING_URI (default
+# sqlite:///mlflow.db), TORCH_SPEC (the torch to install).
 
 PROFILE ?= cpu
+SEEDS ?= 0
 PYTHON ?= python3
 VENV ?= .venv
 # The pinned CPU build (lies on this machine's disk). GPU users: see the README.
 TORCH_SPEC ?= torch==2.13.0
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.mmx-installed
-DATA_DIR ?= data/$(PROFILE)
+PORT ?= 5000
+
+# DATA=DIR trains on a user's dataset; results then go to results/<profile>-<folder>.
+# Generated things; tests point these at temporary folders.
+export MMX_RUNS_DIR ?= $(CURDIR)/runs
+export MMX_DATA_DIR ?= $(CURDIR)/data
+export MMX_RESULTS_DIR ?= $(CURDIR)/results
+
+ifdef DATA
+DATA_DIR := $(DATA)
+TAG := $(PROFILE)-$(notdir $(abspath $(DATA)))
+DATA_FLAG := --data $(DATA)
+else
+DATA_DIR := $(MMX_DATA_DIR)/$(PROFILE)
+TAG := $(PROFILE)
+DATA_FLAG :=
+endif
+DATASET := $(DATA_DIR)/manifest.json
+RUNS := $(MMX_RUNS_DIR)/$(TAG)
+STAGE_CMD = $(LAUNCH) $(PY) -m mmx_bench train $(1) --profile $(PROFILE) --seed $* --matrix-seeds "$(SEEDS)" $(DATA_FLAG)
+TABLE_CMD = $(PY) -m mmx_bench $(1) --profile $(PROFILE) --seeds "$(SEEDS)" $(DATA_FLAG)
 
 export PYTHONHASHSEED := 0
+export MMX_THREADS
 
 .DEFAULT_GOAL := help
-.PHONY: help setup test test-fast check lint flops data table2 ui clean-results
+.PHONY: help setup test test-fast check lint flops data matrix table1 table2 table3 figures smoke ui matrix-rules
+.DELETE_ON_ERROR:
+# Finished stages and the dataset are never remade as intermediates.
+.SECONDARY:
 
 help: ## list the targets
-	@grep -hE '^[a-zA-Z0-9_-]+:.*## ' $(MAKEFILE_LIST) | awk 'BEGIN {FS = ":.*## "}; {printf "  make %-14s %s\n", $$1, $$2}'
+	@grep -hE '^[a-zA-Z0-9_-]+:.*## ' $(MAKEFILE_LIST) | awk 'BEGIN {FS = ":.*## "}; {printf "  make %-13s %s\n", $$1, $$2}'
 
 $(STAMP): pyproject.toml constraints.txt
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -46,8 +72,39 @@ check: lint test ## ruff and the tests
 flops: $(STAMP) ## Table III FLOPs with fvcore -> results/flops.{csv,md}, runs in MLflow mmx-flops
 	$(PY) -m mmx_bench flops
 
-data: $(STAMP) ## simulate the PROFILE's dataset into data/PROFILE
-	$(PY) -m mmx_bench data simulate --profile $(PROFILE) --out $(DATA_DIR)
+data: $(DATASET) ## simulate the PROFILE's dataset into data/PROFILE
 
-table2: $(STAMP) ## Table II (MSE per failure case) for PROFILE
-	@echo "make table2: the training matrix is not built yet (issue 4); nothing was run." >&2; exit 2
+ifdef DATA
+$(DATASET):
+	@echo "DATA=$(DATA): no manifest.json there; import your recordings into the dataset format first (README)" >&2; exit 2
+else
+$(DATASET): | $(STAMP)
+	$(PY) -m mmx_bench data simulate --profile $(PROFILE) --out $(DATA_DIR)
+endif
+
+include experiments/matrix.mk
+
+stages_for = $(foreach s,$(SEEDS),$(foreach st,$(1),$(RUNS)/seed$(s)/$(st).pt))
+
+matrix: $(call stages_for,$(MATRIX_STAGES)) ## train and evaluate every stage and network (PROFILE, SEEDS)
+
+table1: $(call stages_for,s22) ## Table I (main gate accuracy) -> results/PROFILE/table1.*
+	$(call TABLE_CMD,table1)
+
+table2: $(call stages_for,s3 baseline netgated sensor_dropout) ## Table II (MSE per failure case) -> results/PROFILE/table2.*
+	$(call TABLE_CMD,table2)
+
+table3: $(call stages_for,lidar_only single_camera three_cameras baseline netgated sensor_dropout s13 s3) ## Table III (MSE and FLOPs)
+	$(call TABLE_CMD,table3)
+
+figures: $(call stages_for,s11 s13 s21_case1 s21_case2 s21_case3 s21_case4 s21_case5 s3) ## Fig. 5-7 -> results/PROFILE/figures/
+	$(call TABLE_CMD,figures)
+
+smoke: ## the whole matrix and every table and figure on PROFILE=tiny
+	$(MAKE) PROFILE=tiny SEEDS=0 table1 table2 table3 figures
+
+ui: $(STAMP) ## the MLflow UI on 127.0.0.1:PORT over the same store, with links to the runs tables
+	$(PY) -m mmx_bench ui --port $(PORT)
+
+matrix-rules: $(STAMP) ## regenerate experiments/matrix.mk from experiments/stages/*.yaml
+	$(PY) -m mmx_bench matrix-rules

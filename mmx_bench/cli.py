@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from mmx_bench.config import REPO_ROOT, ConfigError
+from mmx_bench.config import ConfigError, results_root
 
 
 def _cmd_networks(args: argparse.Namespace) -> None:
@@ -21,7 +21,58 @@ def _cmd_networks(args: argparse.Namespace) -> None:
 def _cmd_flops(args: argparse.Namespace) -> None:
     from mmx_bench import flops
 
-    flops.main(Path(args.out), log=not args.no_mlflow)
+    flops.main(Path(args.out) if args.out else results_root(), log=not args.no_mlflow)
+
+
+def _cmd_train(args: argparse.Namespace) -> None:
+    from mmx_bench.train import matrix, stages
+
+    stages.threads_from_env()
+    data = Path(args.data) if args.data else None
+    tag = stages.profile_tag(args.profile, data)
+    seeds = [int(s) for s in args.matrix_seeds.split()] if args.matrix_seeds else [args.seed]
+    print(matrix.progress({s: stages.stage_paths(tag, s) for s in seeds}, args.stage, args.seed), flush=True)
+    stages.run_stage(args.stage, args.profile, args.seed, data)
+
+
+def _cmd_matrix_rules(args: argparse.Namespace) -> None:
+    from mmx_bench.io import atomic_write_text
+    from mmx_bench.train import matrix
+
+    atomic_write_text(matrix.MATRIX_MK, matrix.rules())
+    print(f"wrote {matrix.MATRIX_MK}")
+
+
+def _cmd_table(args: argparse.Namespace) -> None:
+    from mmx_bench.data.format import open_dataset
+    from mmx_bench.report import figures, tables
+    from mmx_bench.train import stages
+
+    tracking_check()
+    data = Path(args.data) if args.data else stages.default_data_dir(args.profile)
+    tag = stages.profile_tag(args.profile, Path(args.data) if args.data else None)
+    fp = open_dataset(data).fingerprint
+    seeds = [int(s) for s in args.seeds.split()] if args.seeds else None
+    idx = tables.load_runs(args.profile, tag, fp, seeds)
+    out = results_root() / tag
+    make = figures.figures if args.which == "figures" else tables.TABLES[args.which]
+    paths = make(idx, out) if args.which == "figures" else make(idx, out, tag, fp)
+    for p in paths:
+        if p.suffix == ".md":
+            print(p.read_text())
+    print("wrote " + ", ".join(str(p) for p in paths))
+
+
+def tracking_check() -> None:
+    from mmx_bench.tracking import check_tracking_uri
+
+    check_tracking_uri()
+
+
+def _cmd_ui(args: argparse.Namespace) -> None:
+    from mmx_bench import ui
+
+    ui.serve(args.port)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -32,29 +83,50 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=_cmd_networks)
 
     s = sub.add_parser("flops", help="count Table III FLOPs with fvcore; write results/flops.{csv,md}; log to MLflow")
-    s.add_argument("--out", default=str(REPO_ROOT / "results"))
+    s.add_argument("--out", default=None, help="default: results/ (MMX_RESULTS_DIR)")
     s.add_argument("--no-mlflow", action="store_true", help="do not record runs in MLflow")
     s.set_defaults(func=_cmd_flops)
 
-    try:
-        from mmx_bench.data.cli import add_data_commands
-    except ImportError:
-        pass
-    else:
-        add_data_commands(sub)
+    s = sub.add_parser("train", help="run one stage of the matrix (train, pick on val, evaluate on test, log)")
+    s.add_argument("stage")
+    s.add_argument("--profile", default="cpu")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--data", help="a dataset folder instead of data/<profile>")
+    s.add_argument("--matrix-seeds", default="", help="the matrix's seeds, for the progress line")
+    s.set_defaults(func=_cmd_train)
+
+    for which in ("table1", "table2", "table3", "figures"):
+        s = sub.add_parser(which, help=f"build {which} from MLflow into results/<profile>/")
+        s.add_argument("--profile", default="cpu")
+        s.add_argument("--data")
+        s.add_argument("--seeds", default="", help="restrict to these seeds (default: every seed with a run)")
+        s.set_defaults(func=_cmd_table, which=which)
+
+    s = sub.add_parser("matrix-rules", help="regenerate experiments/matrix.mk from the stage files")
+    s.set_defaults(func=_cmd_matrix_rules)
+
+    s = sub.add_parser("ui", help="serve the MLflow UI on loopback over the same store")
+    s.add_argument("--port", type=int, default=5000)
+    s.set_defaults(func=_cmd_ui)
+
+    from mmx_bench.data.cli import add_data_commands
+
+    add_data_commands(sub)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    from mmx_bench.report.tables import IncompleteTable
     from mmx_bench.tracking import TrackingError
+    from mmx_bench.train.stages import StageError
 
     try:
-        args.func(args)
-    except (ConfigError, TrackingError, ValueError) as e:
+        rc = args.func(args)
+    except (ConfigError, TrackingError, StageError, IncompleteTable, ValueError) as e:
         print(f"mmx-bench: error: {e}", file=sys.stderr)
         return 2
-    return 0
+    return int(rc or 0)
 
 
 if __name__ == "__main__":

@@ -8,6 +8,7 @@ one-line error naming the file and the key, before any work starts.
 from __future__ import annotations
 
 import dataclasses
+import os
 import types
 import typing
 from dataclasses import dataclass, field
@@ -18,6 +19,19 @@ import yaml
 REPO_ROOT = Path(__file__).resolve().parent.parent
 EXPERIMENTS = REPO_ROOT / "experiments"
 PROFILES_DIR = EXPERIMENTS / "profiles"
+
+
+# Where generated things go; the Makefile exports the same variables (tests point them at tmp dirs).
+def runs_root() -> Path:
+    return Path(os.environ.get("MMX_RUNS_DIR") or REPO_ROOT / "runs")
+
+
+def data_root() -> Path:
+    return Path(os.environ.get("MMX_DATA_DIR") or REPO_ROOT / "data")
+
+
+def results_root() -> Path:
+    return Path(os.environ.get("MMX_RESULTS_DIR") or REPO_ROOT / "results")
 
 
 class ConfigError(ValueError):
@@ -55,6 +69,31 @@ class TrainConfig:
 
 
 @dataclass
+class StageConfig:
+    """One training stage (DESIGN.md section 5). A stage file sets only what differs.
+
+    ``init`` maps a module prefix of this stage's network to ``"stage:prefix"`` of an
+    earlier stage's checkpoint (an empty prefix means the whole module); ``frozen`` lists
+    module prefixes that stay frozen (no gradient, BatchNorm in eval mode).
+    """
+
+    network: str = ""  # a registry id, or "lidar_gate" / "main_gate" for the distillation stages
+    objective: str = "regress"  # regress | distill_lidar_gate | distill_main_gate
+    cases: list[int] = field(default_factory=lambda: [0])  # failure cases trained on, mixed per sample
+    needs: list[str] = field(default_factory=list)  # stages whose checkpoints it needs (distillation: the teachers)
+    init: dict[str, str] = field(default_factory=dict)
+    frozen: list[str] = field(default_factory=list)
+    lr: float = 1e-3
+    alpha: float = 0.0  # weight of the sparsity loss (gated stages)
+    beta: float = 0.0  # weight of the negative-entropy loss (gated stages)
+    kd_temperature: float = 1.0
+    kd_weight: float = 0.9
+    sd_lambda: float = 0.0  # Sensor Dropout's auxiliary loss weight
+    epochs: int | None = None  # None: the profile's
+    samples_per_bin: int | None = None  # None: the profile's
+
+
+@dataclass
 class Profile:
     name: str = "tiny"
     seeds: list[int] = field(default_factory=lambda: [0])
@@ -69,6 +108,9 @@ def _type_ok(value: object, tp: object) -> bool:
     if origin is list:
         (inner,) = typing.get_args(tp)
         return isinstance(value, list) and all(_type_ok(v, inner) for v in value)
+    if origin is dict:
+        kt, vt = typing.get_args(tp)
+        return isinstance(value, dict) and all(_type_ok(k, kt) and _type_ok(v, vt) for k, v in value.items())
     if tp is float:
         return isinstance(value, int | float) and not isinstance(value, bool)
     if tp is int:
@@ -96,6 +138,19 @@ def from_dict(cls: type, raw: object, where: str) -> object:
     return cls(**kwargs)
 
 
+STAGES_DIR = EXPERIMENTS / "stages"
+
+
+def _read_yaml(path: Path) -> dict:
+    try:
+        raw = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{path}: malformed YAML ({str(e).splitlines()[0]})") from None
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{path}: expected a mapping at the top level")
+    return raw
+
+
 def list_profiles() -> list[str]:
     return sorted(p.stem for p in PROFILES_DIR.glob("*.yaml"))
 
@@ -104,13 +159,38 @@ def load_profile(name: str) -> Profile:
     path = PROFILES_DIR / f"{name}.yaml"
     if not path.is_file():
         raise ConfigError(f"unknown PROFILE {name!r}: expected one of {list_profiles()} (files in {PROFILES_DIR})")
-    try:
-        raw = yaml.safe_load(path.read_text()) or {}
-    except yaml.YAMLError as e:
-        raise ConfigError(f"{path}: malformed YAML ({str(e).splitlines()[0]})") from None
+    raw = _read_yaml(path)
     raw.setdefault("name", name)
     profile = from_dict(Profile, raw, str(path))
     assert isinstance(profile, Profile)
     if profile.name != name:
         raise ConfigError(f"{path}: name {profile.name!r} differs from the file name {name!r}")
     return profile
+
+
+def load_stage(stage: str) -> StageConfig:
+    """``experiments/stages/<stage>.yaml``; ``s21_caseN`` is ``s21.yaml`` with ``cases: [N]``."""
+    base, case = stage, None
+    if stage.startswith("s21_case") and stage[len("s21_case"):] in {"1", "2", "3", "4", "5"}:
+        base, case = "s21", int(stage[len("s21_case"):])
+    path = STAGES_DIR / f"{base}.yaml"
+    if not path.is_file() or stage == "s21":
+        known = sorted(p.stem for p in STAGES_DIR.glob("*.yaml") if p.stem != "s21")
+        known += [f"s21_case{n}" for n in range(1, 6)]
+        raise ConfigError(f"unknown stage {stage!r}: expected one of {sorted(known)}")
+    cfg = from_dict(StageConfig, _read_yaml(path), str(path))
+    assert isinstance(cfg, StageConfig)
+    if case is not None:
+        cfg.cases = [case]
+    if cfg.objective not in {"regress", "distill_lidar_gate", "distill_main_gate"}:
+        raise ConfigError(
+            f"{path}.objective: {cfg.objective!r} is not regress, distill_lidar_gate or distill_main_gate")
+    return cfg
+
+
+def list_stages() -> list[str]:
+    """Every stage of the matrix, s21 expanded into its five cases."""
+    out = []
+    for p in sorted(STAGES_DIR.glob("*.yaml")):
+        out += [f"s21_case{n}" for n in range(1, 6)] if p.stem == "s21" else [p.stem]
+    return out

@@ -17,7 +17,7 @@ import torch
 from torch import nn
 
 from mmx_bench import tracking
-from mmx_bench.config import REPO_ROOT
+from mmx_bench.config import results_root
 from mmx_bench.io import atomic_write_text, markdown_table
 from mmx_bench.nets import FlopRow, NetworkSpec, SteeringNet, flop_rows
 from mmx_bench.sensors import CAMS_SHAPE, LIDAR_SHAPE
@@ -130,7 +130,8 @@ def log_flops(rows: list[dict[str, object]], uri: str | None = None) -> list[str
     return ids
 
 
-def main(out_dir: Path = REPO_ROOT / "results", log: bool = True) -> list[dict[str, object]]:
+def main(out_dir: Path | None = None, log: bool = True) -> list[dict[str, object]]:
+    out_dir = out_dir or results_root()
     if log:
         tracking.check_tracking_uri()
     rows = flops_rows()

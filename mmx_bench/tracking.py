@@ -90,17 +90,48 @@ def client(uri: str | None = None):  # -> mlflow.MlflowClient (imported lazily: 
     return MlflowClient(tracking_uri=uri or tracking_uri())
 
 
+def artifact_location(uri: str) -> str | None:
+    """Artifacts of a local sqlite store live beside it in ``mlartifacts/``; a server decides its own."""
+    if uri.startswith("sqlite:///"):
+        return (Path(uri.removeprefix("sqlite:///")).resolve().parent / "mlartifacts").as_uri()
+    return None
+
+
 def experiment_id(c, name: str) -> str:
     exp = c.get_experiment_by_name(name)
-    return exp.experiment_id if exp is not None else c.create_experiment(name)
+    if exp is not None:
+        return exp.experiment_id
+    try:
+        return c.create_experiment(name, artifact_location=artifact_location(c.tracking_uri))
+    except Exception:  # another process created it in between (make -j2)
+        exp = c.get_experiment_by_name(name)
+        if exp is None:
+            raise
+        return exp.experiment_id
+
+
+def find_runs(c, experiment: str, filter_string: str = "", statuses: tuple[str, ...] = ("FINISHED",)) -> list:
+    """Runs of ``experiment`` matching an MLflow filter, newest first, with one of ``statuses``."""
+    exp = c.get_experiment_by_name(experiment)
+    if exp is None:
+        return []
+    runs = []
+    token = None
+    while True:
+        page = c.search_runs([exp.experiment_id], filter_string, max_results=1000,
+                             order_by=["attributes.start_time DESC"], page_token=token)
+        runs += [r for r in page if r.info.status in statuses]
+        token = page.token
+        if not token:
+            return runs
 
 
 def log_finished_run(
     experiment: str,
     run_name: str,
     tags: Mapping[str, str],
-    params: Mapping[str, object] = {},  # noqa: B006 (read-only)
-    metrics: Mapping[str, float] = {},  # noqa: B006
+    params: Mapping[str, object] = {},
+    metrics: Mapping[str, float] = {},
     artifacts: tuple[Path, ...] = (),
     uri: str | None = None,
 ) -> str:

@@ -43,7 +43,7 @@ def test_wrong_shape_names_the_expected_shape() -> None:
         check_inputs(cams[:, 0], lidar)
     with pytest.raises(ValueError, match=r"lidar: got shape \(3, 2, 16, 449\), expected \[B, 2, 16, 450\]"):
         create_network("lidar_only")(cams, lidar[..., :449])
-    with pytest.raises(ValueError, match="cams: got dtype torch.float32, expected torch.uint8"):
+    with pytest.raises(ValueError, match=r"cams: got dtype torch\.float32, expected torch\.uint8"):
         create_network("baseline")(cams.float(), lidar)
     with pytest.raises(ValueError, match="batch sizes differ"):
         create_network("mmen")(cams[:2], lidar)

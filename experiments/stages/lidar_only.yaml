@@ -1,0 +1,2 @@
+# Reference: LiDAR_full expert + head, clean inputs.
+network: lidar_only

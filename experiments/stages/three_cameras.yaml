@@ -1,0 +1,2 @@
+# Reference: three camera experts + head, clean inputs.
+network: three_cameras

@@ -1,0 +1,213 @@
+"""Tables I-III, built only from MLflow queries (DESIGN.md sections 6-7).
+
+A cell takes the FINISHED ``train`` runs of the same profile and dataset fingerprint, the
+latest per (network, seed). A cell with no such run is reported missing, never filled:
+the table is still written, marked incomplete, and the command fails.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from mmx_bench import tracking
+from mmx_bench.io import atomic_write_text, markdown_table
+from mmx_bench.nets import flop_rows
+from mmx_bench.sensors import FAILURE_CASES
+
+TABLE2_NETWORKS = ("mmen", "baseline", "netgated", "sensor_dropout")
+TABLE2_LABELS = ("Ours", "BL", "NG", "SD")
+
+
+class IncompleteTable(RuntimeError):
+    """Some cells have no finished run; the message lists them."""
+
+
+@dataclass
+class RunIndex:
+    """The latest FINISHED train run per (network, seed) of one profile and dataset."""
+
+    runs: dict[tuple[str, int], object] = field(default_factory=dict)
+
+    def seeds(self, network: str) -> list[int]:
+        return sorted(s for n, s in self.runs if n == network)
+
+    def values(self, network: str, metric: str) -> list[float]:
+        out = []
+        for s in self.seeds(network):
+            v = self.runs[(network, s)].data.metrics.get(metric)
+            if v is not None:
+                out.append(float(v))
+        return out
+
+    def latest(self, network: str):
+        seeds = self.seeds(network)
+        return self.runs[(network, seeds[0])] if seeds else None
+
+
+def load_runs(profile: str, profile_tag: str, fingerprint: str, seeds: list[int] | None = None,
+              uri: str | None = None) -> RunIndex:
+    c = tracking.client(uri)
+    flt = (f"tags.`mmx.kind` = 'train' AND tags.`mmx.profile` = '{profile_tag}' "
+           f"AND tags.`mmx.dataset` = '{fingerprint}'")
+    idx = RunIndex()
+    for r in tracking.find_runs(c, tracking.experiment_name(profile), flt):  # newest first
+        key = (r.data.tags["mmx.network"], int(r.data.tags["mmx.seed"]))
+        if (seeds is None or key[1] in seeds) and key not in idx.runs:
+            idx.runs[key] = r
+    return idx
+
+
+@dataclass(frozen=True)
+class Stat:
+    mean: float
+    std: float
+    lo: float
+    hi: float
+    n: int
+
+    def cell(self, digits: int = 3) -> str:
+        if self.n == 0:
+            return "missing"
+        return f"{self.mean:.{digits}f}" + (f" ± {self.std:.{digits}f}" if self.n > 1 else "")
+
+
+# Two-sided 95% Student t quantiles for n - 1 degrees of freedom (n = 2 .. 30); the normal beyond.
+_T975 = [12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145, 2.131,
+         2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048, 2.045]
+
+
+def stat(values: list[float]) -> Stat:
+    n = len(values)
+    if n == 0:
+        return Stat(math.nan, math.nan, math.nan, math.nan, 0)
+    mean = float(np.mean(values))
+    if n == 1:
+        return Stat(mean, math.nan, math.nan, math.nan, 1)
+    std = float(np.std(values, ddof=1))
+    half = (_T975[n - 2] if n - 2 < len(_T975) else 1.96) * std / math.sqrt(n)
+    return Stat(mean, std, mean - half, mean + half, n)
+
+
+def _num(x: float) -> str:
+    return "" if math.isnan(x) else f"{x:.6g}"
+
+
+def _csv(header: list[str], rows: list[list[object]]) -> str:
+    return "\n".join([",".join(header)] + [",".join(_num(v) if isinstance(v, float) else str(v) for v in r)
+                                           for r in rows]) + "\n"
+
+
+def _finish(missing: list[str], paths: list[Path]) -> list[Path]:
+    if missing:
+        raise IncompleteTable(f"{len(missing)} cells have no finished run (written as 'missing' in "
+                              f"{', '.join(str(p) for p in paths)}): {', '.join(missing)}")
+    return paths
+
+
+def _banner(missing: list[str]) -> str:
+    return f"\n**Incomplete:** no finished run for {', '.join(missing)}.\n" if missing else ""
+
+
+def _provenance(idx: RunIndex, profile_tag: str, fingerprint: str) -> str:
+    commits = sorted({r.data.tags.get("mlflow.source.git.commit", "?")[:12] for r in idx.runs.values()})
+    return (f"Profile `{profile_tag}`, dataset `{fingerprint}`, from MLflow runs of commit(s) {', '.join(commits)}; "
+            "regenerate with the make target named in the title.\n")
+
+
+# --- Table I -----------------------------------------------------------------------------
+def table1(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str) -> list[Path]:
+    rows, md_rows, missing = [], [], []
+    for c in FAILURE_CASES:
+        s = stat(idx.values("main_gate", f"gate_acc_case{c}"))
+        if s.n == 0:
+            missing.append(f"main_gate/case{c}")
+        rows.append([c, s.mean, s.std, s.n])
+        md_rows.append((f"({c})", s.cell(2)))
+    paths = [out / "table1.csv", out / "table1.md"]
+    atomic_write_text(paths[0], _csv(["case", "gate_acc_mean", "gate_acc_std", "n_seeds"], rows))
+    atomic_write_text(paths[1], "# Table I: accuracy of the Main Gating Network (`make table1`)\n\n"
+                      + _provenance(idx, profile_tag, fingerprint) + _banner(missing) + "\n"
+                      + markdown_table(("Case", "Accuracy (%)"), md_rows, "cr"))
+    return _finish(missing, paths)
+
+
+# --- Table II ----------------------------------------------------------------------------
+def table2(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str) -> list[Path]:
+    keys = [*(str(c) for c in FAILURE_CASES), "avg"]
+    metric = {**{str(c): f"test_mse_case{c}" for c in FAILURE_CASES}, "avg": "test_mse_avg"}
+    rows, missing, cells = [], [], {}
+    for k in keys:
+        for net in TABLE2_NETWORKS:
+            s = stat(idx.values(net, metric[k]))
+            cells[(k, net)] = s
+            if s.n == 0:
+                missing.append(f"{net}/case{k}")
+            rows.append([k, net, s.mean, s.std, s.lo, s.hi, s.n])
+    paths = [out / "table2.csv", out / "table2.md", out / "table2.tex"]
+    atomic_write_text(paths[0], _csv(["case", "network", "mse_mean", "mse_std", "ci95_low", "ci95_high", "n_seeds"],
+                                     rows))
+    label = {k: f"({k})" if k != "avg" else "Avg." for k in keys}
+    md_rows = [(label[k], " / ".join(cells[(k, n)].cell() for n in TABLE2_NETWORKS)) for k in keys]
+    n_seeds = max((s.n for s in cells.values()), default=0)
+    md = ("# Table II: test MSE with different inputs disabled (`make table2`)\n\n"
+          + _provenance(idx, profile_tag, fingerprint) + _banner(missing)
+          + (f"\nMean ± sample std over {n_seeds} seeds; 95% intervals in table2.csv.\n" if n_seeds > 1 else "")
+          + "\n" + markdown_table(("Case", "Test MSE (" + "/".join(TABLE2_LABELS) + ")"), md_rows, "cc"))
+    md += paired_comparison(idx, metric)
+    atomic_write_text(paths[1], md)
+    tex_rows = " \\\\ \\hline\n".join(f"{label[k]} & " + "/ ".join(cells[(k, n)].cell() for n in TABLE2_NETWORKS)
+                                      for k in keys)
+    tex = ("\\begin{tabular}{|c|c|}\n\\hline\nCase & Test MSE loss (" + "/".join(TABLE2_LABELS) + ") \\\\\n"
+           "\\hline\\hline\n" + tex_rows.replace("±", "$\\pm$") + " \\\\ \\hline\n\\end{tabular}\n")
+    atomic_write_text(paths[2], tex)
+    return _finish(missing, paths)
+
+
+def paired_comparison(idx: RunIndex, metric: dict[str, str]) -> str:
+    """MMEN minus each other network, paired by seed: mean difference and its 95% interval."""
+    seeds = idx.seeds("mmen")
+    if len(seeds) < 2:
+        return ""
+    rows = []
+    for net, lab in zip(TABLE2_NETWORKS[1:], TABLE2_LABELS[1:], strict=True):
+        for k, m in metric.items():
+            both = [s for s in seeds if (net, s) in idx.runs]
+            d = [idx.runs[("mmen", s)].data.metrics[m] - idx.runs[(net, s)].data.metrics[m] for s in both
+                 if m in idx.runs[("mmen", s)].data.metrics and m in idx.runs[(net, s)].data.metrics]
+            st = stat(d)
+            if st.n >= 2:
+                rows.append((f"Ours - {lab}", k, f"{st.mean:+.4f}", f"[{st.lo:+.4f}, {st.hi:+.4f}]", st.n))
+    return ("\n## Paired comparison across seeds\n\nDifference of test MSE, MMEN minus the other network, "
+            "paired by seed (negative: MMEN better); an interval that excludes 0 is a difference the seeds support.\n\n"
+            + markdown_table(("pair", "case", "mean diff.", "95% interval", "seeds"), rows, "lcrrr"))
+
+
+# --- Table III ---------------------------------------------------------------------------
+def table3(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str) -> list[Path]:
+    rows, md_rows, missing = [], [], []
+    for row, spec in flop_rows():
+        metric = "test_mse_avg" if spec.multimodal else "test_mse_case0"
+        s = stat(idx.values(spec.id, metric))
+        suffix = {None: "", 3: "_lidar"}.get(row.route, "_camera")
+        flops = idx.values(spec.id, f"flops_paper{suffix}")
+        mflops = flops[0] / 1e6 if flops else math.nan
+        if s.n == 0:
+            missing.append(row.id)
+        rows.append([row.id, s.mean, s.std, mflops, row.paper_mflops])
+        md_rows.append((row.paper_row, row.id, s.cell(), "missing" if math.isnan(mflops) else f"{mflops:.2f}M",
+                        f"{row.paper_mflops:.2f}M"))
+    paths = [out / "table3.csv", out / "table3.md"]
+    atomic_write_text(paths[0], _csv(["network", "mse_mean", "mse_std", "mflops", "paper_mflops"], rows))
+    atomic_write_text(paths[1], "# Table III: test MSE and FLOPs (`make table3`)\n\n"
+                      + _provenance(idx, profile_tag, fingerprint) + _banner(missing)
+                      + "\nReferences and LiDAR with gating: clean inputs (case 0); multi-modal networks: the mean "
+                        "over cases 1-5. FLOPs in the paper's convention (2 x MACs), batch 1.\n\n"
+                      + markdown_table(("Network", "id", "Test MSE", "FLOPs", "paper FLOPs"), md_rows, "llrrr"))
+    return _finish(missing, paths)
+
+
+TABLES = {"table1": table1, "table2": table2, "table3": table3}

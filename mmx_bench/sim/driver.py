@@ -1,0 +1,123 @@
+"""The 1/6-scale truck and its human-like expert driver, at the paper's 5 Hz.
+
+The truck is a kinematic bicycle (wheelbase 0.55 m, steering limited to +-30 deg).
+The expert is pure pursuit on the route's centre line, shifted sideways to pass
+obstacles, with what makes a person's game-pad recording look like the paper's
+(section IV-B histogram: many exact zeros, saturation in sharp turns):
+
+- a released stick: below a small demand the command is exactly 0, with hysteresis;
+- a push to the end stop in sharp turns (the demand saturates at +-1);
+- reaction lag (a first-order response, tau 0.3 s) and a little hand noise.
+
+Recovery: every episode starts off-centre and mis-aligned, and now and then the
+truck is perturbed (it executes the expert's command plus a swerve) while the label
+stays the expert's corrective command, so the data teach how to return to the centre.
+
+Steering sign (DESIGN.md section 1): +1 = maximal right. Yaw is counter-clockwise.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from mmx_bench.sim.world import World
+
+HZ = 5.0
+DT = 1.0 / HZ
+WHEELBASE = 0.55  # m (a 1/6-scale pickup)
+MAX_STEER = np.radians(30.0)
+RIG_AHEAD = 0.35  # sensors sit this far ahead of the rear axle
+PATH_DS = 0.05  # spacing of World.path
+
+
+@dataclass
+class Drive:
+    """One map's recording: rig poses (x, y, yaw), steering labels, times."""
+
+    pose: np.ndarray  # [N, 3] float64
+    steer: np.ndarray  # [N] float32
+    time: np.ndarray  # [N] float64
+
+
+def _path_frame(w: World) -> tuple[np.ndarray, np.ndarray]:
+    """The expert's reference path (centre line plus obstacle offsets) and its headings."""
+    tangent = np.gradient(w.path, axis=0)
+    tangent /= np.linalg.norm(tangent, axis=1, keepdims=True) + 1e-12
+    left = np.stack([-tangent[:, 1], tangent[:, 0]], 1)
+    # a sharp corner has no left vector: keep the centre line there (offsets are 0 at corners)
+    ref = w.path + left * w.path_offset[:, None]
+    return ref, np.arctan2(tangent[:, 1], tangent[:, 0])
+
+
+def drive(w: World, n_frames: int, rng: np.random.Generator) -> Drive:
+    """Record ``n_frames`` frames: episodes along the route, restarted when they end."""
+    ref, heading = _path_frame(w)
+    n_path = len(ref)
+    speed_map = rng.uniform(0.9, 1.4)  # the operator's pace on this map (m/s)
+    poses, labels, times = [], [], []
+    t_clock = 0.0
+    while len(labels) < n_frames:
+        # a new episode: somewhere on the route, off-centre and mis-aligned
+        k = int(rng.integers(0, max(n_path - int(8.0 / PATH_DS), 1)))
+        width = w.path_width[k]
+        lat = rng.uniform(-0.3, 0.3) * (width - 0.6)
+        yaw = heading[k] + rng.normal(0.0, np.radians(12.0))
+        left = np.array([-np.sin(heading[k]), np.cos(heading[k])])
+        rig = ref[k] + left * lat
+        rear = rig - RIG_AHEAD * np.array([np.cos(yaw), np.sin(yaw)])
+        if not w.is_free(rig[None], 0.2)[0]:
+            continue
+        u, released, perturb, perturb_left = 0.0, False, 0.0, 0.0
+        idx = k
+        while len(labels) < n_frames:
+            # --- the expert: pure pursuit on the reference path -----------------------
+            lo, hi = max(idx - 20, 0), min(idx + 60, n_path)
+            idx = lo + int(np.argmin(np.sum((ref[lo:hi] - rear) ** 2, axis=1)))
+            if idx >= n_path - int(1.5 / PATH_DS):
+                break  # the end of the route
+            speed = speed_map * (1.0 - 0.35 * abs(u))  # slower in turns
+            look = float(np.clip(0.7 + 0.45 * speed, 0.9, 1.4))
+            target = ref[min(idx + int(look / PATH_DS), n_path - 1)]
+            dx, dy = target - rear
+            alpha = np.arctan2(dy, dx) - yaw
+            alpha = (alpha + np.pi) % (2 * np.pi) - np.pi
+            delta_left = np.arctan2(2.0 * WHEELBASE * np.sin(alpha), look)
+            demand = float(np.clip(-1.15 * delta_left / MAX_STEER, -1.0, 1.0))  # +1 = right
+            # --- the human: lag, noise, released stick, end stops -----------------------
+            u += (1.0 - np.exp(-DT / 0.3)) * (demand - u)
+            if released and abs(demand) > 0.15:
+                released = False
+            elif not released and abs(demand) < 0.07 and abs(u) < 0.15:
+                released = True
+            if released:
+                label = 0.0
+                u = 0.0
+            elif abs(demand) > 0.9 and abs(u) > 0.75:
+                label = float(np.sign(demand))  # pushed to the stop
+            else:
+                label = float(np.clip(u + rng.normal(0.0, 0.02), -1.0, 1.0))
+            poses.append((rig[0], rig[1], yaw))
+            labels.append(label)
+            times.append(t_clock)
+            t_clock += DT
+            # --- perturbations (recovery data): the truck swerves, the label corrects ----
+            if perturb_left <= 0 and rng.uniform() < DT / 7.0:
+                perturb, perturb_left = rng.choice([-1.0, 1.0]) * rng.uniform(0.4, 0.9), rng.uniform(0.6, 1.4)
+            off = np.dot(rig - ref[idx], np.array([-np.sin(heading[idx]), np.cos(heading[idx])]))
+            if abs(off) > 0.3 * w.path_width[idx]:
+                perturb_left = 0.0  # never swerve into the wall
+            executed = label + (perturb if perturb_left > 0 else 0.0)
+            perturb_left -= DT
+            # --- the truck: kinematic bicycle, 4 sub-steps ------------------------------
+            d_left = -float(np.clip(executed, -1, 1)) * MAX_STEER
+            for _ in range(4):
+                rear = rear + speed * DT / 4 * np.array([np.cos(yaw), np.sin(yaw)])
+                yaw += speed * DT / 4 * np.tan(d_left) / WHEELBASE
+            rig = rear + RIG_AHEAD * np.array([np.cos(yaw), np.sin(yaw)])
+            if not w.is_free(rig[None], 0.12)[0]:
+                break  # touched something: a new episode
+        t_clock += 10.0  # a gap in the clock between episodes
+    return Drive(np.array(poses[:n_frames]), np.array(labels[:n_frames], dtype=np.float32),
+                 np.array(times[:n_frames], dtype=np.float64))

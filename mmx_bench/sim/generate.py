@@ -1,0 +1,150 @@
+"""Simulate a whole dataset: maps per split, the expert's drive, both sensors, on disk.
+
+Work is cut into chunks of at most :data:`CHUNK` frames of one map. A chunk rebuilds
+its map and re-drives it (cheap, deterministic from the map's seed) and renders
+only its frames with its own seed, so the bytes depend on (cfg, chunk layout) only,
+never on the number of workers. Workers write straight into the output's memory
+maps; the writer hashes and renames the folder into place when all chunks are done.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import multiprocessing as mp
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from mmx_bench.config import DataConfig
+from mmx_bench.data.format import SPLITS, DatasetError, DatasetWriter, open_dataset
+from mmx_bench.sim.driver import drive
+from mmx_bench.sim.render import Renderer, geometry
+from mmx_bench.sim.world import make_style, make_world
+
+SIM_VERSION = 1  # bump when the simulator's output changes for the same config
+CHUNK = 128  # frames per work item
+_SPLIT_CODE = {"train": 1, "val": 2, "test": 3}
+
+
+@dataclass(frozen=True)
+class Chunk:
+    split: str
+    map_index: int  # within the split
+    map_id: int  # global: train maps first, then val, then test
+    map_frames: int  # frames of the whole map
+    first: int  # first frame of this chunk within the map
+    n: int
+    offset: int  # row of the chunk's first frame in the split's arrays
+
+
+def split_sizes(cfg: DataConfig) -> dict[str, tuple[int, int]]:
+    """(frames, maps) per split, refusing impossible configs with a clear message."""
+    out = {}
+    for s in SPLITS:
+        n, m = getattr(cfg, s), getattr(cfg, f"maps_{s}")
+        if n < 0 or m < 1 or (n > 0 and m > n):
+            raise ValueError(f"data.{s}={n}, data.maps_{s}={m}: expected frames >= 0 and 1 <= maps <= frames")
+        out[s] = (n, m)
+    return out
+
+
+def plan(cfg: DataConfig) -> list[Chunk]:
+    chunks, map_id = [], 0
+    for s, (n, m) in split_sizes(cfg).items():
+        per_map = [n // m + (1 if i < n % m else 0) for i in range(m)]
+        offset = 0
+        for i, k in enumerate(per_map):
+            for first in range(0, k, CHUNK):
+                chunks.append(Chunk(s, i, map_id, k, first, min(CHUNK, k - first), offset + first))
+            offset += k
+            map_id += 1
+    return chunks
+
+
+def _seed(cfg: DataConfig, *keys: int) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence([cfg.seed, *keys]))
+
+
+def route_length(frames: int) -> float:
+    """Enough route for ``frames`` at about 0.22 m per frame, episodes overlapping."""
+    return float(np.clip(frames * 0.2, 40.0, 250.0))
+
+
+def render_chunk(cfg: DataConfig, ch: Chunk) -> dict[str, np.ndarray]:
+    """The arrays of one chunk (every field of the format)."""
+    style = make_style(_seed(cfg, 0))  # one building style per dataset seed
+    key = (_SPLIT_CODE[ch.split], ch.map_index)
+    world = make_world(_seed(cfg, *key, 1), style, route_length(ch.map_frames))
+    rec = drive(world, ch.map_frames, _seed(cfg, *key, 2))
+    r = Renderer(world, _seed(cfg, *key, 3, ch.first))
+    poses = rec.pose[ch.first : ch.first + ch.n]
+    return {
+        "cams": np.stack([r.cameras(p) for p in poses]),
+        "lidar": np.stack([r.lidar(p) for p in poses]).astype(np.float16),
+        "steer": rec.steer[ch.first : ch.first + ch.n],
+        "map_id": np.full(ch.n, ch.map_id, dtype=np.int32),
+        "pose": poses.astype(np.float32),
+        "time": rec.time[ch.first : ch.first + ch.n],
+    }
+
+
+def _work(args: tuple[DataConfig, Chunk, str]) -> int:
+    cfg, ch, tmp = args
+    arrays = render_chunk(cfg, ch)
+    for field, value in arrays.items():
+        mm = np.load(Path(tmp) / ch.split / f"{field}.npy", mmap_mode="r+")
+        mm[ch.offset : ch.offset + ch.n] = value
+        mm.flush()
+        del mm
+    return ch.n
+
+
+def source_of(cfg: DataConfig) -> dict:
+    return {"generator": "mmx_bench.sim", "sim_version": SIM_VERSION, "config": dataclasses.asdict(cfg)}
+
+
+def simulate_dataset(out: Path, cfg: DataConfig, workers: int = 2, progress: bool = True,
+                     overwrite: bool = False) -> Path:
+    """Simulate ``cfg``'s dataset into folder ``out`` (atomically) and return its path.
+
+    An existing dataset made with the same settings is returned as is; anything else
+    already at ``out`` is replaced only with ``overwrite=True``.
+    """
+    out = Path(out)
+    source = source_of(cfg)
+    if out.exists() and not overwrite:
+        try:
+            existing = open_dataset(out)
+        except DatasetError as e:
+            raise DatasetError(f"{out}: exists and is not a valid dataset ({e}); pass overwrite=True") from None
+        if existing.manifest.get("source") == source:
+            return out
+        raise DatasetError(f"{out}: holds a dataset made with other settings "
+                           f"({existing.manifest.get('source')}); pass overwrite=True to replace it")
+    chunks = plan(cfg)
+    sizes = {s: n for s, (n, _) in split_sizes(cfg).items()}
+    maps = {s: sorted({c.map_id for c in chunks if c.split == s}) for s in SPLITS}
+    t0 = time.perf_counter()
+    with DatasetWriter(out, sizes, geometry, {"source": source, "maps": maps}, overwrite=overwrite) as w:
+        jobs = [(cfg, c, str(w.tmp)) for c in chunks]
+        bar = tqdm(total=sum(sizes.values()), unit="frame", desc=f"simulate {out.name}", disable=not progress,
+                   file=sys.stderr)
+        if workers <= 1:
+            for j in jobs:
+                bar.update(_work(j))
+        else:
+            ctx = mp.get_context("fork" if sys.platform.startswith("linux") else "spawn")
+            with ctx.Pool(workers) as pool:
+                for n in pool.imap_unordered(_work, jobs):
+                    bar.update(n)
+        bar.close()
+        path = w.finish()
+    if progress:
+        dt = time.perf_counter() - t0
+        print(f"simulated {sum(sizes.values())} frames in {dt:.1f} s ({sum(sizes.values()) / dt:.0f} frames/s, "
+              f"{workers} workers) -> {path}", file=sys.stderr)
+    return path

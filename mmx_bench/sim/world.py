@@ -1,0 +1,462 @@
+"""Procedural indoor worlds: a building style, floor plans, materials and lighting.
+
+A *style* (one per dataset seed) fixes what a building looks like: ceiling height,
+corridor widths, wall paints, doors, posters, floor tiles, ceiling lights. A *map*
+(one per (seed, split, map index)) is a floor plan in that style: a route of
+corridor legs joined by left and right turns, side openings (junctions, rooms),
+box and pillar obstacles, and its own lighting. Train, val and test use disjoint
+maps of one style, as the paper's "different parts of the same building".
+
+Geometry is 2-D with heights: walls and pillars reach the ceiling, boxes are lower
+than the ceiling but taller than every sensor (so no sensor sees a box top). The
+free space is carved on a 0.1 m grid; walls are the grid's free/solid boundaries,
+merged into long axis-aligned segments. Obstacles are separate (possibly rotated)
+segments. Coordinates: x east, y north, yaw counter-clockwise from +x, metres.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+CELL = 0.1  # occupancy grid resolution (m)
+TEX_H, TEX_W = 128, 192  # every surface texture, rows top (v = 1) to bottom (v = 0)
+WALL_PERIOD = 3.0  # a wall texture tile spans 3 m: one door or poster at most
+FAMILY_WALL, FAMILY_BOX, FAMILY_PILLAR = 0, 1, 2
+N_VARIANTS = 64  # per-family table of material ids, indexed by a hash of the tile
+_LIT_N = 32  # illuminance texels per ceiling period
+
+
+# --- building style ------------------------------------------------------------------
+@dataclass(frozen=True)
+class Style:
+    ceiling_h: float
+    width_lo: float
+    width_hi: float
+    wall_paints: np.ndarray  # [3, 3] RGB in [0, 1], one per wing
+    baseboard: np.ndarray  # [3]
+    door: np.ndarray  # [3]
+    door_frame: np.ndarray  # [3]
+    rail: bool  # a chair rail stripe on the walls
+    floor_a: np.ndarray  # [3] tile colours
+    floor_b: np.ndarray
+    grout: np.ndarray
+    tile_m: float
+    checker: bool
+    ceiling: np.ndarray
+    light: np.ndarray  # light colour (colour temperature)
+    light_tiles: int  # a light panel every n x n ceiling tiles
+    poster_rate: float
+    door_rate: float
+
+
+def _hsv(h: float, s: float, v: float) -> np.ndarray:
+    k = (np.array([5.0, 3.0, 1.0]) + h * 6.0) % 6.0
+    return (v - v * s * np.clip(np.minimum(k, 4.0 - k), 0.0, 1.0)).astype(np.float32)
+
+
+def make_style(rng: np.random.Generator) -> Style:
+    hue = rng.uniform()
+    paints = np.stack([_hsv((hue + rng.uniform(-0.15, 0.15)) % 1, rng.uniform(0.05, 0.3), rng.uniform(0.72, 0.95))
+                       for _ in range(3)])
+    floor_hue = rng.uniform()
+    fa = _hsv(floor_hue, rng.uniform(0.05, 0.35), rng.uniform(0.35, 0.7))
+    fb = _hsv((floor_hue + rng.uniform(-0.1, 0.1)) % 1, rng.uniform(0.0, 0.3), rng.uniform(0.2, 0.8))
+    warm = rng.uniform()
+    return Style(
+        ceiling_h=float(rng.uniform(2.6, 3.2)),
+        width_lo=1.5,
+        width_hi=3.0,
+        wall_paints=paints,
+        baseboard=_hsv(rng.uniform(), rng.uniform(0, 0.4), rng.uniform(0.05, 0.3)),
+        door=_hsv(rng.uniform(0.05, 0.12) if rng.uniform() < 0.6 else rng.uniform(), rng.uniform(0.3, 0.7),
+                  rng.uniform(0.25, 0.6)),
+        door_frame=_hsv(rng.uniform(), rng.uniform(0, 0.2), rng.uniform(0.3, 0.9)),
+        rail=bool(rng.uniform() < 0.5),
+        floor_a=fa,
+        floor_b=fb,
+        grout=fa * 0.5,
+        tile_m=float(rng.choice([0.3, 0.4, 0.5, 0.6])),
+        checker=bool(rng.uniform() < 0.4),
+        ceiling=_hsv(rng.uniform(), 0.03, rng.uniform(0.8, 0.95)),
+        light=np.array([1.0, 0.93 + 0.07 * warm, 0.8 + 0.2 * (1 - warm)], dtype=np.float32),
+        light_tiles=int(rng.integers(3, 6)),
+        poster_rate=float(rng.uniform(0.15, 0.35)),
+        door_rate=float(rng.uniform(0.15, 0.35)),
+    )
+
+
+# --- textures --------------------------------------------------------------------------
+# Each material is an RGB texture [TEX_H, TEX_W, 3] in [0, 1+] and a LiDAR
+# reflectivity texture [TEX_H, TEX_W] in 0..255 (VLP-16 calibrated scale: 0-100
+# diffuse, above 100 retro-reflective).
+def _noise(rng: np.random.Generator, amp: float, shape: tuple[int, int] = (TEX_H, TEX_W)) -> np.ndarray:
+    return (1.0 + amp * rng.standard_normal(shape)).astype(np.float32)[..., None]
+
+
+def _lum(rgb: np.ndarray) -> np.ndarray:
+    return rgb @ np.array([0.3, 0.59, 0.11], dtype=np.float32)
+
+
+def _wall_texture(rng: np.random.Generator, st: Style, paint: np.ndarray, kind: str) -> tuple[np.ndarray, np.ndarray]:
+    h, w = TEX_H, TEX_W
+    rgb = np.broadcast_to(paint, (h, w, 3)) * _noise(rng, 0.03)
+    refl = 20.0 + 70.0 * _lum(rgb)
+    row = lambda z: int(np.clip(round((1.0 - z / st.ceiling_h) * h), 0, h))  # noqa: E731  row of height z
+    col = lambda u: int(np.clip(round(u / WALL_PERIOD * w), 0, w))  # noqa: E731
+    if st.rail:
+        rgb[row(0.95) : row(0.88)] = paint * 0.75
+    if kind == "door":
+        u0 = rng.uniform(0.4, WALL_PERIOD - 1.4)
+        c0, c1, top = col(u0), col(u0 + 0.9), row(2.1)
+        rgb[top - 2 :, c0 - 2 : c1 + 2] = st.door_frame
+        rgb[top:, c0:c1] = st.door * _noise(rng, 0.06, (h - top, c1 - c0))
+        refl[top - 2 :, c0 - 2 : c1 + 2] = 35.0
+        refl[top:, c0:c1] = 15.0 + 50.0 * _lum(st.door)
+        hr, hc = row(1.0), c1 - 6 if rng.uniform() < 0.5 else c0 + 4
+        rgb[hr - 2 : hr + 2, hc : hc + 3] = 0.9
+        refl[hr - 2 : hr + 2, hc : hc + 3] = 160.0  # metal handle: a strong return
+        if rng.uniform() < 0.4:  # a glass window in the door
+            rgb[row(1.9) : row(1.3), c0 + 6 : c1 - 6] = np.array([0.25, 0.3, 0.35])
+    elif kind in ("poster", "board"):
+        wdt, hgt = rng.uniform(0.5, 1.1), rng.uniform(0.5, 0.9)
+        u0, z0 = rng.uniform(0.2, WALL_PERIOD - wdt - 0.2), rng.uniform(1.0, 1.4)
+        r0, r1, c0, c1 = row(z0 + hgt), row(z0), col(u0), col(u0 + wdt)
+        if kind == "poster":
+            rgb[r0:r1, c0:c1] = 0.92
+            for _ in range(3):  # colourful blocks on a white sheet
+                a, b = sorted(rng.integers(r0 + 2, r1 - 2, 2)), sorted(rng.integers(c0 + 2, c1 - 2, 2))
+                rgb[a[0] : a[1] + 3, b[0] : b[1] + 3] = _hsv(rng.uniform(), rng.uniform(0.5, 1), rng.uniform(0.4, 1))
+        else:  # a cork notice board with papers
+            rgb[r0:r1, c0:c1] = np.array([0.55, 0.38, 0.22]) * _noise(rng, 0.1, (r1 - r0, c1 - c0))
+            for _ in range(6):
+                a, b = rng.integers(r0, r1 - 8), rng.integers(c0, c1 - 6)
+                rgb[a : a + 8, b : b + 6] = 0.95
+        refl[r0:r1, c0:c1] = 15.0 + 80.0 * _lum(rgb[r0:r1, c0:c1])
+    base = row(0.1)
+    rgb[base:] = st.baseboard
+    refl[base:] = 8.0  # dark rubber baseboard
+    return np.ascontiguousarray(rgb, dtype=np.float32), refl.astype(np.float32)
+
+
+def _box_texture(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    if rng.uniform() < 0.6:  # cardboard with a tape band
+        base = _hsv(rng.uniform(0.06, 0.1), rng.uniform(0.4, 0.6), rng.uniform(0.45, 0.7))
+        rgb = np.broadcast_to(base, (TEX_H, TEX_W, 3)) * _noise(rng, 0.06)
+        rgb[:, TEX_W // 2 - 8 : TEX_W // 2 + 8] = base * 1.25
+    else:  # a plastic crate
+        base = _hsv(rng.uniform(), rng.uniform(0.5, 0.9), rng.uniform(0.3, 0.8))
+        rgb = np.broadcast_to(base, (TEX_H, TEX_W, 3)) * _noise(rng, 0.02)
+        rgb[::16] *= 0.5
+        rgb[:, ::24] *= 0.5
+    refl = 10.0 + 60.0 * _lum(rgb)
+    if rng.uniform() < 0.3:  # reflective safety tape
+        rgb[20:28] = np.array([0.9, 0.9, 0.85])
+        refl[20:28] = 200.0
+    return np.ascontiguousarray(rgb, dtype=np.float32), refl.astype(np.float32)
+
+
+def _pillar_texture(rng: np.random.Generator, st: Style) -> tuple[np.ndarray, np.ndarray]:
+    base = np.full(3, rng.uniform(0.5, 0.75), dtype=np.float32) if rng.uniform() < 0.5 else st.wall_paints[0] * 0.9
+    rgb = np.broadcast_to(base, (TEX_H, TEX_W, 3)) * _noise(rng, 0.08)
+    refl = 15.0 + 60.0 * _lum(rgb)
+    band = slice(int(TEX_H * (1 - 0.5 / st.ceiling_h)), int(TEX_H * (1 - 0.3 / st.ceiling_h)))
+    stripes = ((np.arange(TEX_W) // 12) % 2).astype(bool)  # a yellow/black hazard band
+    rgb[band] = np.where(stripes[:, None], np.array([0.9, 0.75, 0.1]), np.array([0.08, 0.08, 0.08]))
+    refl[band] = np.where(stripes, 120.0, 10.0)
+    return np.ascontiguousarray(rgb, dtype=np.float32), refl.astype(np.float32)
+
+
+def _floor_texture(rng: np.random.Generator, st: Style) -> tuple[np.ndarray, np.ndarray, float]:
+    """4 x 4 tiles, 32 px each; returns the texture and its period (m)."""
+    n, px = 4, 32
+    pick = (np.add.outer(np.arange(n), np.arange(n)) % 2).astype(bool) if st.checker else rng.uniform(size=(n, n)) < 0.3
+    tiles = np.where(pick[..., None], st.floor_b, st.floor_a) * rng.uniform(0.9, 1.1, (n, n, 1))
+    rgb = np.repeat(np.repeat(tiles, px, 0), px, 1) * _noise(rng, 0.05, (n * px, n * px))
+    grout = (np.arange(n * px) % px) < 2
+    rgb[grout] = st.grout
+    rgb[:, grout] = st.grout
+    refl = 5.0 + 45.0 * _lum(rgb)
+    return np.ascontiguousarray(rgb, dtype=np.float32), refl.astype(np.float32), st.tile_m * n
+
+
+def _ceiling_texture(rng: np.random.Generator, st: Style) -> tuple[np.ndarray, np.ndarray, float, np.ndarray]:
+    """Acoustic tiles (0.6 m) with a light panel every ``light_tiles`` tiles; 128 px per period."""
+    n, px = st.light_tiles, 128
+    g = np.arange(px) / px * n  # position in tiles
+    rgb = np.broadcast_to(st.ceiling, (px, px, 3)) * _noise(rng, 0.04, (px, px))
+    grid = (g % 1.0) < 0.05
+    rgb[grid] = st.ceiling * 0.6
+    rgb[:, grid] = st.ceiling * 0.6
+    panel_y, panel_x = (g > 0.1) & (g < 0.9), (g > 0.1) & (g < 1.9)  # a 0.6 x 1.2 m panel
+    rgb[np.ix_(panel_y, panel_x)] = st.light * 2.5  # the panel glows; clipped after exposure
+    refl = 10.0 + 60.0 * _lum(np.minimum(rgb, 1.0))
+    centre = np.array([1.0, 0.5]) * 0.6  # light centre (x, y) in the period
+    return np.ascontiguousarray(rgb, dtype=np.float32), refl.astype(np.float32), 0.6 * n, centre
+
+
+# --- floor plans ---------------------------------------------------------------------------
+_DIRS = np.array([(1.0, 0.0), (0.0, 1.0), (-1.0, 0.0), (0.0, -1.0)])
+
+
+@dataclass
+class World:
+    style: Style
+    # wall and obstacle segments
+    p0: np.ndarray  # [S, 2] float64
+    p1: np.ndarray  # [S, 2]
+    normal: np.ndarray  # [S, 2] pointing into free space
+    height: np.ndarray  # [S] top of the surface (ceiling for walls and pillars)
+    family: np.ndarray  # [S] FAMILY_*
+    u0: np.ndarray  # [S] texture coordinate at p0
+    # materials: colour and reflectivity atlases, flattened, and what indexes them
+    tex_rgb: np.ndarray  # [T, 3] float32: walls' materials, then floor, then ceiling
+    tex_refl: np.ndarray  # [T] float32
+    family_mat: np.ndarray  # [3, N_VARIANTS] material index per family and tile hash
+    floor_base: int
+    floor_hw: int
+    floor_period: float
+    ceil_base: int
+    ceil_hw: int
+    ceil_period: float
+    # lighting: a periodic pool of light under each panel times a per-panel on/dim table
+    lit: np.ndarray  # [16 L, 16 L] float32 illuminance over 16 x 16 ceiling periods
+    lit_scale: float  # lit texels per metre
+    tint: np.ndarray  # [3] the light's colour
+    # occupancy and the expert's route
+    free: np.ndarray  # [GY, GX] bool
+    origin: np.ndarray  # [2] world position of cell (0, 0)'s corner
+    path: np.ndarray  # [P, 2] the centre line, 0.05 m apart
+    path_offset: np.ndarray  # [P] lateral offset (left positive) the expert keeps to pass obstacles
+    path_width: np.ndarray  # [P] corridor width
+
+    def is_free(self, xy: np.ndarray, margin: float = 0.0) -> np.ndarray:
+        """Whether points ``[..., 2]`` lie in free space (and ``margin`` around them in x and y)."""
+        ok = np.ones(xy.shape[:-1], dtype=bool)
+        for dx, dy in ((0, 0), (margin, 0), (-margin, 0), (0, margin), (0, -margin)) if margin else ((0, 0),):
+            ij = np.floor((xy + np.array([dx, dy]) - self.origin) / CELL).astype(np.int64)
+            inside = (ij[..., 0] >= 0) & (ij[..., 1] >= 0) & (ij[..., 0] < self.free.shape[1]) & (
+                ij[..., 1] < self.free.shape[0])
+            ok &= inside & self.free[np.clip(ij[..., 1], 0, self.free.shape[0] - 1),
+                                     np.clip(ij[..., 0], 0, self.free.shape[1] - 1)]
+        return ok
+
+
+@dataclass
+class _Leg:
+    start: np.ndarray
+    d: int  # index into _DIRS
+    length: float
+    width: float
+
+
+def _plan_legs(rng: np.random.Generator, st: Style, target_len: float) -> list[_Leg]:
+    """A self-avoiding chain of corridor legs; consecutive legs turn left, right or
+    go on straight with a new width."""
+    legs: list[_Leg] = []
+    boxes: list[np.ndarray] = []  # inflated bounding boxes [xmin, ymin, xmax, ymax]
+    p, d, total = np.zeros(2), 0, 0.0
+    while total < target_len:
+        for _ in range(12):
+            turn = rng.choice([1, -1, 0], p=[0.42, 0.42, 0.16]) if legs else 0
+            nd = (d + turn) % 4
+            length, width = rng.uniform(5.0, 16.0), rng.uniform(st.width_lo, st.width_hi)
+            end = p + _DIRS[nd] * length
+            pad = st.width_hi / 2 + 1.0
+            box = np.r_[np.minimum(p, end) - pad, np.maximum(p, end) + pad]
+            # the previous two legs touch this one by construction
+            if all(box[0] > b[2] or box[2] < b[0] or box[1] > b[3] or box[3] < b[1] for b in boxes[:-2]):
+                legs.append(_Leg(p.copy(), nd, length, width))
+                boxes.append(np.r_[np.minimum(p, end) - 0.2, np.maximum(p, end) + 0.2])
+                p, d, total = end, nd, total + length
+                break
+        else:
+            break  # boxed in: the route ends here
+    return legs
+
+
+def _carve(free: np.ndarray, origin: np.ndarray, lo: np.ndarray, hi: np.ndarray, value: bool = True) -> None:
+    i0, j0 = np.floor((lo - origin) / CELL + 1e-6).astype(int)
+    i1, j1 = np.ceil((hi - origin) / CELL - 1e-6).astype(int)
+    free[max(j0, 0) : max(j1, 0), max(i0, 0) : max(i1, 0)] = value
+
+
+def _is_solid(free: np.ndarray, origin: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> bool:
+    i0, j0 = np.floor((lo - origin) / CELL).astype(int)
+    i1, j1 = np.ceil((hi - origin) / CELL).astype(int)
+    if i0 < 0 or j0 < 0 or i1 > free.shape[1] or j1 > free.shape[0]:
+        return False
+    return not free[j0:j1, i0:i1].any()
+
+
+def _wall_segments(free: np.ndarray, origin: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Free/solid boundaries of the grid as merged axis-aligned segments with normals."""
+    p0s, p1s, ns = [], [], []
+    pad = np.pad(free, 1, constant_values=False)
+    for axis in (0, 1):  # 0: boundaries between rows (walls along x), 1: between columns
+        a = pad if axis == 0 else pad.T
+        lower, upper = a[:-1], a[1:]  # cells on either side of boundary line k
+        for facing, mask in ((-1.0, lower & ~upper), (1.0, upper & ~lower)):
+            rows, = np.nonzero(mask.any(axis=1))
+            for k in rows:
+                m = np.r_[False, mask[k], False].astype(np.int8)
+                edges = np.flatnonzero(np.diff(m))
+                starts, ends = edges[::2], edges[1::2]
+                line = origin[1 - axis] + k * CELL  # boundary k lies between original rows k-1 and k
+                along = origin[axis] + (np.stack([starts, ends], 1) - 1) * CELL
+                for s0, s1 in along:
+                    if axis == 0:
+                        p0s.append((s0, line)); p1s.append((s1, line)); ns.append((0.0, facing))  # noqa: E702
+                    else:
+                        p0s.append((line, s0)); p1s.append((line, s1)); ns.append((facing, 0.0))  # noqa: E702
+    return np.array(p0s, dtype=np.float64), np.array(p1s, dtype=np.float64), np.array(ns, dtype=np.float64)
+
+
+def _polygon_segments(centre: np.ndarray, half: np.ndarray, yaw: float, n_sides: int) -> tuple[np.ndarray, ...]:
+    """Counter-clockwise polygon (a box when n_sides == 4, else a round pillar)."""
+    if n_sides == 4:
+        corners = np.array([(-1, -1), (1, -1), (1, 1), (-1, 1)], dtype=np.float64) * half
+    else:
+        a = (np.arange(n_sides) + 0.5) * 2 * np.pi / n_sides
+        corners = np.stack([np.cos(a), np.sin(a)], 1) * half
+    c, s = np.cos(yaw), np.sin(yaw)
+    pts = centre + corners @ np.array([[c, s], [-s, c]])
+    p0, p1 = pts, np.roll(pts, -1, axis=0)
+    e = p1 - p0
+    normal = np.stack([e[:, 1], -e[:, 0]], 1) / np.linalg.norm(e, axis=1, keepdims=True)  # outward for CCW
+    return p0, p1, normal
+
+
+def _light_texture(st: Style, period: float, centre: np.ndarray, n: int) -> np.ndarray:
+    """Illuminance over one ceiling period from the 3 x 3 nearest panels (inverse square)."""
+    g = (np.arange(n) + 0.5) / n * period
+    x, y = np.meshgrid(g, g)  # [row = y, col = x]
+    out = np.zeros((n, n))
+    h2 = (0.75 * st.ceiling_h) ** 2  # a typical height difference between a panel and a lit surface
+    for i in (-1, 0, 1):
+        for j in (-1, 0, 1):
+            d2 = (x - centre[0] - i * period) ** 2 + (y - centre[1] - j * period) ** 2
+            out += h2 / (d2 + h2) ** 1.5 * np.sqrt(h2)
+    return (out / out.max()).astype(np.float32)
+
+
+def make_world(rng: np.random.Generator, st: Style, route_len: float = 120.0) -> World:
+    legs = _plan_legs(rng, st, route_len)
+    corners = np.array([leg.start for leg in legs] + [legs[-1].start + _DIRS[legs[-1].d] * legs[-1].length])
+    lo, hi = corners.min(0) - 12.0, corners.max(0) + 12.0
+    origin = np.floor(lo / CELL) * CELL
+    free = np.zeros((int(np.ceil((hi[1] - origin[1]) / CELL)), int(np.ceil((hi[0] - origin[0]) / CELL))), dtype=bool)
+
+    # carve each leg, extended through its corners by the neighbours' half widths
+    for i, leg in enumerate(legs):
+        d = _DIRS[leg.d]
+        back = legs[i - 1].width / 2 if i else 1.0
+        fwd = legs[i + 1].width / 2 if i + 1 < len(legs) else 1.5
+        a, b = leg.start - d * back, leg.start + d * (leg.length + fwd)
+        side = np.abs(d[::-1]) * leg.width / 2
+        _carve(free, origin, np.minimum(a, b) - side, np.maximum(a, b) + side)
+
+    # the centre line, dense, with each point's width
+    pts, widths = [], []
+    for leg in legs:
+        s = np.arange(0.0, leg.length, 0.05)
+        pts.append(leg.start + _DIRS[leg.d] * s[:, None])
+        widths.append(np.full(s.shape, leg.width))
+    path, path_width = np.concatenate(pts), np.concatenate(widths)
+    offset = np.zeros(len(path))
+    leg_first = np.cumsum([0] + [len(p) for p in pts])
+
+    # side openings: junction stubs and rooms, only where the rock is solid (no see-through)
+    for leg in legs:
+        d, left = _DIRS[leg.d], _DIRS[(leg.d + 1) % 4]
+        for _ in range(rng.poisson(leg.length / 6.0)):
+            s = rng.uniform(1.5, max(leg.length - 2.5, 1.6))
+            room = rng.uniform() < 0.3
+            wdt = rng.uniform(3.0, 6.0) if room else rng.uniform(1.2, 2.4)
+            depth = rng.uniform(2.5, 5.0) if room else rng.uniform(1.5, 6.0)
+            sign = rng.choice([-1.0, 1.0])
+            c0 = leg.start + d * s + left * sign * leg.width / 2
+            a, b = c0 - d * wdt / 2, c0 + d * wdt / 2 + left * sign * depth
+            out = left * sign
+            # solid rock 0.6 m around the opening, from just beyond the wall outwards
+            qa, qb = c0 + out * 0.15 - d * (wdt / 2 + 0.6), c0 + d * (wdt / 2 + 0.6) + out * (depth + 0.6)
+            if _is_solid(free, origin, np.minimum(qa, qb), np.maximum(qa, qb)):
+                _carve(free, origin, np.minimum(a, b), np.maximum(a, b))
+
+    # obstacles: boxes (lower than the ceiling) and pillars; the expert passes on the wider side
+    # walls come from the grid before obstacles are carved into it (for collisions only)
+    wp0, wp1, wn = _wall_segments(free, origin)
+    p0s, p1s, nrm, hgt, fam = [], [], [], [], []
+    for i, leg in enumerate(legs):
+        d, left = _DIRS[leg.d], _DIRS[(leg.d + 1) % 4]
+        last = -10.0
+        for s in np.sort(rng.uniform(2.5, leg.length - 2.5, rng.poisson(leg.length / 6.0))) if leg.length > 5.5 else []:
+            if s - last < 4.0:
+                continue
+            kind = rng.choice(["box", "pillar", "round"], p=[0.55, 0.25, 0.2])
+            half = rng.uniform(0.2, 0.4, 2) if kind == "box" else np.full(2, rng.uniform(0.15, 0.25))
+            yaw = leg.d * np.pi / 2 + (rng.uniform(-0.35, 0.35) if kind == "box" else 0.0)
+            extent = float(np.hypot(*half)) if kind == "box" else float(half[0] * np.sqrt(2))
+            gap = 0.95  # the truck (0.35 m wide) needs this much to pass
+            room = leg.width - 2 * extent - gap
+            if room < 0:
+                continue
+            lat = rng.uniform(-leg.width / 2 + extent, leg.width / 2 - extent)  # obstacle centre, left positive
+            lgap, rgap = leg.width / 2 - (lat + extent), (lat - extent) + leg.width / 2
+            if max(lgap, rgap) < gap:
+                continue
+            target = (lat + extent + leg.width / 2) / 2 if lgap >= rgap else (lat - extent - leg.width / 2) / 2
+            centre = leg.start + d * s + left * lat
+            a, b, n = _polygon_segments(centre, half, yaw, 4 if kind != "round" else 8)
+            p0s.append(a); p1s.append(b); nrm.append(n)  # noqa: E702
+            hgt.append(np.full(len(a), rng.uniform(0.55, 1.0) if kind == "box" else st.ceiling_h))
+            fam.append(np.full(len(a), FAMILY_BOX if kind == "box" else FAMILY_PILLAR))
+            _carve(free, origin, centre - extent * 0.8, centre + extent * 0.8, value=False)
+            # offset envelope: ramp in over 2 m, hold past the obstacle, ramp out over 1.8 m
+            k = np.arange(leg_first[i], leg_first[i + 1])
+            ds = (k - leg_first[i]) * 0.05 - s
+            env = np.clip(np.minimum((ds + 2.6) / 2.0, (extent + 1.8 - ds) / 1.8), 0.0, 1.0)
+            env = env * env * (3 - 2 * env)  # smoothstep: a human eases in and out
+            offset[k] = np.where(env > 0, target * env, offset[k])
+            last = s
+
+    obst = np.concatenate(p0s) if p0s else np.zeros((0, 2))
+    tdir = (wp1 - wp0) / np.linalg.norm(wp1 - wp0, axis=1, keepdims=True)
+    seg_p0 = np.concatenate([wp0, obst])
+    seg_p1 = np.concatenate([wp1, np.concatenate(p1s) if p1s else np.zeros((0, 2))])
+    seg_n = np.concatenate([wn, np.concatenate(nrm) if nrm else np.zeros((0, 2))])
+    seg_h = np.concatenate([np.full(len(wp0), st.ceiling_h), np.concatenate(hgt) if hgt else np.zeros(0)])
+    seg_f = np.concatenate([np.full(len(wp0), FAMILY_WALL), np.concatenate(fam) if fam else np.zeros(0)])
+    u0 = np.concatenate([(wp0 * tdir).sum(1), rng.uniform(0, 3, len(obst))])
+
+    # materials of this map: the wing's paint, door/poster variants, boxes, a pillar
+    paint = st.wall_paints[rng.integers(len(st.wall_paints))]
+    kinds = ["plain", "plain", "door", "poster", "board", "door"]
+    mats = [_wall_texture(rng, st, paint, k) for k in kinds]
+    mats += [_box_texture(rng), _box_texture(rng), _pillar_texture(rng, st)]
+    wall_p = np.array([1 - st.door_rate - st.poster_rate, 0, st.door_rate * 0.6, st.poster_rate * 0.6,
+                       st.poster_rate * 0.4, st.door_rate * 0.4])
+    wall_p = wall_p / wall_p.sum()
+    family_mat = np.stack([rng.choice(6, N_VARIANTS, p=wall_p), rng.choice([6, 7], N_VARIANTS),
+                           np.full(N_VARIANTS, 8)])
+    frgb, frefl, fper = _floor_texture(rng, st)
+    crgb, crefl, cper, lcentre = _ceiling_texture(rng, st)
+    tex_rgb = np.concatenate([m[0].reshape(-1, 3) for m in mats] + [frgb.reshape(-1, 3), crgb.reshape(-1, 3)])
+    tex_refl = np.concatenate([m[1].ravel() for m in mats] + [frefl.ravel(), crefl.ravel()])
+    floor_base = len(mats) * TEX_H * TEX_W
+    # lighting: pools under each panel, some panels dim or off, a per-map level and ambient share
+    onoff = np.where(rng.uniform(size=(16, 16)) < rng.uniform(0.0, 0.25), rng.uniform(0.2, 0.6), 1.0)
+    ambient, gain = rng.uniform(0.3, 0.55), rng.uniform(0.7, 1.25)
+    pools = np.tile(_light_texture(st, cper, lcentre, _LIT_N), (16, 16))
+    lit = gain * (ambient + (1 - ambient) * pools * np.repeat(np.repeat(onoff, _LIT_N, 0), _LIT_N, 1))
+
+    return World(
+        style=st, p0=seg_p0, p1=seg_p1, normal=seg_n, height=seg_h, family=seg_f.astype(np.int64), u0=u0,
+        tex_rgb=tex_rgb.astype(np.float32), tex_refl=tex_refl.astype(np.float32), family_mat=family_mat,
+        floor_base=floor_base, floor_hw=frgb.shape[0], floor_period=fper,
+        ceil_base=floor_base + frgb.shape[0] * frgb.shape[1], ceil_hw=crgb.shape[0], ceil_period=cper,
+        lit=lit.astype(np.float32), lit_scale=_LIT_N / cper,
+        tint=(1.0 + rng.uniform(-0.06, 0.06, 3)).astype(np.float32) * st.light,
+        free=free, origin=origin, path=path, path_offset=offset, path_width=path_width,
+    )

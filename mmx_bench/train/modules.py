@@ -1,0 +1,139 @@
+"""The LightningModule that trains every stage, apart from the plain networks it trains.
+
+One module, three objectives (DESIGN.md section 5):
+
+- ``regress``: steering MSE, plus the sparsity / negative-entropy terms for gated networks
+  (s11, s21) and Sensor Dropout's subset dropout with its auxiliary loss;
+- ``distill_lidar_gate`` (s12): G^L learns the s11 gate, KD + MSE on g_L;
+- ``distill_main_gate`` (s22): G^M learns the five s21 gates, KD + CE on their argmax.
+
+Failure masks come from :mod:`mmx_bench.sensors` and the batch's sample index: training
+draws depend on (seed, epoch, index), validation draws on (dataset, split, index).
+"""
+
+from __future__ import annotations
+
+import lightning as L
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from mmx_bench.config import StageConfig
+from mmx_bench.nets.base import camera_input
+from mmx_bench.nets.fusion import SensorDropout, sample_sensor_subsets
+from mmx_bench.sensors import N_CAMS, WINDOW_R, apply_failure, eval_camera_choice, keyed_uniform_int, train_draws
+from mmx_bench.train import losses
+
+# Teacher outputs of the main-gate distillation are cached per sample in 8 slots: case 1
+# with each of its 4 camera draws (none, left, center, right), then cases 2..5.
+N_TEACHER_SLOTS = 8
+
+
+def teacher_slot(case: torch.Tensor, cam_choice: torch.Tensor) -> torch.Tensor:
+    return torch.where(case == 1, cam_choice + 1, case + 2)
+
+
+def slot_inputs() -> list[tuple[int, int]]:
+    """(case, camera draw) of each slot, in slot order."""
+    return [(1, c) for c in (-1, 0, 1, 2)] + [(c, -1) for c in (2, 3, 4, 5)]
+
+
+def gate_outputs(net: nn.Module, cams: torch.Tensor, lidar: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Outputs of a gate module (G^L or G^M) on the raw batch, named like the networks' aux outputs."""
+    from mmx_bench.nets.gates import LidarGate
+
+    if isinstance(net, LidarGate):
+        logits, g_l = net(lidar.float())
+        return {"gate_logits": logits, "g_l": g_l}
+    return {"gate_logits": net([camera_input(cams, i) for i in range(N_CAMS)], lidar.float())}
+
+
+def freeze(net: nn.Module, prefixes: list[str]) -> list[nn.Module]:
+    """No gradient for the modules under ``prefixes``; returns them so BatchNorm can stay in eval mode."""
+    mods = [net.get_submodule(p) if p else net for p in prefixes]
+    for m in mods:
+        m.requires_grad_(False)
+    return mods
+
+
+class StageModule(L.LightningModule):
+    def __init__(
+        self,
+        net: nn.Module,
+        cfg: StageConfig,
+        seed: int,
+        fingerprint: str,
+        teacher: dict[str, torch.Tensor] | None = None,  # split -> logits [N, slots, k]
+    ) -> None:
+        super().__init__()
+        self.net, self.cfg, self.seed, self.fingerprint = net, cfg, seed, fingerprint
+        self.frozen = freeze(net, cfg.frozen)
+        self.teacher = teacher or {}
+        self.register_buffer("window_r", torch.tensor(WINDOW_R), persistent=False)
+        self._val: list[tuple[float, int]] = []
+
+    # Frozen parts keep BatchNorm in eval mode whenever Lightning switches the module to train.
+    def train(self, mode: bool = True) -> StageModule:
+        super().train(mode)
+        for m in self.frozen:
+            m.eval()
+        return self
+
+    def configure_optimizers(self) -> torch.optim.Optimizer:
+        params = [p for p in self.net.parameters() if p.requires_grad]
+        return torch.optim.Adam(params, lr=self.cfg.lr)
+
+    # --- one objective, used by training and validation alike -------------------------
+    def objective(
+        self, batch: dict[str, torch.Tensor], case: torch.Tensor, cam: torch.Tensor, split: str, train: bool
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        cams, lidar = apply_failure(batch["cams"], batch["lidar"], case, cam)
+        y, cfg = batch["steer"], self.cfg
+        if cfg.objective == "regress":
+            if train and isinstance(self.net, SensorDropout):
+                step_seed = keyed_uniform_int(("sd", self.seed), [self.global_step], 2**62)[0]
+                gen = torch.Generator().manual_seed(int(step_seed))
+                keep = sample_sensor_subsets(y.shape[0], gen).to(lidar.device)
+                out = self.net.forward_aux(cams, lidar, keep=keep)
+                return losses.sensor_dropout_loss(out["steer"], out["steer_full"], y, cfg.sd_lambda), out
+            out = self.net.forward_aux(cams, lidar)
+            mse = F.mse_loss(out["steer"], y)
+            if train and "gate" in out:
+                return losses.gated_loss(out["steer"], y, out["gate"], cfg.alpha, cfg.beta), out
+            return mse, out
+        out = gate_outputs(self.net, cams, lidar)
+        slot = teacher_slot(case, cam) if cfg.objective == "distill_main_gate" else torch.zeros_like(case)
+        t_logits = self.teacher[split].to(lidar.device)[batch["index"], slot]
+        if cfg.objective == "distill_lidar_gate":
+            t_gl = (t_logits.softmax(-1) * self.window_r).sum(-1)
+            student = F.mse_loss(out["g_l"], t_gl)
+        else:
+            student = F.cross_entropy(out["gate_logits"], t_logits.argmax(-1))
+        return losses.distill_loss(out["gate_logits"], t_logits, student, cfg.kd_temperature, cfg.kd_weight), out
+
+    def training_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> torch.Tensor:
+        case, cam = train_draws(self.seed, self.current_epoch, batch["index"], self.cfg.cases)
+        loss, _ = self.objective(batch, case.to(self.device), cam.to(self.device), "train", train=True)
+        if not torch.isfinite(loss):
+            raise FloatingPointError(f"non-finite training loss at epoch {self.current_epoch}, step {self.global_step} "
+                                     f"(batch indices {batch['index'][:8].tolist()}...): check the data with "
+                                     "`mmx-bench data validate`")
+        self.log("train_loss", loss, prog_bar=True, on_step=True, on_epoch=True, batch_size=batch["steer"].shape[0])
+        return loss
+
+    def on_validation_epoch_start(self) -> None:
+        self._val = []
+
+    def validation_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
+        idx = batch["index"]
+        cam = eval_camera_choice(self.fingerprint, "val", idx).to(self.device)
+        for c in self.cfg.cases:  # the mean over the cases the stage trains on
+            loss, _ = self.objective(batch, torch.full_like(idx, c), cam, "val", train=False)
+            self._val.append((float(loss) * idx.shape[0], idx.shape[0]))
+
+    def on_validation_epoch_end(self) -> None:
+        total = sum(n for _, n in self._val)
+        val = torch.tensor(sum(s for s, _ in self._val) / max(total, 1), device=self.device)
+        self.log("val_loss", val, prog_bar=True, sync_dist=True)
+        if self.cfg.objective == "regress":
+            self.log("val_mse", val, sync_dist=True)

@@ -1,0 +1,33 @@
+"""Progress lines for long runs: one per epoch, with the stage's ETA."""
+
+from __future__ import annotations
+
+import time
+
+import lightning as L
+
+
+def fmt_s(s: float) -> str:
+    s = round(s)
+    return f"{s // 3600}h{s % 3600 // 60:02d}m" if s >= 3600 else f"{s // 60}m{s % 60:02d}s"
+
+
+class EpochPrinter(L.Callback):
+    """``[stage seed S] epoch e/E train_loss .. val_loss .. (elapsed, ETA)`` after each epoch."""
+
+    def __init__(self, stage: str, seed: int) -> None:
+        self.stage, self.seed, self.t0 = stage, seed, 0.0
+
+    def on_train_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        self.t0, self.start_epoch = time.time(), trainer.current_epoch
+
+    def on_train_epoch_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        if not trainer.is_global_zero:
+            return
+        m = trainer.callback_metrics
+        done = trainer.current_epoch + 1 - self.start_epoch
+        elapsed = time.time() - self.t0
+        eta = elapsed / max(done, 1) * (trainer.max_epochs - trainer.current_epoch - 1)
+        parts = [f"{k} {float(m[k]):.4f}" for k in ("train_loss", "val_loss") if k in m]
+        print(f"[{self.stage} seed {self.seed}] epoch {trainer.current_epoch + 1}/{trainer.max_epochs} "
+              f"{' '.join(parts)} ({fmt_s(elapsed)} elapsed, ETA {fmt_s(eta)})", flush=True)

@@ -1,0 +1,148 @@
+"""The simulator: sensor geometry, the expert's steering, determinism."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import conftest_data
+import numpy as np
+import pytest
+from conftest_data import TINY
+
+from mmx_bench import sensors
+from mmx_bench.data.module import bin_counts
+from mmx_bench.sim import render, world
+from mmx_bench.sim.driver import drive
+from mmx_bench.sim.generate import plan, simulate_dataset
+
+tiny_dataset = conftest_data.tiny_dataset  # the session fixture (tests/conftest_data.py)
+
+
+def _world_from_grid(free: np.ndarray, origin: np.ndarray) -> world.World:
+    """A map's materials and lighting with the walls of ``free`` and no obstacles."""
+    w = world.make_world(np.random.default_rng(0), world.make_style(np.random.default_rng(0)), 40.0)
+    p0, p1, n = world._wall_segments(free, origin)
+    tdir = (p1 - p0) / np.linalg.norm(p1 - p0, axis=1, keepdims=True)
+    return dataclasses.replace(w, p0=p0, p1=p1, normal=n, height=np.full(len(p0), w.style.ceiling_h),
+                               family=np.zeros(len(p0), dtype=np.int64), u0=(p0 * tdir).sum(1), free=free,
+                               origin=origin)
+
+
+def _grid(rects: list[tuple[float, float, float, float]]) -> tuple[np.ndarray, np.ndarray]:
+    origin = np.array([-20.0, -20.0])
+    free = np.zeros((400, 400), dtype=bool)
+    for x0, y0, x1, y1 in rects:
+        world._carve(free, origin, np.array([x0, y0]), np.array([x1, y1]))
+    return free, origin
+
+
+def test_wall_at_known_distance_gives_range_in_right_rings_and_columns() -> None:
+    # a room whose far wall is 5 m ahead (x = 5), side walls 15 m away
+    w = _world_from_grid(*_grid([(-3.0, -15.0, 5.0, 15.0)]))
+    r = render.Renderer(w, np.random.default_rng(0))
+    lidar = r.lidar(np.array([0.0, 0.0, 0.0]))
+    rng_m = lidar[0] * render.MAX_RANGE_M
+    el = render.LIDAR_EL
+    az = render.LIDAR_AZ
+    # straight ahead: column 224 covers (0.4, 0] deg, 225 covers (0, -0.4]
+    for col in (224, 225):
+        for ring in range(sensors.LIDAR_RINGS):
+            z_at_wall = render.LIDAR_HEIGHT + 5.0 / np.cos(az[col]) * np.tan(el[ring])
+            if z_at_wall >= 0:  # rings from +15 down to -5 deg reach the wall
+                expect = 5.0 / np.cos(az[col]) / np.cos(el[ring])
+            else:  # steeper rings hit the floor first
+                expect = render.LIDAR_HEIGHT / np.sin(-el[ring])
+            assert abs(rng_m[ring, col] - expect) < 0.08, (ring, col, rng_m[ring, col], expect)
+    assert (lidar[1, :11, 200:250] > 0).all()  # the wall returns reflectivity
+    # 45 deg to the left the horizontal rings see the wall at 5 / cos(45 deg)
+    col45 = int(np.argmin(np.abs(np.degrees(az) - 45.0)))
+    assert abs(rng_m[7, col45] - 5.0 / np.cos(az[col45]) / np.cos(el[7])) < 0.08
+    # far to the sides the side walls are 15 m away: longer than ahead
+    assert rng_m[7, 5] > 12.0 and rng_m[7, 444] > 12.0
+
+
+def test_left_turn_ahead_shows_on_the_left_in_lidar_and_cameras() -> None:
+    # a corridor along +x that turns left (north) at x = 10
+    free, origin = _grid([(-5.0, -1.0, 11.0, 1.0), (9.0, -1.0, 11.0, 15.0)])
+    w = _world_from_grid(free, origin)
+    pose = np.array([8.5, 0.0, 0.0])
+    r = render.Renderer(w, np.random.default_rng(0))
+    rng_m = r.lidar(pose)[0] * render.MAX_RANGE_M
+    ring = 5  # +5 deg: sees walls, not the floor
+    # azimuth +30..+60 deg (columns 75..150) looks into the side corridor, -30..-60 at a wall
+    left, right = rng_m[ring, 75:150], rng_m[ring, 300:375]
+    assert np.median(left) > 2.0 * np.median(right)
+    # the cameras' ray depths: the left camera looks into the side corridor
+    dirs = render._rotate(render.CAM_DIRS, 0.0).reshape(-1, 2)
+    s = render.surfaces(w, pose[:2], dirs, render.CAM_RISE, render.CAM_HEIGHT,
+                        render.visible_segments(w, pose[:2], 0.0), r.cam_falloff)
+    depth = s.t[sensors.CAM_H // 2 - 10].reshape(3, sensors.CAM_W)  # a row above the horizon
+    half = sensors.CAM_W // 2  # the left camera's right half looks at +30..+60 deg
+    assert np.median(depth[0, half:]) > 2.0 * np.median(depth[2, :half])
+    # and the mirrored corridor (a right turn) mirrors the result
+    w2 = _world_from_grid(*_grid([(-5.0, -1.0, 11.0, 1.0), (9.0, -15.0, 11.0, 1.0)]))
+    rng2 = render.Renderer(w2, np.random.default_rng(0)).lidar(pose)[0] * render.MAX_RANGE_M
+    assert np.median(rng2[ring, 300:375]) > 2.0 * np.median(rng2[ring, 75:150])
+
+
+def test_camera_images_are_textured_and_exposed() -> None:
+    w = world.make_world(np.random.default_rng(1), world.make_style(np.random.default_rng(0)), 60.0)
+    r = render.Renderer(w, np.random.default_rng(0))
+    d = w.path[10] - w.path[0]
+    cams = r.cameras(np.array([*w.path[0], np.arctan2(d[1], d[0])]))
+    assert cams.shape == sensors.CAMS_SHAPE and cams.dtype == np.uint8
+    for c in range(3):
+        assert 40 < cams[c].mean() < 200 and cams[c].std() > 8  # neither black, white nor flat
+    assert cams[:, :, sensors.CAM_H // 2 :].mean() != cams[:, :, : sensors.CAM_H // 2].mean()
+
+
+def test_expert_steering_looks_like_the_papers() -> None:
+    style = world.make_style(np.random.default_rng(0))
+    steer = np.concatenate([drive(world.make_world(np.random.default_rng(m), style, 120.0), 500,
+                                  np.random.default_rng(m)).steer for m in range(4)])
+    assert steer.min() >= -1 and steer.max() <= 1
+    counts = bin_counts(steer)
+    assert (counts > 0.03 * len(steer)).all(), counts  # all 7 bins populated
+    assert (steer == 0).mean() > 0.1  # a released stick: exact zeros
+    assert (np.abs(steer) == 1).mean() > 0.03  # end stops in sharp turns
+
+
+def test_expert_stays_in_free_space() -> None:
+    style = world.make_style(np.random.default_rng(0))
+    w = world.make_world(np.random.default_rng(5), style, 120.0)
+    rec = drive(w, 800, np.random.default_rng(5))
+    assert w.is_free(rec.pose[:, :2]).mean() > 0.99
+
+
+def test_chunk_plan_covers_every_frame_once() -> None:
+    chunks = plan(TINY)
+    for split in ("train", "val", "test"):
+        rows = np.concatenate([np.arange(c.offset, c.offset + c.n) for c in chunks if c.split == split])
+        assert np.array_equal(np.sort(rows), np.arange(getattr(TINY, split)))
+
+
+def _files(root: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def test_same_seed_gives_byte_identical_dataset_whatever_the_workers(tiny_dataset: Path, tmp_path: Path) -> None:
+    again = simulate_dataset(tmp_path / "again", TINY, workers=2, progress=False)
+    a, b = _files(tiny_dataset), _files(again)
+    a.pop("figures/montage_test.png", None)
+    assert a.keys() == b.keys() and all(a[k] == b[k] for k in a)
+
+
+def test_other_seed_gives_other_data(tmp_path: Path) -> None:
+    cfg = dataclasses.replace(TINY, train=8, val=4, test=4, maps_train=1, seed=4)
+    cfg2 = dataclasses.replace(cfg, seed=5)
+    a = simulate_dataset(tmp_path / "a", cfg, workers=1, progress=False)
+    b = simulate_dataset(tmp_path / "b", cfg2, workers=1, progress=False)
+    assert (a / "train/cams.npy").read_bytes() != (b / "train/cams.npy").read_bytes()
+
+
+@pytest.mark.parametrize("bad", [{"train": 5, "maps_train": 6}, {"maps_val": 0}])
+def test_impossible_sizes_are_refused(bad: dict, tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="maps"):
+        simulate_dataset(tmp_path / "x", dataclasses.replace(TINY, **bad), workers=1, progress=False)
+    assert not (tmp_path / "x").exists()
