@@ -84,10 +84,26 @@ def run_tags(kind: str, stage: str, network: str, profile: str = "-", seed: int 
 
 
 def client(uri: str | None = None):  # -> mlflow.MlflowClient (imported lazily: mlflow is slow to import)
-    logging.getLogger("alembic").setLevel(logging.WARNING)
+    for name in ("alembic", "mlflow.store.db.utils"):
+        logging.getLogger(name).setLevel(logging.WARNING)
     from mlflow import MlflowClient
 
-    return MlflowClient(tracking_uri=uri or tracking_uri())
+    uri = uri or tracking_uri()
+    if not uri.startswith("sqlite:///"):
+        return MlflowClient(tracking_uri=uri)
+    # The first use creates and migrates the database; two stages starting at once (make -j2)
+    # would race on the migration, so the client is made and first used under a file lock.
+    import fcntl
+
+    db = Path(uri.removeprefix("sqlite:///"))
+    with open(f"{db}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            c = MlflowClient(tracking_uri=uri)
+            c.search_experiments(max_results=1)
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
+    return c
 
 
 def artifact_location(uri: str) -> str | None:

@@ -54,7 +54,9 @@ def test_wall_at_known_distance_gives_range_in_right_rings_and_columns() -> None
             else:  # steeper rings hit the floor first
                 expect = render.LIDAR_HEIGHT / np.sin(-el[ring])
             assert abs(rng_m[ring, col] - expect) < 0.08, (ring, col, rng_m[ring, col], expect)
-    assert (lidar[1, :11, 200:250] > 0).all()  # the wall returns reflectivity
+    # the wall returns reflectivity, but for the model's random dropouts (0.3 % of cells, both channels 0)
+    wall = lidar[:, :11, 200:250]
+    assert (wall[1] > 0).mean() > 0.98 and ((wall[1] > 0) | (wall[0] == 0)).all()
     # 45 deg to the left the horizontal rings see the wall at 5 / cos(45 deg)
     col45 = int(np.argmin(np.abs(np.degrees(az) - 45.0)))
     assert abs(rng_m[7, col45] - 5.0 / np.cos(az[col45]) / np.cos(el[7])) < 0.08

@@ -1,4 +1,4 @@
-# CI: the whole pipeline in a few minutes on 2 CPU cores.
+# CI: the whole pipeline in a few minutes on 2 CPU cores (numbers mean nothing at this size).
 seeds: [0]
-data: {train: 400, val: 120, test: 120, seed: 0, maps_train: 4, maps_val: 2, maps_test: 2}
-train: {batch_size: 32, epochs: 2, samples_per_bin: 32}
+data: {train: 240, val: 60, test: 80, seed: 0, maps_train: 2, maps_val: 1, maps_test: 1}
+train: {batch_size: 16, epochs: 2, samples_per_bin: 8, eval_batch_size: 64}

@@ -42,6 +42,21 @@ def camera_input(cams: torch.Tensor, i: int) -> torch.Tensor:
     return cams[:, i].float().div_(255.0)
 
 
+class RawCameraExtractors(nn.Module):
+    """Marker for a module that maps the raw ``uint8 [B, 3, 3, H, W]`` cams to ``[B, 3, F]`` itself.
+
+    The inference copies of :mod:`mmx_bench.nets.inference` run the three per-camera extractors
+    as one grouped call on the raw pixels; :func:`per_camera` hands such a module the raw batch.
+    """
+
+
+def per_camera(extractors: nn.Module, cams: torch.Tensor) -> torch.Tensor:
+    """Camera ``i`` through ``extractors[i]``, features stacked to ``[B, 3, F]``."""
+    if isinstance(extractors, RawCameraExtractors):
+        return extractors(cams)
+    return torch.stack([ex(camera_input(cams, i)) for i, ex in enumerate(extractors)], 1)
+
+
 class Head(nn.Module):
     """The fully-connected network F that maps a feature to the steering command."""
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from mmx_bench.nets.base import FlopRow, Head, SteeringNet, camera_input, check_inputs, register_network
+from mmx_bench.nets.base import FlopRow, Head, SteeringNet, check_inputs, register_network
 from mmx_bench.nets.extractors import CAMERA_EXPERT, LIDAR_EXPERT, Extractor
 from mmx_bench.nets.fusion import FEAT, N_SENSORS, FourSensorFeatures
 from mmx_bench.nets.gates import GateMLP, LidarGate, MainGate
@@ -117,24 +117,43 @@ class MMEN(SteeringNet):
         """``route`` (``[B]`` sensor indices) overrides the main gate's choice (FLOP counting)."""
         check_inputs(cams, lidar)
         lidar = lidar.float()
-        cam_f = [camera_input(cams, i) for i in range(N_CAMS)]
-        gate_logits = self.main_gate(cam_f, lidar)
+        gate_logits = self.main_gate(cams, lidar)  # the raw cams: each extractor converts what it reads
         if route is None:
             route = gate_logits.argmax(1)
         b = lidar.shape[0]
-        v = lidar.new_zeros(b, FEAT + 1)  # v_i = [E_i(x_i), 0] for a camera, [E_4(x4'), g_L] for LiDAR
-        g_l = lidar.new_full((b,), float("nan"))  # NaN where G^L did not run
-        for r in range(N_SENSORS):
-            idx = (route == r).nonzero().squeeze(1)
-            if idx.numel() == 0:
-                continue
-            if r == LIDAR:
-                feat, g = lidar_branch(self.lidar_gate, self.lidar_expert, lidar.index_select(0, idx))
-                g_l = g_l.index_copy(0, idx, g)
-            else:
-                e = self.cam_experts[r](cam_f[r].index_select(0, idx))
-                feat = torch.cat([e, e.new_zeros(e.shape[0], 1)], 1)
-            v = v.index_copy(0, idx, feat)
+        # One host sync for the route sizes, then each selected expert runs once on its sub-batch.
+        counts = torch.bincount(route, minlength=N_SENSORS).tolist()
+        if max(counts) == b:
+            # Every sample takes one route (always so at batch 1): no gather, no scatter.
+            r = counts.index(b)
+            v, g = self._branch(r, cams, lidar)
+            g_l = g if g is not None else lidar.new_full((b,), float("nan"))
+        else:
+            # Gather by route (a stable sort keeps each sub-batch in input order), run, scatter back.
+            order = torch.argsort(route, stable=True)
+            parts, g_l = [], lidar.new_full((b,), float("nan"))  # NaN where G^L did not run
+            for r, idx in enumerate(order.split(counts)):
+                if idx.numel() == 0:
+                    continue
+                feat, g = self._branch(r, cams, lidar, idx)
+                parts.append(feat)
+                if g is not None:
+                    g_l = g_l.index_copy(0, idx, g)
+            v = lidar.new_empty(b, FEAT + 1).index_copy_(0, order, torch.cat(parts))
         onehot = nn.functional.one_hot(route, N_SENSORS).to(v.dtype)
         steer = self.head(torch.cat([v, onehot], 1))
         return {"steer": steer, "route": route, "gate_logits": gate_logits, "g_l": g_l}
+
+    def _branch(
+        self, r: int, cams: torch.Tensor, lidar: torch.Tensor, idx: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Sensor ``r``'s 513-value feature v_r on samples ``idx`` (all if None), and g_L for LiDAR.
+
+        Only the input that sensor's expert reads is gathered (one camera, or the LiDAR scan).
+        """
+        if r == LIDAR:
+            x4 = lidar if idx is None else lidar.index_select(0, idx)
+            return lidar_branch(self.lidar_gate, self.lidar_expert, x4)
+        x = cams[:, r] if idx is None else cams[:, r].index_select(0, idx)
+        e = self.cam_experts[r](x.float().div_(255.0))  # = camera_input(cams, r)[idx]
+        return torch.cat([e, e.new_zeros(e.shape[0], 1)], 1), None

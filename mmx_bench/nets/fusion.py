@@ -9,7 +9,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from mmx_bench.nets.base import Head, SteeringNet, camera_input, check_inputs, register_network
+from mmx_bench.nets.base import Head, SteeringNet, check_inputs, per_camera, register_network
 from mmx_bench.nets.extractors import CAMERA_EXPERT, LIDAR_FULL, Extractor
 from mmx_bench.nets.gates import GateMLP
 from mmx_bench.sensors import N_CAMS
@@ -27,8 +27,7 @@ class FourSensorFeatures(nn.Module):
         self.lidar_expert = Extractor(LIDAR_FULL)
 
     def forward(self, cams: torch.Tensor, lidar: torch.Tensor) -> torch.Tensor:
-        feats = [ex(camera_input(cams, i)) for i, ex in enumerate(self.cam_experts)]
-        return torch.stack([*feats, self.lidar_expert(lidar.float())], 1)
+        return torch.cat([per_camera(self.cam_experts, cams), self.lidar_expert(lidar.float())[:, None]], 1)
 
 
 @register_network("baseline", multimodal=True, paper_row="Baseline (BL)", paper_mflops=204.69)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from mmx_bench.nets.base import Head, SteeringNet, camera_input, check_inputs, register_network
+from mmx_bench.nets.base import Head, SteeringNet, camera_input, check_inputs, per_camera, register_network
 from mmx_bench.nets.extractors import CAMERA_EXPERT, LIDAR_FULL, Extractor
 from mmx_bench.sensors import N_CAMS
 
@@ -51,5 +51,4 @@ class ThreeCameras(SteeringNet):
 
     def forward_aux(self, cams: torch.Tensor, lidar: torch.Tensor) -> dict[str, torch.Tensor]:
         check_inputs(cams, lidar)
-        feats = [ex(camera_input(cams, i)) for i, ex in enumerate(self.cam_experts)]
-        return {"steer": self.head(torch.cat(feats, 1))}
+        return {"steer": self.head(per_camera(self.cam_experts, cams).flatten(1))}

@@ -18,6 +18,7 @@ Steering sign (DESIGN.md section 1): +1 = maximal right. Yaw is counter-clockwis
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -52,41 +53,46 @@ def _path_frame(w: World) -> tuple[np.ndarray, np.ndarray]:
 
 
 def drive(w: World, n_frames: int, rng: np.random.Generator) -> Drive:
-    """Record ``n_frames`` frames: episodes along the route, restarted when they end."""
+    """Record ``n_frames`` frames: episodes along the route, restarted when they end.
+
+    The recording of ``n`` frames is a prefix of the recording of more frames (same ``rng``).
+    The step loop is scalar Python (``math``, lists): small numpy calls would cost more than the maths.
+    """
     ref, heading = _path_frame(w)
     n_path = len(ref)
+    ref_xy, head, widths = ref.tolist(), heading.tolist(), w.path_width.tolist()
+    lag = 1.0 - math.exp(-DT / 0.3)  # first-order response per step
     speed_map = rng.uniform(0.9, 1.4)  # the operator's pace on this map (m/s)
     poses, labels, times = [], [], []
     t_clock = 0.0
     while len(labels) < n_frames:
         # a new episode: somewhere on the route, off-centre and mis-aligned
         k = int(rng.integers(0, max(n_path - int(8.0 / PATH_DS), 1)))
-        width = w.path_width[k]
+        width = widths[k]
         lat = rng.uniform(-0.3, 0.3) * (width - 0.6)
-        yaw = heading[k] + rng.normal(0.0, np.radians(12.0))
-        left = np.array([-np.sin(heading[k]), np.cos(heading[k])])
-        rig = ref[k] + left * lat
-        rear = rig - RIG_AHEAD * np.array([np.cos(yaw), np.sin(yaw)])
-        if not w.is_free(rig[None], 0.2)[0]:
+        yaw = float(head[k] + rng.normal(0.0, np.radians(12.0)))
+        rx, ry = ref_xy[k][0] - math.sin(head[k]) * lat, ref_xy[k][1] + math.cos(head[k]) * lat  # the rig
+        bx, by = rx - RIG_AHEAD * math.cos(yaw), ry - RIG_AHEAD * math.sin(yaw)  # the rear axle
+        if not w.free_at(rx, ry, 0.2):
             continue
         u, released, perturb, perturb_left = 0.0, False, 0.0, 0.0
         idx = k
         while len(labels) < n_frames:
             # --- the expert: pure pursuit on the reference path -----------------------
             lo, hi = max(idx - 20, 0), min(idx + 60, n_path)
-            idx = lo + int(np.argmin(np.sum((ref[lo:hi] - rear) ** 2, axis=1)))
+            win = ref[lo:hi]
+            idx = lo + int(np.argmin((win[:, 0] - bx) ** 2 + (win[:, 1] - by) ** 2))
             if idx >= n_path - int(1.5 / PATH_DS):
                 break  # the end of the route
             speed = speed_map * (1.0 - 0.35 * abs(u))  # slower in turns
-            look = float(np.clip(0.7 + 0.45 * speed, 0.9, 1.4))
-            target = ref[min(idx + int(look / PATH_DS), n_path - 1)]
-            dx, dy = target - rear
-            alpha = np.arctan2(dy, dx) - yaw
-            alpha = (alpha + np.pi) % (2 * np.pi) - np.pi
-            delta_left = np.arctan2(2.0 * WHEELBASE * np.sin(alpha), look)
-            demand = float(np.clip(-1.15 * delta_left / MAX_STEER, -1.0, 1.0))  # +1 = right
+            look = min(max(0.7 + 0.45 * speed, 0.9), 1.4)
+            tx, ty = ref_xy[min(idx + int(look / PATH_DS), n_path - 1)]
+            alpha = math.atan2(ty - by, tx - bx) - yaw
+            alpha = (alpha + math.pi) % (2 * math.pi) - math.pi
+            delta_left = math.atan2(2.0 * WHEELBASE * math.sin(alpha), look)
+            demand = min(max(-1.15 * delta_left / MAX_STEER, -1.0), 1.0)  # +1 = right
             # --- the human: lag, noise, released stick, end stops -----------------------
-            u += (1.0 - np.exp(-DT / 0.3)) * (demand - u)
+            u += lag * (demand - u)
             if released and abs(demand) > 0.15:
                 released = False
             elif not released and abs(demand) < 0.07 and abs(u) < 0.15:
@@ -95,29 +101,29 @@ def drive(w: World, n_frames: int, rng: np.random.Generator) -> Drive:
                 label = 0.0
                 u = 0.0
             elif abs(demand) > 0.9 and abs(u) > 0.75:
-                label = float(np.sign(demand))  # pushed to the stop
+                label = math.copysign(1.0, demand)  # pushed to the stop
             else:
-                label = float(np.clip(u + rng.normal(0.0, 0.02), -1.0, 1.0))
-            poses.append((rig[0], rig[1], yaw))
+                label = min(max(u + rng.normal(0.0, 0.02), -1.0), 1.0)
+            poses.append((rx, ry, yaw))
             labels.append(label)
             times.append(t_clock)
             t_clock += DT
             # --- perturbations (recovery data): the truck swerves, the label corrects ----
             if perturb_left <= 0 and rng.uniform() < DT / 7.0:
                 perturb, perturb_left = rng.choice([-1.0, 1.0]) * rng.uniform(0.4, 0.9), rng.uniform(0.6, 1.4)
-            off = np.dot(rig - ref[idx], np.array([-np.sin(heading[idx]), np.cos(heading[idx])]))
-            if abs(off) > 0.3 * w.path_width[idx]:
+            off = (rx - ref_xy[idx][0]) * -math.sin(head[idx]) + (ry - ref_xy[idx][1]) * math.cos(head[idx])
+            if abs(off) > 0.3 * widths[idx]:
                 perturb_left = 0.0  # never swerve into the wall
             executed = label + (perturb if perturb_left > 0 else 0.0)
             perturb_left -= DT
             # --- the truck: kinematic bicycle, 4 sub-steps ------------------------------
-            d_left = -float(np.clip(executed, -1, 1)) * MAX_STEER
+            d_left = -min(max(executed, -1.0), 1.0) * MAX_STEER
             for _ in range(4):
-                rear = rear + speed * DT / 4 * np.array([np.cos(yaw), np.sin(yaw)])
-                yaw += speed * DT / 4 * np.tan(d_left) / WHEELBASE
-            rig = rear + RIG_AHEAD * np.array([np.cos(yaw), np.sin(yaw)])
-            if not w.is_free(rig[None], 0.12)[0]:
+                bx, by = bx + speed * DT / 4 * math.cos(yaw), by + speed * DT / 4 * math.sin(yaw)
+                yaw += speed * DT / 4 * math.tan(d_left) / WHEELBASE
+            rx, ry = bx + RIG_AHEAD * math.cos(yaw), by + RIG_AHEAD * math.sin(yaw)
+            if not w.free_at(rx, ry, 0.12):
                 break  # touched something: a new episode
         t_clock += 10.0  # a gap in the clock between episodes
-    return Drive(np.array(poses[:n_frames]), np.array(labels[:n_frames], dtype=np.float32),
+    return Drive(np.array(poses[:n_frames]).reshape(-1, 3), np.array(labels[:n_frames], dtype=np.float32),
                  np.array(times[:n_frames], dtype=np.float64))

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import multiprocessing as mp
+import os
 import sys
 import time
 from dataclasses import dataclass
@@ -19,6 +20,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from mmx_bench import sensors
 from mmx_bench.config import DataConfig
 from mmx_bench.data.format import SPLITS, DatasetError, DatasetWriter, open_dataset
 from mmx_bench.sim.driver import drive
@@ -79,12 +81,16 @@ def render_chunk(cfg: DataConfig, ch: Chunk) -> dict[str, np.ndarray]:
     style = make_style(_seed(cfg, 0))  # one building style per dataset seed
     key = (_SPLIT_CODE[ch.split], ch.map_index)
     world = make_world(_seed(cfg, *key, 1), style, route_length(ch.map_frames))
-    rec = drive(world, ch.map_frames, _seed(cfg, *key, 2))
+    rec = drive(world, ch.first + ch.n, _seed(cfg, *key, 2))  # a prefix of the map's whole drive
     r = Renderer(world, _seed(cfg, *key, 3, ch.first))
     poses = rec.pose[ch.first : ch.first + ch.n]
+    cams = np.empty((ch.n, *sensors.CAMS_SHAPE), dtype=np.uint8)
+    lidar = np.empty((ch.n, *sensors.LIDAR_SHAPE), dtype=np.float16)
+    for i, p in enumerate(poses):
+        cams[i], lidar[i] = r.frame(p)
     return {
-        "cams": np.stack([r.cameras(p) for p in poses]),
-        "lidar": np.stack([r.lidar(p) for p in poses]).astype(np.float16),
+        "cams": cams,
+        "lidar": lidar,
         "steer": rec.steer[ch.first : ch.first + ch.n],
         "map_id": np.full(ch.n, ch.map_id, dtype=np.int32),
         "pose": poses.astype(np.float32),
@@ -96,10 +102,14 @@ def _work(args: tuple[DataConfig, Chunk, str]) -> int:
     cfg, ch, tmp = args
     arrays = render_chunk(cfg, ch)
     for field, value in arrays.items():
-        mm = np.load(Path(tmp) / ch.split / f"{field}.npy", mmap_mode="r+")
-        mm[ch.offset : ch.offset + ch.n] = value
-        mm.flush()
-        del mm
+        # plain positioned writes into the .npy files: cheaper than faulting in and syncing a memory map
+        with open(Path(tmp) / ch.split / f"{field}.npy", "r+b") as f:
+            major, _ = np.lib.format.read_magic(f)
+            shape, _, dtype = (np.lib.format.read_array_header_1_0 if major == 1 else
+                               np.lib.format.read_array_header_2_0)(f)
+            value = np.ascontiguousarray(value, dtype=dtype)
+            assert value.shape[1:] == tuple(shape[1:]) and ch.offset + ch.n <= shape[0], (field, value.shape, shape)
+            os.pwrite(f.fileno(), memoryview(value.reshape(-1)).cast("B"), f.tell() + ch.offset * value[0].nbytes)
     return ch.n
 
 

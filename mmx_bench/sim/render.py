@@ -7,6 +7,11 @@ ray: a box face (if the ray is low enough to hit it), else a wall or pillar, els
 the floor or the ceiling. Walls are vertical planes and the cameras have no
 pitch, so this column-then-row scheme is exactly perspective-correct.
 
+Speed (about 1 ms a frame for both sensors): per-column work (ray casts, materials,
+wall lighting) is cheap; per-pixel work is a handful of float32 array ops, writes
+in place, and one texture gather per sensor. Selections are ``np.copyto(where=)``
+(coherent masks, no temporaries) rather than chains of ``np.where``.
+
 Geometry follows DESIGN.md section 1 (constants from :mod:`mmx_bench.sensors`):
 cameras left/center/right yawed +60/0/-60 deg, 60 deg FOV, 120 x 192; LiDAR rows
 +15 deg (row 0) to -15 deg, 450 columns from azimuth +90 deg (column 0, left) to
@@ -20,12 +25,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from mmx_bench import sensors
-from mmx_bench.sim.world import N_VARIANTS, TEX_H, TEX_W, WALL_PERIOD, World
+from mmx_bench.sim.world import FAMILY_WALL, N_VARIANTS, TEX_H, TEX_W, WALL_PERIOD, World
 
 CAM_HEIGHT = 0.30  # m above the floor, on the 1/6-scale truck's rack
 LIDAR_HEIGHT = 0.45  # the VLP-16 sits on top
 MAX_RANGE_M = 30.0  # beyond this the simulated LiDAR reports no return
 FOCAL = (sensors.CAM_W / 2) / np.tan(np.radians(sensors.CAM_FOV_DEG / 2))  # px
+F32 = np.float32
 
 # per-column ray directions in the rig frame (x forward, y left), and per-row rises
 _xu = (np.arange(sensors.CAM_W) + 0.5 - sensors.CAM_W / 2) / FOCAL  # rightward slope of each column
@@ -54,22 +60,46 @@ geometry = {
 }
 
 
+_RIG_DIRS = np.concatenate([CAM_DIRS.reshape(-1, 2), LIDAR_DIRS])  # every column's ray: cameras, then LiDAR
+
+
 def _rotate(dirs: np.ndarray, yaw: float) -> np.ndarray:
     c, s = np.cos(yaw), np.sin(yaw)
-    return np.stack([c * dirs[..., 0] - s * dirs[..., 1], s * dirs[..., 0] + c * dirs[..., 1]], -1)
+    return dirs @ np.array([[c, s], [-s, c]])
 
 
 def visible_segments(w: World, o: np.ndarray, yaw: float, max_range: float = MAX_RANGE_M) -> np.ndarray:
     """Indices of segments that can be the first hit of a forward ray from ``o``:
     front-facing, within range, not entirely behind."""
-    fwd = np.array([np.cos(yaw), np.sin(yaw)])
-    q0, q1 = w.p0 - o, w.p1 - o
-    facing = (w.normal * -q0).sum(1) > 1e-9
-    ahead = (q0 @ fwd > -1e-6) | (q1 @ fwd > -1e-6)
-    e = q1 - q0
-    lam = np.clip(-(q0 * e).sum(1) / np.maximum((e * e).sum(1), 1e-12), 0, 1)
-    near = np.hypot(*(q0 + lam[:, None] * e).T) < max_range
+    c, s = np.cos(yaw), np.sin(yaw)
+    x0, y0, x1, y1 = w.p0[:, 0] - o[0], w.p0[:, 1] - o[1], w.p1[:, 0] - o[0], w.p1[:, 1] - o[1]
+    facing = -(w.normal[:, 0] * x0 + w.normal[:, 1] * y0) > 1e-9
+    ahead = (x0 * c + y0 * s > -1e-6) | (x1 * c + y1 * s > -1e-6)
+    ex, ey = x1 - x0, y1 - y0
+    lam = np.minimum(np.maximum(-(x0 * ex + y0 * ey) / np.maximum(ex * ex + ey * ey, 1e-12), 0.0), 1.0)
+    near = np.hypot(x0 + lam * ex, y0 + lam * ey) < max_range  # the segment's closest point
     return np.flatnonzero(facing & ahead & near)
+
+
+def _first_hit(w: World, o: np.ndarray, dirs: np.ndarray, segs: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Nearest hit of rays ``dirs [R, 2]`` among ``segs``: ray parameter (inf if none),
+    segment (-1 if none) and texture coordinate along the segment."""
+    n = len(dirs)
+    if not len(segs):
+        return np.full(n, np.inf), np.full(n, -1, dtype=np.int64), np.zeros(n)
+    p0, e = w.p0[segs] - o, w.p1[segs] - w.p0[segs]
+    dx, dy = dirs[:, 0:1], dirs[:, 1:2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / (dx * e[:, 1] - dy * e[:, 0])
+        t = (p0[:, 0] * e[:, 1] - p0[:, 1] * e[:, 0]) * inv
+        lam = (p0[:, 0] * dy - p0[:, 1] * dx) * inv
+        t[~((t > 1e-6) & (lam >= 0) & (lam <= 1))] = np.inf  # also NaN from parallel rays
+    k = t.argmin(1)
+    rows = np.arange(n)
+    tk = t[rows, k]
+    ok = np.isfinite(tk)
+    u = lam[rows, k] * np.hypot(e[k, 0], e[k, 1]) + w.u0[segs[k]]
+    return tk, np.where(ok, segs[k], -1), np.where(ok, u, 0.0)
 
 
 def cast(w: World, o: np.ndarray, dirs: np.ndarray, segs: np.ndarray) -> dict[str, np.ndarray]:
@@ -78,45 +108,12 @@ def cast(w: World, o: np.ndarray, dirs: np.ndarray, segs: np.ndarray) -> dict[st
     Returns ray parameters ``t_tall``, ``t_low`` (inf if none), the segment hit
     (-1 if none), the low hit's top height and the texture coordinate along the segment.
     """
-    p0, e = w.p0[segs] - o, w.p1[segs] - w.p0[segs]
-    dx, dy = dirs[:, 0:1], dirs[:, 1:2]
-    den = dx * e[:, 1] - dy * e[:, 0]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = (p0[:, 0] * e[:, 1] - p0[:, 1] * e[:, 0]) / den
-        lam = (p0[:, 0] * dy - p0[:, 1] * dx) / den
-    hit = (t > 1e-6) & (lam >= 0) & (lam <= 1)
     tall = w.height[segs] >= w.style.ceiling_h - 1e-6
     out = {}
-    for name, sel in (("tall", tall), ("low", ~tall)):
-        tt = np.where(hit & sel[None], t, np.inf)
-        k = tt.argmin(1) if len(segs) else np.zeros(len(dirs), dtype=np.int64)
-        tk = tt[np.arange(len(dirs)), k] if len(segs) else np.full(len(dirs), np.inf)
-        ok = np.isfinite(tk)
-        seg = np.where(ok, segs[k] if len(segs) else -1, -1)
-        lk = lam[np.arange(len(dirs)), k] if len(segs) else np.zeros(len(dirs))
-        out[f"t_{name}"] = tk
-        out[f"seg_{name}"] = seg
-        out[f"u_{name}"] = np.where(ok, lk * np.hypot(e[k, 0], e[k, 1]) + w.u0[seg], 0.0) if len(segs) else lk
+    for name, ss in (("tall", segs[tall]), ("low", segs[~tall])):  # casting each set alone is cheaper
+        out[f"t_{name}"], out[f"seg_{name}"], out[f"u_{name}"] = _first_hit(w, o, dirs, ss)
     out["h_low"] = np.where(out["seg_low"] >= 0, w.height[out["seg_low"]], 0.0)
     return out
-
-
-def _seg_columns(w: World, c: dict[str, np.ndarray], which: str, o: np.ndarray, dirs: np.ndarray) -> dict:
-    """Per-column attributes of the tall or low hit: texel base, top height, facing, light."""
-    seg, u, t = c[f"seg_{which}"], c[f"u_{which}"], c[f"t_{which}"]
-    s = np.maximum(seg, 0)
-    period = np.where(w.family[s] == 0, WALL_PERIOD, 1.0)
-    tile = np.floor(u / period).astype(np.int64)
-    mat = w.family_mat[w.family[s], (tile * 7919 + s * 104729) % N_VARIANTS]
-    col = np.clip(((u / period) % 1.0 * TEX_W).astype(np.int64), 0, TEX_W - 1)
-    norm = np.linalg.norm(dirs, axis=1)
-    facing = np.abs((w.normal[s] * dirs).sum(1)) / norm  # |cos| of the angle of incidence in the plane
-    tt = np.where(np.isfinite(t), t, 0.0)
-    light = lighting(w, o[0] - w.origin[0] + tt * dirs[:, 0], o[1] - w.origin[1] + tt * dirs[:, 1])
-    f32 = np.float32
-    return {"base": (mat * (TEX_H * TEX_W) + col).astype(np.int32), "top": w.height[s].astype(f32),
-            "facing": facing.astype(f32), "light": (light * distance_falloff(tt * norm)).astype(f32),
-            "t": t.astype(f32)}
 
 
 def distance_falloff(dist: np.ndarray) -> np.ndarray:
@@ -132,84 +129,127 @@ def lighting(w: World, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return np.take(w.lit, iy * n + ix)
 
 
+def _columns(w: World, t: np.ndarray, seg: np.ndarray, u: np.ndarray, o: np.ndarray, dirs: np.ndarray,
+             lit: bool) -> dict[str, np.ndarray]:
+    """Per-column attributes of a hit: texel base, top height, facing and (cameras) light."""
+    s = np.maximum(seg, 0)
+    fam = w.family[s]
+    period = np.where(fam == FAMILY_WALL, WALL_PERIOD, 1.0)
+    tile = np.floor(u / period).astype(np.int64)
+    mat = w.family_mat[fam, (tile * 7919 + s * 104729) % N_VARIANTS]
+    col = np.minimum(np.maximum(((u / period) % 1.0 * TEX_W).astype(np.int64), 0), TEX_W - 1)  # np.clip is slow
+    norm = np.hypot(dirs[:, 0], dirs[:, 1])
+    tt = np.where(np.isfinite(t), t, 0.0)
+    nrm = w.normal[s]
+    out = {"t": t, "tt": tt, "base": (mat * (TEX_H * TEX_W) + col).astype(np.int32), "top": w.height[s],
+           "facing": np.abs(nrm[:, 0] * dirs[:, 0] + nrm[:, 1] * dirs[:, 1]) / norm}  # |cos| of the incidence
+    if lit:
+        light = lighting(w, o[0] - w.origin[0] + tt * dirs[:, 0], o[1] - w.origin[1] + tt * dirs[:, 1])
+        out["light"] = light * distance_falloff(tt * norm)
+    return out
+
+
+def _wall_index(c: dict[str, np.ndarray], rise: np.ndarray, z0: float) -> np.ndarray:
+    """[R, C] texel of a wall hit: its row is linear in the row's rise, TEX_H (1 - (z0 + t rise) / top)."""
+    row = rise[:, None] * (-TEX_H * c["tt"] / c["top"]).astype(F32)
+    row += (TEX_H * (1.0 - z0 / c["top"])).astype(F32)
+    np.minimum(row, TEX_H - 1, out=row)  # a hit's row is >= -rounding: the cast truncates that to 0
+    idx = row.astype(np.int32)
+    idx *= TEX_W
+    idx += c["base"]
+    return idx
+
+
+def _grid_index(t_s: np.ndarray, d: np.ndarray, off: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """[R, C] integer coordinate ``(off + t d)`` of a periodic texture of ``n`` (a power of two)
+    texels per period; ``t_s`` and ``off`` are already in texels per metre."""
+    x = t_s[:, None] * d
+    x += off[:, None]
+    i = x.astype(np.int32)
+    i &= (n - 1)[:, None]  # & is a cheap modulo
+    return i
+
+
 @dataclass
 class Surfaces:
     """The first surface along every (row, column) ray of one sensor."""
 
-    t: np.ndarray  # [R, C] ray parameter of the hit
+    t: np.ndarray  # [R, C] float32 ray parameter of the hit
     idx: np.ndarray  # [R, C] int32 flat texel index
-    seg_hit: np.ndarray  # [R, C] bool: wall, pillar or box (else floor or ceiling)
-    facing: np.ndarray  # [R, C] |cos| of the in-plane incidence angle (walls; 1 on floor/ceiling)
-    light: np.ndarray  # [R, C] illuminance times distance falloff
+    tall: np.ndarray  # [R, C] bool: a wall or pillar (else floor or ceiling, or a box if ``low``)
+    low: np.ndarray | None  # [R, C] bool: a box face (None: no box in view)
+    cols: dict  # per-column attributes of the tall and (if any) low hits
+    fc_light: np.ndarray | None  # [R, C] illuminance times falloff of the floor/ceiling hits (cameras)
+
+    @property
+    def seg_hit(self) -> np.ndarray:
+        """[R, C] bool: wall, pillar or box (else floor or ceiling)."""
+        return self.tall if self.low is None else self.tall | self.low
+
+    def pick(self, tall: np.ndarray, low: np.ndarray | None, fc: np.ndarray) -> np.ndarray:
+        """Per-pixel values from the tall hit's, the box's and the floor/ceiling's (broadcastable)."""
+        out = np.array(np.broadcast_to(fc, self.t.shape), dtype=np.result_type(fc, tall))
+        np.copyto(out, tall, where=self.tall)
+        if self.low is not None:
+            np.copyto(out, low, where=self.low)
+        return out
 
 
 def surfaces(w: World, o: np.ndarray, dirs: np.ndarray, rise: np.ndarray, z0: float, segs: np.ndarray,
-             fc_falloff: np.ndarray) -> Surfaces:
+             fc_falloff: np.ndarray | None = None, hits: dict | None = None) -> Surfaces:
     """Rays from ``o`` at height ``z0``: ``dirs [C, 2]`` per column, ``rise [R]`` (height gained
     per unit ray parameter) per row; ``fc_falloff [R, C]`` is the distance falloff of the
-    floor/ceiling hits, fixed per sensor and map."""
-    h, rise = w.style.ceiling_h, rise.astype(np.float32)
-    c = cast(w, o, dirs, segs)
-    t_fc = np.where(rise < 0, z0 / -np.minimum(rise, -1e-9), (h - z0) / np.maximum(rise, 1e-9)).astype(np.float32)
-    tall = _seg_columns(w, c, "tall", o, dirs)
-    wall = tall["t"][None] < t_fc[:, None]
-    # texel row of a wall hit is linear in the row's rise: TEX_H (1 - (z0 + t rise) / top)
-    tt = np.where(np.isfinite(tall["t"]), tall["t"], 0.0)
-    a, b = TEX_H * (1.0 - z0 / tall["top"]), TEX_H * tt / tall["top"]
-    base, light, facing, t_seg = tall["base"], tall["light"], tall["facing"], tall["t"]
-    if (c["seg_low"] >= 0).any():  # a box in view: rays low enough hit its face first
-        low = _seg_columns(w, c, "low", o, dirs)
-        tl = np.where(np.isfinite(low["t"]), low["t"], 0.0)
-        box = (low["t"] < tall["t"])[None] & (z0 + tl[None] * rise[:, None] <= low["top"][None]) & (
-            low["t"][None] < t_fc[:, None])
-        sel = lambda x, y: np.where(box, x[None], y[None])  # noqa: E731
-        a, b = sel(TEX_H * (1.0 - z0 / low["top"]), a), sel(TEX_H * tl / low["top"], b)
-        base, light, facing, t_seg = sel(low["base"], base), sel(low["light"], light), sel(
-            low["facing"], facing), sel(low["t"], t_seg)
-        wall = wall | box
-    row = np.clip(a - b * rise[:, None], 0, TEX_H - 1).astype(np.int32)
-    idx_seg = base + row * TEX_W
-
+    floor/ceiling hits, fixed per sensor and map (given: light the surfaces, for cameras);
+    ``hits`` is :func:`cast`'s result for ``dirs`` if the caller has it already."""
+    h, rise = w.style.ceiling_h, rise.astype(F32)
+    c = cast(w, o, dirs, segs) if hits is None else hits
+    ceil = rise > 0
+    t_fc = np.where(ceil, (h - z0) / np.maximum(rise, 1e-9), z0 / -np.minimum(rise, -1e-9)).astype(F32)
+    lit = fc_falloff is not None
+    tall = _columns(w, c["t_tall"], c["seg_tall"], c["u_tall"], o, dirs, lit)
+    cols = {"tall": tall}
+    m_tall = tall["t"][None] < t_fc[:, None]
+    m_low = None
+    t = np.repeat(t_fc[:, None], len(dirs), axis=1)
+    np.copyto(t, tall["t"].astype(F32)[None], where=m_tall)
     # floor and ceiling: periodic textures in world coordinates relative to the map origin
-    floor = rise < 0
-    d32 = dirs.astype(np.float32)
-    x = np.float32(o[0] - w.origin[0]) + t_fc[:, None] * d32[None, :, 0]
-    y = np.float32(o[1] - w.origin[1]) + t_fc[:, None] * d32[None, :, 1]
-    scale = np.where(floor, w.floor_hw / w.floor_period, w.ceil_hw / w.ceil_period).astype(np.float32)[:, None]
-    hw = np.where(floor, w.floor_hw, w.ceil_hw).astype(np.int32)[:, None]
-    fb = np.where(floor, w.floor_base, w.ceil_base).astype(np.int32)[:, None]
-    tx = (x * scale).astype(np.int32) & (hw - 1)  # texture sizes are powers of two: & is a cheap modulo
-    ty = (y * scale).astype(np.int32) & (hw - 1)
-    idx_fc = fb + ty * hw + tx
-    lit_fc = lighting(w, x, y)
-    return Surfaces(
-        t=np.where(wall, t_seg, t_fc[:, None]),
-        idx=np.where(wall, idx_seg, idx_fc),
-        seg_hit=wall,
-        facing=np.where(wall, facing, np.float32(1.0)),
-        light=np.where(wall, light, lit_fc * fc_falloff),
-    )
-
-
-@dataclass
-class CameraNoise:
-    """Per-map noise bank (drawing fresh Gaussian noise per pixel costs more than rendering)."""
-
-    bank: np.ndarray  # [K, 3, H, W] int8
-    vignette: np.ndarray  # [H, W] float32
-
-    @classmethod
-    def make(cls, rng: np.random.Generator, k: int = 12) -> CameraNoise:
-        bank = np.clip(rng.normal(0.0, 3.0, (k, 3, sensors.CAM_H, sensors.CAM_W)), -127, 127).astype(np.int8)
-        yy, xx = np.meshgrid(np.linspace(-1, 1, sensors.CAM_H), np.linspace(-1, 1, sensors.CAM_W), indexing="ij")
-        vignette = (1.0 - 0.18 * (xx**2 + 0.6 * yy**2)).astype(np.float32)
-        return cls(bank, vignette)
+    d32, ox, oy = dirs.astype(F32), o[0] - w.origin[0], o[1] - w.origin[1]
+    hw = np.where(ceil, w.ceil_hw, w.floor_hw).astype(np.int32)
+    scale = np.where(ceil, w.ceil_hw / w.ceil_period, w.floor_hw / w.floor_period)
+    ts = (t_fc * scale).astype(F32)
+    idx = _grid_index(ts, d32[:, 1], (oy * scale).astype(F32), hw)
+    idx *= hw[:, None]
+    idx += _grid_index(ts, d32[:, 0], (ox * scale).astype(F32), hw)
+    idx += np.where(ceil, w.ceil_base, w.floor_base).astype(np.int32)[:, None]
+    fc_light = None
+    if lit:
+        n = np.full(len(rise), w.lit.shape[0], dtype=np.int32)
+        tl = (t_fc * w.lit_scale).astype(F32)
+        li = _grid_index(tl, d32[:, 1], np.full(len(rise), oy * w.lit_scale, dtype=F32), n)
+        li *= n[:, None]
+        li += _grid_index(tl, d32[:, 0], np.full(len(rise), ox * w.lit_scale, dtype=F32), n)
+        fc_light = np.take(w.lit, li)
+        fc_light *= fc_falloff
+    np.copyto(idx, _wall_index(tall, rise, z0), where=m_tall)
+    front = c["t_low"] < tall["t"]
+    if front.any():  # a box in view: rays low enough hit its face first (boxes are taller than sensors)
+        cols["low"] = low = _columns(w, c["t_low"], c["seg_low"], c["u_low"], o, dirs, lit)
+        thr = np.where(front, (low["top"] - z0) / np.where(front, low["tt"], 1.0), -np.inf).astype(F32)
+        m_low = (rise[:, None] <= thr[None]) & (low["t"][None] < t_fc[:, None])
+        np.copyto(t, low["t"].astype(F32)[None], where=m_low)
+        np.copyto(idx, _wall_index(low, rise, z0), where=m_low)
+    return Surfaces(t=t, idx=idx, tall=m_tall, low=m_low, cols=cols, fc_light=fc_light)
 
 
 def _fc_falloff(w: World, dirs: np.ndarray, rise: np.ndarray, z0: float) -> np.ndarray:
     h = w.style.ceiling_h
     t_fc = np.where(rise < 0, z0 / -np.minimum(rise, -1e-9), (h - z0) / np.maximum(rise, 1e-9))
-    return distance_falloff(t_fc[:, None] * np.linalg.norm(dirs, axis=1)[None]).astype(np.float32)
+    return distance_falloff(t_fc[:, None] * np.linalg.norm(dirs, axis=1)[None]).astype(F32)
+
+
+def _shade(c: dict | None) -> np.ndarray | None:
+    """A camera's per-column brightness of a wall hit: grazing walls look darker."""
+    return None if c is None else (c["light"] * (0.65 + 0.35 * c["facing"])).astype(F32)
 
 
 class Renderer:
@@ -217,39 +257,63 @@ class Renderer:
 
     def __init__(self, w: World, rng: np.random.Generator, n_noise: int = 12) -> None:
         self.w, self.rng = w, rng
-        self.noise = rng.normal(0.0, 3.0, (n_noise, sensors.CAM_H, 3 * sensors.CAM_W)).astype(np.float32)
+        self.noise = rng.standard_normal((n_noise, sensors.CAM_H, 3 * sensors.CAM_W), dtype=F32)
+        self.noise *= 3.0
         yy, xx = np.meshgrid(np.linspace(-1, 1, sensors.CAM_H), np.linspace(-1, 1, sensors.CAM_W), indexing="ij")
-        self.vignette = np.tile(1.0 - 0.18 * (xx**2 + 0.6 * yy**2), 3).astype(np.float32)  # [H, 3W]
+        self.vignette = np.tile(1.0 - 0.18 * (xx**2 + 0.6 * yy**2), 3).astype(F32)  # [H, 3W]
         self.cam_falloff = _fc_falloff(w, CAM_DIRS.reshape(-1, 2), CAM_RISE, CAM_HEIGHT)
-        self.lidar_falloff = np.ones((sensors.LIDAR_RINGS, sensors.LIDAR_COLS), dtype=np.float32)
         self.tex = np.ascontiguousarray((w.tex_rgb * w.tint).T)  # [3, T] planar, tinted by the map's light
+
+    def frame(self, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Both sensors at a rig pose (x, y, yaw): cameras, then LiDAR (see :meth:`cameras`, :meth:`lidar`)."""
+        o, yaw = pose[:2].astype(np.float64), float(pose[2])
+        segs = visible_segments(self.w, o, yaw)  # shared: both sensors sit on the same rig point
+        dirs = _rotate(_RIG_DIRS, yaw)
+        hits = cast(self.w, o, dirs, segs)  # one cast for both: fewer, larger ops
+        n = len(CAM_DIRS.reshape(-1, 2))
+        return (self._cameras(o, dirs[:n], segs, {k: v[:n] for k, v in hits.items()}),
+                self._lidar(o, dirs[n:], segs, {k: v[n:] for k, v in hits.items()}))
 
     def cameras(self, pose: np.ndarray) -> np.ndarray:
         """uint8 ``[3 cams, 3 RGB, H, W]`` for a rig pose (x, y, yaw)."""
-        w, o, yaw = self.w, pose[:2].astype(np.float64), float(pose[2])
-        dirs = _rotate(CAM_DIRS, yaw).reshape(-1, 2)  # the three cameras side by side: [3 W, 2]
-        s = surfaces(w, o, dirs, CAM_RISE, CAM_HEIGHT, visible_segments(w, o, yaw), self.cam_falloff)
-        shade = (s.light * (0.65 + 0.35 * s.facing)).astype(np.float32)  # grazing walls look darker
-        img = np.take(self.tex, s.idx, axis=1) * shade  # [3 RGB, H, 3W]
-        # auto-exposure (a partial correction towards mid grey) and per-camera jitter
-        lum = img[:, ::4, ::4].reshape(3, -1, 3, sensors.CAM_W // 4).mean(axis=(0, 1, 3))
-        gain = np.clip((0.42 / np.maximum(lum, 1e-3)) ** 0.6, 0.5, 2.5) * self.rng.lognormal(0.0, 0.06, 3) * 255
-        img *= self.vignette * np.repeat(gain, sensors.CAM_W).astype(np.float32)
-        img += self.noise[self.rng.integers(len(self.noise))]
-        np.clip(img, 0, 255, out=img)
-        return img.astype(np.uint8).reshape(3, sensors.CAM_H, 3, sensors.CAM_W).transpose(2, 0, 1, 3)
+        o, yaw = pose[:2].astype(np.float64), float(pose[2])
+        return self._cameras(o, _rotate(CAM_DIRS, yaw).reshape(-1, 2), visible_segments(self.w, o, yaw))
 
     def lidar(self, pose: np.ndarray) -> np.ndarray:
         """float32 ``[2, 16, 450]``: range / MAX_RANGE_M and reflectivity / 255, 0 = no return."""
-        w, o, yaw, rng = self.w, pose[:2].astype(np.float64), float(pose[2]), self.rng
-        dirs = _rotate(LIDAR_DIRS, yaw)
-        s = surfaces(w, o, dirs, np.tan(LIDAR_EL), LIDAR_HEIGHT, visible_segments(w, o, yaw), self.lidar_falloff)
-        cos_el = np.cos(LIDAR_EL)[:, None]
-        rng_m = s.t / cos_el + rng.normal(0.0, 0.015, s.t.shape)
-        cos_inc = np.where(s.seg_hit, s.facing * cos_el, np.abs(np.sin(LIDAR_EL))[:, None])
-        refl = np.take(w.tex_refl, s.idx) * (0.25 + 0.75 * cos_inc) + rng.normal(0.0, 1.5, s.t.shape)
+        o, yaw = pose[:2].astype(np.float64), float(pose[2])
+        return self._lidar(o, _rotate(LIDAR_DIRS, yaw), visible_segments(self.w, o, yaw))
+
+    def _cameras(self, o: np.ndarray, dirs: np.ndarray, segs: np.ndarray, hits: dict | None = None) -> np.ndarray:
+        H, W = sensors.CAM_H, sensors.CAM_W  # dirs: the three cameras side by side, [3 W, 2]
+        s = surfaces(self.w, o, dirs, CAM_RISE, CAM_HEIGHT, segs, self.cam_falloff, hits)
+        shade = s.pick(_shade(s.cols["tall"]), _shade(s.cols.get("low")), s.fc_light)  # [H, 3W]
+        # auto-exposure (a partial correction towards mid grey, metered on every 4th pixel) and jitter
+        sub = np.take(self.tex, s.idx[::4, ::4], axis=1) * shade[::4, ::4]
+        lum = sub.reshape(3, -1, 3, W // 4).mean(axis=(0, 1, 3))
+        gain = np.clip((0.42 / np.maximum(lum, 1e-3)) ** 0.6, 0.5, 2.5) * self.rng.lognormal(0.0, 0.06, 3) * 255
+        shade *= self.vignette
+        shade *= np.repeat(gain, W).astype(F32)
+        img = np.take(self.tex, s.idx, axis=1)  # [3 RGB, H, 3W]
+        img *= shade
+        img += self.noise[self.rng.integers(len(self.noise))]
+        np.clip(img, 0, 255, out=img)
+        return img.astype(np.uint8).reshape(3, H, 3, W).transpose(2, 0, 1, 3)
+
+    def _lidar(self, o: np.ndarray, dirs: np.ndarray, segs: np.ndarray, hits: dict | None = None) -> np.ndarray:
+        w, rng = self.w, self.rng
+        s = surfaces(w, o, dirs, np.tan(LIDAR_EL), LIDAR_HEIGHT, segs, None, hits)
+        cos_el = np.cos(LIDAR_EL).astype(F32)[:, None]
+        low = s.cols.get("low")
+        cos_inc = s.pick(s.cols["tall"]["facing"].astype(F32) * cos_el,
+                         None if low is None else low["facing"].astype(F32) * cos_el,
+                         np.abs(np.sin(LIDAR_EL)).astype(F32)[:, None])
+        noise = rng.standard_normal((2, *s.t.shape), dtype=F32)
+        rng_m = s.t / cos_el + 0.015 * noise[0]
+        refl = np.take(w.tex_refl, s.idx) * (0.25 + 0.75 * cos_inc) + 1.5 * noise[1]
         # no return: out of range, grazing incidence, too dark a surface, random dropouts
-        lost = (rng_m > MAX_RANGE_M) | (cos_inc < 0.1) | (refl < 2.0) | (rng.uniform(size=s.t.shape) < 0.003)
-        out = np.stack([np.clip(rng_m / MAX_RANGE_M, 0, 1), np.clip(refl / 255.0, 0, 1)]).astype(np.float32)
+        lost = (rng_m > MAX_RANGE_M) | (cos_inc < 0.1) | (refl < 2.0) | (rng.random(s.t.shape, dtype=F32) < 0.003)
+        out = np.stack([rng_m * (1 / MAX_RANGE_M), refl * (1 / 255.0)])
+        np.clip(out, 0, 1, out=out)
         out[:, lost] = 0.0
         return out

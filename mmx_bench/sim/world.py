@@ -16,6 +16,7 @@ segments. Coordinates: x east, y north, yaw counter-clockwise from +x, metres.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -241,6 +242,16 @@ class World:
             ok &= inside & self.free[np.clip(ij[..., 1], 0, self.free.shape[0] - 1),
                                      np.clip(ij[..., 0], 0, self.free.shape[1] - 1)]
         return ok
+
+    def free_at(self, x: float, y: float, margin: float = 0.0) -> bool:
+        """:meth:`is_free` for one point, in plain Python: the driver asks once per step."""
+        gy, gx = self.free.shape
+        ox, oy = float(self.origin[0]), float(self.origin[1])
+        for dx, dy in ((0, 0), (margin, 0), (-margin, 0), (0, margin), (0, -margin)) if margin else ((0, 0),):
+            i, j = math.floor((x + dx - ox) / CELL), math.floor((y + dy - oy) / CELL)
+            if not (0 <= i < gx and 0 <= j < gy and self.free[j, i]):
+                return False
+        return True
 
 
 @dataclass

@@ -48,6 +48,16 @@ def gate_outputs(net: nn.Module, cams: torch.Tensor, lidar: torch.Tensor) -> dic
     return {"gate_logits": net([camera_input(cams, i) for i in range(N_CAMS)], lidar.float())}
 
 
+def channels_last_inputs(cams: torch.Tensor, lidar: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The raw batch laid out so that every camera view and the LiDAR scan are NHWC in memory.
+
+    Same values, same shapes; convolutions then run in channels_last (with bf16, about
+    1.5x faster on this kind of CPU). ``cams[:, i]`` of the result is an NHWC view.
+    """
+    cams = cams.permute(0, 1, 3, 4, 2).contiguous().permute(0, 1, 4, 2, 3)
+    return cams, lidar.contiguous(memory_format=torch.channels_last)
+
+
 def freeze(net: nn.Module, prefixes: list[str]) -> list[nn.Module]:
     """No gradient for the modules under ``prefixes``; returns them so BatchNorm can stay in eval mode."""
     mods = [net.get_submodule(p) if p else net for p in prefixes]
@@ -64,11 +74,15 @@ class StageModule(L.LightningModule):
         seed: int,
         fingerprint: str,
         teacher: dict[str, torch.Tensor] | None = None,  # split -> logits [N, slots, k]
+        channels_last: bool = False,
     ) -> None:
         super().__init__()
         self.net, self.cfg, self.seed, self.fingerprint = net, cfg, seed, fingerprint
         self.frozen = freeze(net, cfg.frozen)
         self.teacher = teacher or {}
+        self.channels_last = channels_last
+        if channels_last:
+            self.net.to(memory_format=torch.channels_last)
         self.register_buffer("window_r", torch.tensor(WINDOW_R), persistent=False)
         self._val: list[tuple[float, int]] = []
 
@@ -88,6 +102,8 @@ class StageModule(L.LightningModule):
         self, batch: dict[str, torch.Tensor], case: torch.Tensor, cam: torch.Tensor, split: str, train: bool
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         cams, lidar = apply_failure(batch["cams"], batch["lidar"], case, cam)
+        if self.channels_last:
+            cams, lidar = channels_last_inputs(cams, lidar)
         y, cfg = batch["steer"], self.cfg
         if cfg.objective == "regress":
             if train and isinstance(self.net, SensorDropout):

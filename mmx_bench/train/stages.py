@@ -29,7 +29,7 @@ from mmx_bench.io import atomic_write_bytes, atomic_write_text
 from mmx_bench.nets import create_network, network_spec
 from mmx_bench.nets.gates import LidarGate, MainGate
 from mmx_bench.sensors import FAILURE_CASES, apply_failure
-from mmx_bench.train.modules import N_TEACHER_SLOTS, StageModule, gate_outputs, slot_inputs
+from mmx_bench.train.modules import N_TEACHER_SLOTS, StageModule, channels_last_inputs, gate_outputs, slot_inputs
 
 GATE_MODULES = {"lidar_gate": LidarGate, "main_gate": MainGate}
 
@@ -113,7 +113,17 @@ def init_from(net: nn.Module, cfg: StageConfig, paths: StagePaths, fingerprint: 
 
 
 # --- teacher caches (computed once per dataset and teacher) ------------------------------
-def teacher_cache(cfg: StageConfig, paths: StagePaths, dm, fingerprint: str, split: str) -> torch.Tensor:
+def load_teachers(cfg: StageConfig, paths: StagePaths, fingerprint: str, rt: Runtime) -> dict:
+    """The output functions of the stages ``cfg.needs`` names (the distillation teachers)."""
+    out = {}
+    for n in cfg.needs:
+        t = build_net(load_stage(n))
+        t.load_state_dict(load_final(paths.final(n), fingerprint, t)["state_dict"])
+        out[n] = network_outputs(t, rt)
+    return out
+
+
+def teacher_cache(cfg: StageConfig, paths: StagePaths, dm, fingerprint: str, split: str, rt: Runtime) -> torch.Tensor:
     """Teacher logits for every sample of ``split``: ``[N, slots, k]``.
 
     s12: the s11 gate on clean inputs (1 slot). s22: each case's s21 teacher on that case's
@@ -125,11 +135,7 @@ def teacher_cache(cfg: StageConfig, paths: StagePaths, dm, fingerprint: str, spl
     path = paths.cache(f"{'+'.join(names) if len(names) == 1 else 's21'}-{split}-{key}")
     if path.is_file():
         return torch.load(path, weights_only=True)
-    teachers = {}
-    for n in names:
-        t = build_net(load_stage(n))
-        t.load_state_dict(load_final(paths.final(n), fingerprint, t)["state_dict"])
-        teachers[n] = t.eval()
+    teachers = load_teachers(cfg, paths, fingerprint, rt)
     if cfg.objective == "distill_lidar_gate":
         slots = [(0, -1, teachers[names[0]])]
     else:
@@ -142,9 +148,9 @@ def teacher_cache(cfg: StageConfig, paths: StagePaths, dm, fingerprint: str, spl
         for batch in DataLoader(dm.data(split), batch_size=dm.eval_batch_size):
             idx = batch["index"]
             for j, (case, cam, t) in enumerate(slots):
-                cams, lidar = apply_failure(batch["cams"], batch["lidar"], torch.full_like(idx, case),
-                                            torch.full_like(idx, cam))
-                logits = t.forward_aux(cams, lidar)["gate_logits"]
+                cams, lidar = apply_failure(batch["cams"].to(rt.device), batch["lidar"].to(rt.device),
+                                            torch.full_like(idx, case), torch.full_like(idx, cam))
+                logits = t(cams, lidar)["gate_logits"].cpu()
                 if out is None:
                     out = torch.zeros(n, len(slots), logits.shape[1])
                 out[idx, j] = logits.float()
@@ -156,42 +162,66 @@ def teacher_cache(cfg: StageConfig, paths: StagePaths, dm, fingerprint: str, spl
 
 
 # --- evaluation after training ---------------------------------------------------------
-def network_outputs(net: nn.Module):
-    if isinstance(net, LidarGate | MainGate):
-        return lambda cams, lidar: gate_outputs(net, cams, lidar)
-    return net.forward_aux
+@dataclass(frozen=True)
+class Runtime:
+    """How inference runs after training: the device and the profile's precision and memory format."""
+
+    device: str = "cpu"
+    bf16: bool = False
+    channels_last: bool = False
+
+    @classmethod
+    def of(cls, profile: Profile) -> Runtime:
+        t = profile.train
+        precision = resolve_precision(t.precision, t.accelerator)
+        device = "cuda" if t.accelerator in ("gpu", "cuda", "auto") and torch.cuda.is_available() else "cpu"
+        return cls(device, precision.startswith("bf16"), t.channels_last)
+
+
+def network_outputs(net: nn.Module, rt: Runtime = Runtime()):
+    """``fn(cams, lidar) -> outputs`` for the evaluation loop, in the profile's precision and layout."""
+    net = net.to(rt.device).eval()
+    if rt.channels_last:
+        net = net.to(memory_format=torch.channels_last)
+    base = (lambda cams, lidar: gate_outputs(net, cams, lidar)) if isinstance(net, LidarGate | MainGate) \
+        else net.forward_aux
+
+    def fn(cams: torch.Tensor, lidar: torch.Tensor) -> dict[str, torch.Tensor]:
+        if rt.channels_last:
+            cams, lidar = channels_last_inputs(cams, lidar)
+        with torch.autocast(rt.device, dtype=torch.bfloat16, enabled=rt.bf16):
+            out = base(cams, lidar)
+        return {k: v.float() if v.is_floating_point() else v for k, v in out.items()}
+
+    return fn
 
 
 def evaluate_stage(
-    stage: str, cfg: StageConfig, net: nn.Module, dm, paths: StagePaths, fingerprint: str, out_dir: Path
+    stage: str, cfg: StageConfig, net: nn.Module, dm, paths: StagePaths, fingerprint: str, out_dir: Path,
+    rt: Runtime,
 ) -> tuple[dict[str, float], list[Path]]:
     """Test metrics of DESIGN.md section 6 and the per-sample predictions artifact."""
-    net.eval()
-    fn = network_outputs(net)
+    fn = network_outputs(net, rt)
     metrics: dict[str, float] = {}
     tables = []
     if cfg.network in GATE_MODULES:
         eval_cases = [0] if cfg.objective == "distill_lidar_gate" else list(FAILURE_CASES)
     else:
         eval_cases = [0, *FAILURE_CASES] if network_spec(cfg.network).multimodal else [0]
-    teachers = {}
-    for n in cfg.needs if cfg.objective != "regress" else []:
-        t = build_net(load_stage(n))
-        t.load_state_dict(load_final(paths.final(n), fingerprint, t)["state_dict"])
-        teachers[n] = t.eval()
+    teachers = load_teachers(cfg, paths, fingerprint, rt) if cfg.objective != "regress" else {}
     for case in eval_cases:
-        pred = evaluate.predict(fn, dm.test_dataloader(), case, fingerprint, "test")
+        pred = evaluate.predict(fn, dm.test_dataloader(), case, fingerprint, "test", rt.device)
         if "pred" in pred:
             metrics[f"test_mse_case{case}"] = evaluate.mse(pred)
         if cfg.objective == "distill_main_gate":
-            t = evaluate.predict(teachers[f"s21_case{case}"].forward_aux, dm.test_dataloader(), case, fingerprint,
-                                 "test")
+            t = evaluate.predict(teachers[f"s21_case{case}"], dm.test_dataloader(), case, fingerprint, "test",
+                                 rt.device)
             route = pred["gate_logits"].argmax(1)
             pred["teacher_route"] = t["gate_logits"].argmax(1)
             pred["route"] = route
             metrics[f"gate_acc_case{case}"] = float(100 * np.mean(route == pred["teacher_route"]))
         if cfg.objective == "distill_lidar_gate":
-            t = evaluate.predict(teachers[cfg.needs[0]].forward_aux, dm.test_dataloader(), 0, fingerprint, "test")
+            t = evaluate.predict(teachers[cfg.needs[0]], dm.test_dataloader(), 0, fingerprint, "test", rt.device)
             t_gl = (t["gate"] * np.asarray([-1, -0.5, 0, 0.5, 1], dtype=np.float32)).sum(1)
             pred["teacher_g_l"] = t_gl
             metrics["test_gl_mse"] = float(np.mean((pred["g_l"] - t_gl) ** 2))
@@ -313,6 +343,7 @@ def run_stage(stage: str, profile_name: str, seed: int, data_dir: Path | None = 
         load_final(paths.final(need), fp, build_net(load_stage(need)))
 
     L.seed_everything(seed, workers=True, verbose=False)
+    rt = Runtime.of(profile)
     net = build_net(cfg)  # initialised after seeding
     init_from(net, cfg, paths, fp)
     tp = profile.train
@@ -322,8 +353,8 @@ def run_stage(stage: str, profile_name: str, seed: int, data_dir: Path | None = 
                          num_workers=tp.num_workers, eval_batch_size=tp.eval_batch_size)
     teacher = None
     if cfg.objective != "regress":
-        teacher = {s: teacher_cache(cfg, paths, dm, fp, s) for s in ("train", "val")}
-    module = StageModule(net, cfg, seed, fp, teacher)
+        teacher = {s: teacher_cache(cfg, paths, dm, fp, s, rt) for s in ("train", "val")}
+    module = StageModule(net, cfg, seed, fp, teacher, channels_last=tp.channels_last)
 
     work = paths.workdir(stage)
     work.mkdir(parents=True, exist_ok=True)
@@ -360,8 +391,9 @@ def run_stage(stage: str, profile_name: str, seed: int, data_dir: Path | None = 
         c.update_run(run_id, status="RUNNING")  # the logger marks it FINISHED; it is not, until evaluated
         best = torch.load(ckpt_cb.best_model_path, map_location="cpu", weights_only=False)["state_dict"]
         net.load_state_dict({k.removeprefix("net."): v for k, v in best.items() if k.startswith("net.")})
-        net = net.float().cpu()
-        metrics, artifacts = evaluate_stage(stage, cfg, net, dm, paths, fp, work)
+        net = net.float().cpu().to(memory_format=torch.contiguous_format)
+        metrics, artifacts = evaluate_stage(stage, cfg, net, dm, paths, fp, work, rt)
+        net = net.cpu().to(memory_format=torch.contiguous_format)
         metrics |= flop_metrics(cfg, net, metrics)
         metrics["val_mse" if cfg.objective == "regress" else "val_loss"] = float(ckpt_cb.best_model_score)
         metrics["wall_time_s"] = time.time() - t0

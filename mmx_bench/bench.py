@@ -1,0 +1,355 @@
+"""``make bench``: latency at batch 1 and throughput at a large batch, for every Table III row.
+
+Every network of the registry with a Table III row is timed in one process with the same
+thread settings (fp32, ``torch.set_num_threads(threads)``, inference mode), MMEN routed to
+LiDAR, routed to the center camera, and on a real test batch with mixed routes. Each
+network runs twice: as written (``eager``) and as the equivalent fused copy of
+:func:`mmx_bench.nets.inference.optimize_for_inference` (``optimized``); the same rewrite is
+applied to every network before a ratio is taken.
+
+Robustness on a shared machine: after a warm-up, the measurements are interleaved in rounds
+(each round times every case once with ``blocked_autorange``), so a burst of load hits all
+cases alike; the reported median is the median of the rounds' medians. Speed-ups are taken
+against ``baseline`` at the same batch and variant; FLOP ratios come from
+:func:`mmx_bench.flops.flops_rows`, which counts on the eager model.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from torch.utils import benchmark
+
+from mmx_bench import tracking
+from mmx_bench.config import data_root, results_root, runs_root
+from mmx_bench.io import atomic_write_text, markdown_table
+from mmx_bench.nets import create_network, flop_rows
+from mmx_bench.nets.inference import InferenceOptions, optimize_for_inference
+from mmx_bench.sensors import CAMS_SHAPE, LIDAR, LIDAR_SHAPE, N_CAMS, SENSOR_NAMES
+
+COLUMNS = ("network", "route", "batch", "median_ms", "throughput_sps", "speedup_vs_baseline",
+           "flop_ratio_vs_baseline")
+EXTRA_COLUMNS = ("variant", "pct_of_flop_ratio", "iqr_ms", "rounds", "threads")
+# Variants: None = the network as written; otherwise the rewrite options.
+VARIANTS: dict[str, InferenceOptions | None] = {
+    "eager": None,
+    "optimized": InferenceOptions(),
+    # The ablation (--ablation): each rewrite added in turn, and the ones the default leaves off.
+    "fold_bn": InferenceOptions(presample=False, group_cameras=False),
+    "fold_bn+presample": InferenceOptions(group_cameras=False),
+    "optimized+channels_last": InferenceOptions(channels_last=True),
+    "optimized+compile": InferenceOptions(compile=True),
+}
+ABLATION_ROWS = ("baseline", "mmen_lidar", "mmen_camera")
+CAMERA_ROUTE = 1  # the center camera, as flops.py counts mmen_camera
+
+
+@dataclass
+class Case:
+    network: str  # Table III row id (mmen_lidar, mmen_camera) or mmen for the mixed batch
+    route: str  # lidar | camera | mixed for MMEN, - otherwise
+    batch: int
+    variant: str
+    stage: str
+    fn: Callable[[], object]
+    mflops: float  # per sample, paper convention, eager model
+    times: list[float] = field(default_factory=list)  # per round: the median seconds per call
+
+
+# --- inputs ------------------------------------------------------------------------------
+def random_batch(batch: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """Raw inputs of the right shapes; the reference networks' cost does not depend on values."""
+    g = torch.Generator().manual_seed(seed)
+    cams = torch.randint(0, 256, (batch, *CAMS_SHAPE), dtype=torch.uint8, generator=g)
+    return cams, torch.rand(batch, *LIDAR_SHAPE, generator=g)
+
+
+def paper_route_mix(batch: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The failure case of sample i is 1 + i % 5 and its route the paper's choice for that case.
+
+    The paper (Sec. IV, Fig. 7): with LiDAR enabled (cases 1, 3, 4, 5) the gate picks LiDAR;
+    with LiDAR off (case 2) a camera, here the three in turn.
+    """
+    i = torch.arange(batch)
+    case = 1 + i % 5
+    route = torch.where(case == 2, (i // 5) % N_CAMS, torch.full_like(i, LIDAR))
+    return case, route
+
+
+@dataclass
+class MixedBatch:
+    cams: torch.Tensor
+    lidar: torch.Tensor
+    route: torch.Tensor | None  # None: the trained main gate decides; else forced
+    source: str  # one line for the tables
+
+
+def mixed_batch(batch: int, profile: str | None) -> tuple[MixedBatch, torch.nn.Module]:
+    """A real test batch under failure cases 1-5 and the trained MMEN, else a forced mix.
+
+    With a trained ``runs/<profile>/seed0/s3.pt`` and its dataset, the first ``batch`` test
+    samples get case 1 + i % 5 (case 1's camera as at evaluation) and the trained main gate
+    routes them. If no checkpoint exists, or its gate sends the whole batch one way (so the
+    batch is not mixed), the routes are forced to :func:`paper_route_mix`.
+    """
+    from mmx_bench.data.format import open_dataset
+    from mmx_bench.sensors import apply_failure, eval_camera_choice
+
+    net = create_network("mmen").eval()
+    case, forced = paper_route_mix(batch)
+    for prof in [profile] if profile else ["paper", "cpu", "tiny"]:
+        ckpt = runs_root() / prof / "seed0" / "s3.pt"
+        data = data_root() / prof
+        if not (ckpt.is_file() and (data / "manifest.json").is_file()):
+            continue
+        state = torch.load(ckpt, map_location="cpu", weights_only=False)
+        net.load_state_dict(state["state_dict"])
+        ds = open_dataset(data)
+        test = ds.split("test")
+        n = min(batch, len(test))
+        idx = torch.arange(batch) % n  # a test split smaller than the batch is repeated
+        cams = torch.from_numpy(test.cams[:n].copy())[idx]
+        lidar = torch.from_numpy(test.lidar[:n].astype("float32"))[idx]
+        cams, lidar = apply_failure(cams, lidar, case, eval_camera_choice(ds.fingerprint, "test", idx))
+        with torch.inference_mode():
+            route = net.forward_aux(cams, lidar)["route"]
+        if route.unique().numel() > 1:
+            return MixedBatch(cams, lidar, None, f"trained MMEN ({prof}/seed0/s3.pt) on {batch} test samples, "
+                                                 f"cases 1-5 in turn: {_mix_text(route)}"), net
+        return MixedBatch(cams, lidar, forced, f"{prof}/seed0/s3.pt routes every test sample to "
+                                               f"{SENSOR_NAMES[int(route[0])]}; routes forced to the paper's mix "
+                                               f"on its test inputs: {_mix_text(forced)}"), net
+    cams, lidar = random_batch(batch, seed=1)
+    return MixedBatch(cams, lidar, forced, f"no trained MMEN: random inputs, routes forced to the paper's mix: "
+                                           f"{_mix_text(forced)}"), net
+
+
+def _mix_text(route: torch.Tensor) -> str:
+    counts = torch.bincount(route, minlength=len(SENSOR_NAMES)).tolist()
+    return ", ".join(f"{SENSOR_NAMES[i]} {100 * c / len(route):.0f}%" for i, c in enumerate(counts))
+
+
+def route_fractions(route: torch.Tensor) -> tuple[float, float]:
+    """(LiDAR, camera) fractions of a batch's routes."""
+    lidar = float((route == LIDAR).float().mean())
+    return lidar, 1.0 - lidar
+
+
+# --- cases ---------------------------------------------------------------------------------
+def build_cases(batches: tuple[int, ...], variants: tuple[str, ...], mixed: MixedBatch, mixed_net: torch.nn.Module,
+                mflops: dict[str, float], ablation_rows: tuple[str, ...] = ABLATION_ROWS,
+                main_variants: tuple[str, ...] = ("eager", "optimized")) -> list[Case]:
+    """Every (row, batch, variant) to time. Ablation variants time only ``ablation_rows`` at batch 1."""
+    cases = []
+    for variant in variants:
+        opts = VARIANTS[variant]
+        prepare = (lambda m: m.eval()) if opts is None else (lambda m, o=opts: optimize_for_inference(m, o))
+        nets: dict[str, torch.nn.Module] = {}
+        for row, spec in flop_rows():
+            if variant not in main_variants and row.id not in ablation_rows:
+                continue
+            if spec.id not in nets:
+                nets[spec.id] = prepare(spec.cls())
+            net = nets[spec.id]
+            for b in batches:
+                if variant not in main_variants and b != 1:
+                    continue
+                cams, lidar = random_batch(b)
+                if row.route is None:
+                    fn = _call(net, cams, lidar)
+                    route = "-"
+                else:
+                    fn = _call(net, cams, lidar, torch.full((b,), row.route, dtype=torch.long))
+                    route = "lidar" if row.route == LIDAR else "camera"
+                cases.append(Case(row.id, route, b, variant, spec.stage, fn, mflops[row.id]))
+        if variant in main_variants:
+            # The mixed batch: large batches only (at batch 1 every sample takes one route).
+            net = prepare(mixed_net)
+            route = mixed.route if mixed.route is not None else _routes(mixed_net, mixed)
+            lid, cam = route_fractions(route)
+            m = lid * mflops["mmen_lidar"] + cam * mflops["mmen_camera"]
+            for b in batches:
+                if b == 1:
+                    continue
+                n = len(mixed.lidar)
+                idx = torch.arange(b) % n
+                cams, lidar = mixed.cams[idx].contiguous(), mixed.lidar[idx].contiguous()
+                forced = mixed.route[idx] if mixed.route is not None else None
+                cases.append(Case("mmen", "mixed", b, variant, "s3", _call(net, cams, lidar, forced), m))
+    return cases
+
+
+def _routes(net: torch.nn.Module, mixed: MixedBatch) -> torch.Tensor:
+    with torch.inference_mode():
+        return net.forward_aux(mixed.cams, mixed.lidar)["route"]
+
+
+def _call(net: torch.nn.Module, cams: torch.Tensor, lidar: torch.Tensor,
+          route: torch.Tensor | None = None) -> Callable[[], object]:
+    if route is None:
+        return lambda: net(cams, lidar)
+    return lambda: net.forward_aux(cams, lidar, route=route)
+
+
+# --- measuring -------------------------------------------------------------------------------
+def measure(cases: list[Case], threads: int, rounds: int, min_run_time: float, warmup: int,
+            log: Callable[[str], None] = print) -> None:
+    """Warm every case up, then time all cases once per round (interleaved), in inference mode."""
+    torch.set_num_threads(threads)
+    with torch.inference_mode():
+        for c in cases:
+            for _ in range(warmup if c.batch == 1 else max(1, warmup // 5)):
+                c.fn()
+        for r in range(rounds):
+            # Rotate the order each round so no case always follows the same neighbour.
+            order = cases[r % len(cases):] + cases[: r % len(cases)]
+            for c in order:
+                t = benchmark.Timer("fn()", globals={"fn": c.fn}, num_threads=threads)
+                c.times.append(t.blocked_autorange(min_run_time=min_run_time).median)
+            log(f"bench: round {r + 1}/{rounds} done")
+
+
+def result_rows(cases: list[Case], baseline_mflops: float, threads: int) -> list[dict[str, object]]:
+    base = {(c.batch, c.variant): statistics.median(c.times) for c in cases if c.network == "baseline"}
+    rows = []
+    for c in cases:
+        med = statistics.median(c.times)
+        q = statistics.quantiles(c.times, n=4) if len(c.times) > 1 else [med, med, med]
+        speedup = base[(c.batch, c.variant)] / med if (c.batch, c.variant) in base else float("nan")
+        flop_ratio = baseline_mflops / c.mflops
+        rows.append({
+            "network": c.network, "route": c.route, "batch": c.batch, "median_ms": round(1e3 * med, 4),
+            "throughput_sps": round(c.batch / med, 2), "speedup_vs_baseline": round(speedup, 4),
+            "flop_ratio_vs_baseline": round(flop_ratio, 4), "variant": c.variant,
+            "pct_of_flop_ratio": round(100 * speedup / flop_ratio, 1), "iqr_ms": round(1e3 * (q[2] - q[0]), 4),
+            "rounds": len(c.times), "threads": threads,
+        })
+    return rows
+
+
+# --- outputs -----------------------------------------------------------------------------------
+def write_bench(rows: list[dict[str, object]], out_dir: Path, mixed_source: str, threads: int,
+                load: str) -> tuple[Path, Path]:
+    cols = COLUMNS + EXTRA_COLUMNS
+    csv_path, md_path = out_dir / "bench.csv", out_dir / "bench.md"
+    atomic_write_text(csv_path, "\n".join([",".join(cols)] + [",".join(str(r[c]) for c in cols) for r in rows]) + "\n")
+    parts = [
+        "# Inference benchmark (fp32, CPU)\n\n"
+        f"torch {torch.__version__}, {threads} threads, inference mode; median of per-round medians "
+        "(torch.utils.benchmark blocked_autorange, cases interleaved in rounds after a warm-up).\n"
+        "`speedup` = baseline median_ms / this median_ms at the same batch and variant; `FLOP ratio` = "
+        "baseline MFLOPs / this row's MFLOPs (paper convention, counted on the eager model; `mixed`: "
+        "weighted by the routes taken); `% of FLOP ratio` = speedup / FLOP ratio.\n"
+        f"`eager`: the networks as written; `optimized`: `optimize_for_inference` (BatchNorm folded, strided "
+        f"1x1 convs sampled before conversion, per-camera extractors as grouped convs), applied to every network.\n"
+        f"Mixed batch: {mixed_source}.\nLoad while measuring (1-min load average, before / after): {load}.\n"
+    ]
+    for variant in dict.fromkeys(r["variant"] for r in rows):
+        sel = [r for r in rows if r["variant"] == variant]
+        parts.append(f"\n## {variant}\n\n" + markdown_table(
+            ("network", "route", "batch", "median ms", "IQR ms", "samples/s", "speed-up", "FLOP ratio",
+             "% of FLOP ratio"),
+            [(r["network"], r["route"], r["batch"], f"{r['median_ms']:.3f}", f"{r['iqr_ms']:.3f}",
+              f"{r['throughput_sps']:.1f}", f"{r['speedup_vs_baseline']:.2f}x", f"{r['flop_ratio_vs_baseline']:.2f}x",
+              f"{r['pct_of_flop_ratio']:.0f}%") for r in sel],
+            "llrrrrrrr"))
+    atomic_write_text(md_path, "".join(parts))
+    return csv_path, md_path
+
+
+def log_bench(rows: list[dict[str, object]], stages: dict[str, str], params: dict[str, object],
+              artifacts: tuple[Path, ...], uri: str | None = None) -> list[str]:
+    """One MLflow run per (row, variant), with its metrics at every batch."""
+    ids = []
+    groups: dict[tuple[str, str, str], list[dict[str, object]]] = {}
+    for r in rows:
+        groups.setdefault((str(r["network"]), str(r["route"]), str(r["variant"])), []).append(r)
+    for (network, route, variant), sel in groups.items():
+        metrics = {}
+        for r in sel:
+            for k in ("median_ms", "throughput_sps", "speedup_vs_baseline", "flop_ratio_vs_baseline",
+                      "pct_of_flop_ratio", "iqr_ms"):
+                metrics[f"{k}_b{r['batch']}"] = float(r[k])  # type: ignore[arg-type]
+        name = f"bench-{network}" + (f"-{route}" if network == "mmen" else "") + f"-{variant}"
+        ids.append(tracking.log_finished_run(
+            tracking.BENCH_EXPERIMENT, name, tracking.run_tags("bench", stages[network], network),
+            params={**params, "route": route, "variant": variant,
+                    "inference_options": VARIANTS[variant].label() if VARIANTS[variant] else "-"},
+            metrics=metrics, artifacts=artifacts, uri=uri,
+        ))
+    return ids
+
+
+def _load() -> str:
+    try:
+        return Path("/proc/loadavg").read_text().split()[0]
+    except OSError:
+        return "?"
+
+
+def run_bench(out_dir: Path, *, batches: tuple[int, ...] = (1, 256), threads: int = 2, rounds: int = 5,
+              min_run_time: float = 0.5, warmup: int = 10, ablation: bool = False, profile: str | None = None,
+              log: bool = True, uri: str | None = None, mflops: dict[str, float] | None = None,
+              ) -> list[dict[str, object]]:
+    """Measure, write ``bench.csv`` / ``bench.md`` under ``out_dir``, log to MLflow; returns the rows.
+
+    ``mflops`` (per Table III row, paper convention) defaults to counting with fvcore on the eager
+    models; tests pass known counts to skip the tracing.
+    """
+    from mmx_bench import flops
+
+    if log:
+        tracking.check_tracking_uri(uri)
+    torch.set_num_threads(threads)
+    if mflops is None:
+        mflops = {str(r["network"]): float(r["mflops"]) for r in flops.flops_rows()}  # type: ignore[arg-type]
+    stages = {row.id: spec.stage for row, spec in flop_rows()} | {"mmen": "s3"}
+    mixed, mixed_net = mixed_batch(max(batches), profile)
+    variants = ("eager", "optimized") + (tuple(v for v in VARIANTS if v not in ("eager", "optimized"))
+                                          if ablation else ())
+    cases = build_cases(batches, variants, mixed, mixed_net, mflops)
+    load_before = _load()
+    print(f"bench: {len(cases)} cases, {rounds} rounds, {threads} threads (load {load_before})", flush=True)
+    measure(cases, threads, rounds, min_run_time, warmup)
+    rows = result_rows(cases, mflops["baseline"], threads)
+    csv_path, md_path = write_bench(rows, out_dir, mixed.source, threads, f"{load_before} / {_load()}")
+    print(md_path.read_text())
+    if log:
+        params = {"threads": threads, "rounds": rounds, "min_run_time_s": min_run_time, "warmup": warmup,
+                  "batches": " ".join(map(str, batches)), "torch": torch.__version__, "dtype": "float32",
+                  "mixed_batch": mixed.source[:250]}
+        log_bench(rows, stages, params, (csv_path, md_path), uri)
+        print(f"logged to experiment {tracking.BENCH_EXPERIMENT} at {uri or tracking.tracking_uri()}")
+    print(f"wrote {csv_path} and {md_path}")
+    return rows
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", default=None, help="default: results/ (MMX_RESULTS_DIR)")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--batches", default="1 256", help="batch sizes (default: '1 256')")
+    p.add_argument("--rounds", type=int, default=5, help="interleaved measurement rounds")
+    p.add_argument("--min-run-time", type=float, default=0.5, help="seconds per blocked_autorange")
+    p.add_argument("--ablation", action="store_true", help="also time each rewrite alone (batch 1, 3 rows)")
+    p.add_argument("--profile", default=None, help="take the mixed batch from runs/<profile> (default: any)")
+    p.add_argument("--quick", action="store_true", help="few repetitions, batches 1 and 8 (tests)")
+    p.add_argument("--no-mlflow", action="store_true", help="do not record runs in MLflow")
+
+
+def main(args: argparse.Namespace | None = None) -> list[dict[str, object]]:
+    if args is None:
+        p = argparse.ArgumentParser(prog="mmx-bench bench", description=__doc__)
+        add_arguments(p)
+        args = p.parse_args()
+    batches = tuple(int(b) for b in args.batches.split())
+    rounds, min_run_time, warmup = args.rounds, args.min_run_time, 10
+    if args.quick:
+        batches, rounds, min_run_time, warmup = (1, 8), 1, 0.01, 1
+    return run_bench(Path(args.out) if args.out else results_root(), batches=batches, threads=args.threads,
+                     rounds=rounds, min_run_time=min_run_time, warmup=warmup, ablation=args.ablation,
+                     profile=args.profile, log=not args.no_mlflow)

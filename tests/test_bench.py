@@ -1,0 +1,109 @@
+"""make bench: every Table III row timed, ratios to baseline, the mixed batch, tables and MLflow runs.
+
+Timings are never asserted (the benchmark shows speed); the tests check what is measured and written.
+"""
+
+import csv
+
+import pytest
+import torch
+
+from mmx_bench import bench, tracking
+from mmx_bench.nets import create_network, flop_rows
+from mmx_bench.sensors import LIDAR
+
+# The paper's counts stand in for fvcore's (tested in test_flops.py) to keep this fast.
+MFLOPS = {row.id: row.paper_mflops for row, _ in flop_rows()}
+
+
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[list[dict[str, object]], object, str]:
+    out = tmp_path_factory.mktemp("bench")
+    uri = f"sqlite:///{out}/mlflow.db"
+    mp = pytest.MonkeyPatch()
+    mp.setenv("MMX_RUNS_DIR", str(out / "no-runs"))  # no checkpoint: the forced mix
+    rows = bench.run_bench(out, batches=(1, 4), rounds=2, min_run_time=1e-4, warmup=1, uri=uri, mflops=MFLOPS)
+    mp.undo()
+    return rows, out, uri
+
+
+def test_every_table3_row_at_each_batch_in_both_variants_plus_the_mixed_batch(quick_run) -> None:
+    rows, _, _ = quick_run
+    got = {(r["network"], r["route"], r["batch"], r["variant"]) for r in rows}
+    for variant in ("eager", "optimized"):
+        for row, _ in flop_rows():
+            route = "-" if row.route is None else ("lidar" if row.route == LIDAR else "camera")
+            assert {(row.id, route, 1, variant), (row.id, route, 4, variant)} <= got
+        assert ("mmen", "mixed", 4, variant) in got and ("mmen", "mixed", 1, variant) not in got
+    assert len(rows) == 2 * (2 * len(flop_rows()) + 1)
+
+
+def test_ratios_are_taken_against_baseline_at_the_same_batch_and_variant(quick_run) -> None:
+    rows, _, _ = quick_run
+    base = {(r["batch"], r["variant"]): r for r in rows if r["network"] == "baseline"}
+    for r in rows:
+        b = base[(r["batch"], r["variant"])]
+        assert r["speedup_vs_baseline"] == pytest.approx(b["median_ms"] / r["median_ms"], rel=1e-3)
+        assert r["throughput_sps"] == pytest.approx(1e3 * r["batch"] / r["median_ms"], rel=1e-3)
+        assert r["rounds"] == 2 and r["threads"] == 2
+    lidar = next(r for r in rows if r["network"] == "mmen_lidar")
+    assert lidar["flop_ratio_vs_baseline"] == pytest.approx(204.69 / 35.71, rel=1e-3)
+    # The forced mix is the paper's: 80% LiDAR, 20% cameras.
+    mixed = next(r for r in rows if r["route"] == "mixed")
+    assert mixed["flop_ratio_vs_baseline"] == pytest.approx(204.69 / (0.75 * 35.71 + 0.25 * 58.15), rel=1e-3)
+
+
+def test_tables_have_the_design_columns_first_and_say_where_the_mix_came_from(quick_run) -> None:
+    rows, out, _ = quick_run
+    with open(out / "bench.csv") as f:
+        read = list(csv.DictReader(f))
+    assert tuple(read[0])[: len(bench.COLUMNS)] == bench.COLUMNS
+    assert len(read) == len(rows)
+    md = (out / "bench.md").read_text()
+    assert "## eager" in md and "## optimized" in md
+    assert "no trained MMEN: random inputs, routes forced to the paper's mix" in md
+
+
+def test_runs_are_logged_to_the_bench_experiment_with_the_design_tags(quick_run) -> None:
+    rows, _, uri = quick_run
+    c = tracking.client(uri)
+    runs = c.search_runs([c.get_experiment_by_name(tracking.BENCH_EXPERIMENT).experiment_id], max_results=100)
+    assert len(runs) == 2 * (len(flop_rows()) + 1) and all(r.info.status == "FINISHED" for r in runs)
+    by = {(r.data.tags["mmx.network"], r.data.params["variant"]): r for r in runs}
+    lidar = by[("mmen_lidar", "optimized")]
+    assert lidar.data.tags["mmx.kind"] == "bench" and lidar.data.tags["mmx.stage"] == "s3"
+    assert {"mmx.profile", "mmx.seed", "mmx.dataset", "mlflow.source.git.commit"} <= set(lidar.data.tags)
+    want = next(r for r in rows if r["network"] == "mmen_lidar" and r["variant"] == "optimized" and r["batch"] == 1)
+    assert lidar.data.metrics["median_ms_b1"] == pytest.approx(want["median_ms"])
+    assert by[("mmen", "eager")].data.params["route"] == "mixed"
+
+
+def test_paper_route_mix_is_lidar_when_lidar_is_on_and_a_camera_in_case_2() -> None:
+    case, route = bench.paper_route_mix(20)
+    assert ((case == 2) == (route != LIDAR)).all()
+    assert route[case == 2].tolist() == [0, 1, 2, 0]  # the three cameras in turn
+    assert bench.route_fractions(route) == (0.8, pytest.approx(0.2))
+
+
+def test_mixed_batch_uses_a_trained_gate_when_it_mixes_and_forces_the_mix_when_it_does_not(
+        tmp_path, monkeypatch, tiny_dataset) -> None:
+    monkeypatch.setenv("MMX_RUNS_DIR", str(tmp_path / "runs"))
+    monkeypatch.setenv("MMX_DATA_DIR", str(tiny_dataset.parent))
+    prof = tiny_dataset.name
+    (tmp_path / "runs" / prof / "seed0").mkdir(parents=True)
+    net = create_network("mmen")
+    with torch.no_grad():
+        net.main_gate.fc.weight.zero_()
+        net.main_gate.fc.bias.copy_(torch.tensor([0.0, 5.0, 0.0, 0.0]))  # always the center camera
+    torch.save({"state_dict": net.state_dict(), "meta": {}}, tmp_path / "runs" / prof / "seed0" / "s3.pt")
+    mixed, _ = bench.mixed_batch(10, prof)
+    assert mixed.route is not None and mixed.route.unique().numel() > 1 and "routes forced" in mixed.source
+    assert mixed.cams.dtype == torch.uint8 and mixed.lidar.dtype == torch.float32 and len(mixed.lidar) == 10
+    # Case 2 (sample 1, 6) has its whole LiDAR off, as at evaluation.
+    assert (mixed.lidar[1] == 0).all() and (mixed.lidar[6] == 0).all()
+
+    # A gate that mixes (here: LiDAR unless the LiDAR is off, as the paper's) is used as it is.
+    real = torch.tensor([1 if i % 5 == 1 else LIDAR for i in range(10)])
+    monkeypatch.setattr(type(net), "forward_aux", lambda self, cams, lidar, route=None: {"route": real})
+    mixed, _ = bench.mixed_batch(10, prof)
+    assert mixed.route is None and mixed.source.startswith("trained MMEN") and "lidar 80%" in mixed.source

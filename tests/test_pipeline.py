@@ -1,0 +1,150 @@
+"""End to end on the tiny profile: data -> every stage -> evaluation -> tables and figures, via make.
+
+One matrix is built per test session (module fixture) in temporary folders, with its own
+MLflow store; the tests then read what it left behind, the way a user would.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+import pytest
+
+from mmx_bench.config import REPO_ROOT
+from mmx_bench.sensors import FAILURE_CASES
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path | str | dict]:
+    root = tmp_path_factory.mktemp("smoke")
+    env = {**os.environ, "MLFLOW_TRACKING_URI": f"sqlite:///{root}/mlflow.db", "MMX_RUNS_DIR": str(root / "runs"),
+           "MMX_DATA_DIR": str(root / "data"), "MMX_RESULTS_DIR": str(root / "results"), "MMX_THREADS": "1"}
+    t0 = time.time()
+    proc = subprocess.run(["make", "-j2", "smoke"], cwd=REPO_ROOT, env=env, capture_output=True, text=True,
+                          timeout=900)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    return {"root": root, "env": env, "log": proc.stdout, "seconds": time.time() - t0}
+
+
+def read_csv(path: Path) -> list[dict[str, str]]:
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def test_table2_has_every_network_and_case(smoke) -> None:
+    rows = read_csv(smoke["root"] / "results/tiny/table2.csv")
+    assert list(rows[0]) == ["case", "network", "mse_mean", "mse_std", "ci95_low", "ci95_high", "n_seeds"]
+    cells = {(r["case"], r["network"]) for r in rows}
+    want = {(c, n) for c in [*map(str, FAILURE_CASES), "avg"] for n in ("mmen", "baseline", "netgated",
+                                                                       "sensor_dropout")}
+    assert cells == want
+    for r in rows:
+        assert 0 <= float(r["mse_mean"]) < 4 and r["n_seeds"] == "1"
+    md = (smoke["root"] / "results/tiny/table2.md").read_text()
+    assert "Ours/BL/NG/SD" in md and "| Avg. |" in md and "missing" not in md
+    assert "\\begin{tabular}" in (smoke["root"] / "results/tiny/table2.tex").read_text()
+
+
+def test_table1_and_table3_are_filled(smoke) -> None:
+    t1 = read_csv(smoke["root"] / "results/tiny/table1.csv")
+    assert [r["case"] for r in t1] == [str(c) for c in FAILURE_CASES]
+    assert all(0 <= float(r["gate_acc_mean"]) <= 100 for r in t1)
+    t3 = read_csv(smoke["root"] / "results/tiny/table3.csv")
+    assert [r["network"] for r in t3][-2:] == ["mmen_lidar", "mmen_camera"] and len(t3) == 9
+    assert all(float(r["mflops"]) > 0 and r["mse_mean"] for r in t3)
+
+
+def test_figures_are_written(smoke) -> None:
+    for name in ("fig5_lidar_gating.png", "fig6_sensor_gates.png", "fig7_mmen.png"):
+        png = smoke["root"] / "results/tiny/figures" / name
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+
+
+def test_mlflow_holds_every_stage_with_the_design_tags(smoke) -> None:
+    from mmx_bench import tracking
+
+    c = tracking.client(smoke["env"]["MLFLOW_TRACKING_URI"])
+    runs = tracking.find_runs(c, "mmx-tiny", "tags.`mmx.kind` = 'train'")
+    nets = {r.data.tags["mmx.network"] for r in runs}
+    assert nets == {"s11", "lidar_gate", "lidar_gating", *(f"s21_case{c}" for c in FAILURE_CASES), "main_gate",
+                    "mmen", "lidar_only", "single_camera", "three_cameras", "baseline", "netgated", "sensor_dropout"}
+    assert len(runs) == 16  # one run per stage, none duplicated
+    by = {r.data.tags["mmx.network"]: r for r in runs}
+    assert by["mmen"].data.tags["mmx.stage"] == "s3" and by["baseline"].data.tags["mmx.stage"] == "end_to_end"
+    for r in runs:
+        assert {"mmx.profile", "mmx.seed", "mmx.dataset", "mlflow.source.git.commit"} <= set(r.data.tags)
+    m = by["mmen"].data.metrics
+    assert {f"test_mse_case{c}" for c in range(6)} | {"test_mse_avg", "val_mse", "flops_paper", "params"} <= set(m)
+    assert {f"select_case{c}_lidar" for c in FAILURE_CASES} <= set(m)
+    assert {f"gate_acc_case{c}" for c in FAILURE_CASES} <= set(by["main_gate"].data.metrics)
+    assert by["lidar_only"].data.params["train_cases"] == "0"
+    assert by["baseline"].data.params["train_cases"] == "1,2,3,4,5"
+    arts = {a.path for a in c.list_artifacts(by["mmen"].info.run_id)}
+    assert {"predictions_test.csv", "weights.pt", "figures"} <= arts
+
+
+def test_a_finished_matrix_is_not_rerun(smoke) -> None:
+    proc = subprocess.run(["make", "-n", "matrix", "PROFILE=tiny"], cwd=REPO_ROOT, env=smoke["env"],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0 and "mmx_bench train" not in proc.stdout, proc.stdout
+
+
+def test_tables_are_reproducible_from_mlflow(smoke) -> None:
+    path = smoke["root"] / "results/tiny/table2.csv"
+    before = path.read_bytes()
+    subprocess.run(["make", "table2", "PROFILE=tiny"], cwd=REPO_ROOT, env=smoke["env"], check=True,
+                   capture_output=True, timeout=120)
+    assert path.read_bytes() == before
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_ui_serves_the_runs_metrics_and_artifacts(smoke) -> None:
+    port = free_port()
+    proc = subprocess.Popen([sys.executable, "-m", "mmx_bench", "ui", "--port", str(port)], cwd=REPO_ROOT,
+                            env=smoke["env"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    base = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.time() + 60
+        while True:
+            try:
+                urllib.request.urlopen(f"{base}/health", timeout=2)
+                break
+            except OSError:
+                assert time.time() < deadline and proc.poll() is None, "the UI did not start"
+                time.sleep(0.5)
+
+        def api(path: str, body: dict | None = None) -> dict:
+            req = urllib.request.Request(f"{base}/api/2.0/mlflow/{path}", method="POST" if body else "GET",
+                                         data=json.dumps(body).encode() if body else None,
+                                         headers={"Content-Type": "application/json"})
+            return json.load(urllib.request.urlopen(req, timeout=10))
+
+        exp = api("experiments/get-by-name?experiment_name=mmx-tiny")["experiment"]
+        runs = api("runs/search", {"experiment_ids": [exp["experiment_id"]], "max_results": 100})["runs"]
+        assert len(runs) == 16
+        mmen = next(r for r in runs if {"key": "mmx.network", "value": "mmen"} in r["data"]["tags"])
+        assert any(m["key"] == "test_mse_avg" for m in mmen["data"]["metrics"])
+        files = api(f"artifacts/list?run_id={mmen['info']['run_id']}")["files"]
+        assert {"predictions_test.csv", "weights.pt"} <= {f["path"] for f in files}
+        got = urllib.request.urlopen(f"{base}/get-artifact?path=predictions_test.csv&run_uuid="
+                                     f"{mmen['info']['run_id']}", timeout=10).read()
+        assert got.startswith(b"index,case,cam_off,steer,pred")
+    finally:
+        proc.terminate()
+        out = proc.communicate(timeout=30)[0]
+    assert f"{base}/#/experiments/{exp['experiment_id']}/runs?workflowType=machine_learning" in out
