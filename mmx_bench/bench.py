@@ -136,7 +136,7 @@ def _mix_text(route: torch.Tensor) -> str:
 
 def route_fractions(route: torch.Tensor) -> tuple[float, float]:
     """(LiDAR, camera) fractions of a batch's routes."""
-    lidar = float((route == LIDAR).float().mean())
+    lidar = float((route == LIDAR).double().mean())
     return lidar, 1.0 - lidar
 
 
@@ -167,7 +167,7 @@ def build_cases(batches: tuple[int, ...], variants: tuple[str, ...], mixed: Mixe
                     fn = _call(net, cams, lidar, torch.full((b,), row.route, dtype=torch.long))
                     route = "lidar" if row.route == LIDAR else "camera"
                 cases.append(Case(row.id, route, b, variant, spec.stage, fn, mflops[row.id]))
-        if variant in main_variants:
+        if variant in main_variants and max(batches) > 1:
             # The mixed batch: large batches only (at batch 1 every sample takes one route).
             net = prepare(mixed_net)
             route = mixed.route if mixed.route is not None else _routes(mixed_net, mixed)

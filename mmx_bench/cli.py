@@ -123,7 +123,7 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         rc = args.func(args)
-    except (ConfigError, TrackingError, StageError, IncompleteTable, ValueError) as e:
+    except (ConfigError, TrackingError, StageError, IncompleteTable, ValueError, FloatingPointError) as e:
         print(f"mmx-bench: error: {e}", file=sys.stderr)
         return 2
     return int(rc or 0)

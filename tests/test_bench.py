@@ -43,8 +43,9 @@ def test_ratios_are_taken_against_baseline_at_the_same_batch_and_variant(quick_r
     base = {(r["batch"], r["variant"]): r for r in rows if r["network"] == "baseline"}
     for r in rows:
         b = base[(r["batch"], r["variant"])]
-        assert r["speedup_vs_baseline"] == pytest.approx(b["median_ms"] / r["median_ms"], rel=1e-3)
-        assert r["throughput_sps"] == pytest.approx(1e3 * r["batch"] / r["median_ms"], rel=1e-3)
+        # Both sides are rounded in the table (4 decimals for times and ratios, 2 for samples/s).
+        assert r["speedup_vs_baseline"] == pytest.approx(b["median_ms"] / r["median_ms"], rel=1e-3, abs=1e-3)
+        assert r["throughput_sps"] == pytest.approx(1e3 * r["batch"] / r["median_ms"], rel=1e-3, abs=0.01)
         assert r["rounds"] == 2 and r["threads"] == 2
     lidar = next(r for r in rows if r["network"] == "mmen_lidar")
     assert lidar["flop_ratio_vs_baseline"] == pytest.approx(204.69 / 35.71, rel=1e-3)

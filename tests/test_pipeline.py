@@ -148,3 +148,87 @@ def test_ui_serves_the_runs_metrics_and_artifacts(smoke) -> None:
         proc.terminate()
         out = proc.communicate(timeout=30)[0]
     assert f"{base}/#/experiments/{exp['experiment_id']}/runs?workflowType=machine_learning" in out
+
+
+def test_ddp_on_two_cpu_processes_trains_one_run(smoke) -> None:
+    """The paper profile's multi-GPU path, checked on CPU: DDP with 2 gloo processes, one MLflow run."""
+    from mmx_bench import tracking
+
+    data = smoke["root"] / "data" / "tiny"
+    proc = subprocess.run([sys.executable, "-m", "mmx_bench", "train", "lidar_only", "--profile", "tiny-ddp",
+                           "--data", str(data)], cwd=REPO_ROOT, env=smoke["env"], capture_output=True, text=True,
+                          timeout=300)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    assert "MEMBER: 2/2" in proc.stdout + proc.stderr
+    c = tracking.client(smoke["env"]["MLFLOW_TRACKING_URI"])
+    runs = tracking.find_runs(c, "mmx-tiny-ddp", "", ("FINISHED", "RUNNING", "FAILED", "KILLED"))
+    assert [(r.info.status, r.data.params["train.strategy"]) for r in runs] == [("FINISHED", "ddp")]
+    assert (smoke["root"] / "runs" / "tiny-ddp-tiny" / "seed0" / "lidar_only.pt").is_file()
+
+
+def run_stage_cmd(smoke, stage: str, runs: Path, extra_env: dict[str, str] | None = None,
+                  profile: str = "tiny") -> subprocess.CompletedProcess:
+    env = {**smoke["env"], "MMX_RUNS_DIR": str(runs), **(extra_env or {})}
+    return subprocess.run([sys.executable, "-m", "mmx_bench", "train", stage, "--profile", profile], cwd=REPO_ROOT,
+                          env=env, capture_output=True, text=True, timeout=300)
+
+
+def test_kill_9_then_rerun_resumes_the_same_run_and_matches_an_uninterrupted_one(smoke, tmp_path) -> None:
+    from mmx_bench import tracking
+
+    killed = run_stage_cmd(smoke, "s11", tmp_path / "runs", {"MMX_FAULT": "kill@5"})  # epoch 2 of 2
+    assert killed.returncode == -9
+    work = tmp_path / "runs" / "tiny" / "seed0" / "s11"
+    run_id = (work / "mlflow_run_id").read_text()
+    assert (work / "checkpoints" / "last.ckpt").is_file() and not (work.parent / "s11.pt").exists()
+    c = tracking.client(smoke["env"]["MLFLOW_TRACKING_URI"])
+    assert c.get_run(run_id).info.status == "RUNNING"  # a killed run never reaches a table (FINISHED only)
+
+    resumed = run_stage_cmd(smoke, "s11", tmp_path / "runs")
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    assert f"resuming MLflow run {run_id}" in resumed.stdout
+    assert c.get_run(run_id).info.status == "FINISHED"
+    ours = [r for r in tracking.find_runs(c, "mmx-tiny", "tags.`mmx.network` = 's11'", ("FINISHED", "RUNNING"))
+            if r.info.run_id == run_id]
+    assert len(ours) == 1
+    # The uninterrupted s11 of the matrix (same seed, data and threads) gave the same numbers.
+    matrix_run = torch_load_meta(smoke["root"] / "runs" / "tiny" / "seed0" / "s11.pt")["run_id"]
+    a, b = c.get_run(run_id).data.metrics, c.get_run(matrix_run).data.metrics
+    assert a["test_mse_case0"] == b["test_mse_case0"] and a["val_mse"] == b["val_mse"]
+
+
+def torch_load_meta(path: Path) -> dict:
+    import torch
+
+    return torch.load(path, map_location="cpu", weights_only=True)["meta"]
+
+
+def test_a_failing_stage_is_marked_failed_and_not_tabled(smoke, tmp_path) -> None:
+    from mmx_bench import tracking
+
+    failed = run_stage_cmd(smoke, "three_cameras", tmp_path / "runs", {"MMX_FAULT": "raise@1"})
+    assert failed.returncode != 0 and "injected failure at step 1" in failed.stderr
+    run_id = (tmp_path / "runs" / "tiny" / "seed0" / "three_cameras" / "mlflow_run_id").read_text()
+    c = tracking.client(smoke["env"]["MLFLOW_TRACKING_URI"])
+    assert c.get_run(run_id).info.status == "FAILED"
+    subprocess.run(["make", "table3", "PROFILE=tiny"], cwd=REPO_ROOT, env=smoke["env"], check=True,
+                   capture_output=True, timeout=120)
+    matrix_run = torch_load_meta(smoke["root"] / "runs" / "tiny" / "seed0" / "three_cameras.pt")["run_id"]
+    row = next(r for r in read_csv(smoke["root"] / "results/tiny/table3.csv") if r["network"] == "three_cameras")
+    assert float(row["mse_mean"]) == pytest.approx(c.get_run(matrix_run).data.metrics["test_mse_case0"], rel=1e-5)
+
+
+@pytest.mark.parametrize(("env", "args", "msg"), [
+    ({"MLFLOW_TRACKING_URI": "http://127.0.0.1:9"}, ["s11"], "MLFLOW_TRACKING_URI=http://127.0.0.1:9: unreachable"),
+    ({}, ["s11", "--profile", "nope"], "unknown PROFILE 'nope'"),
+    ({}, ["s99"], "unknown stage 's99'"),
+    ({}, ["s11", "--data", "/nonexistent/ds"], "/nonexistent/ds"),
+])
+def test_bad_input_is_refused_in_one_line_before_any_work(smoke, tmp_path, env, args, msg) -> None:
+    runs = tmp_path / "runs"
+    proc = subprocess.run([sys.executable, "-m", "mmx_bench", "train", *args, *(["--profile", "tiny"]
+                          if "--profile" not in args else [])], cwd=REPO_ROOT, timeout=120, capture_output=True,
+                          text=True, env={**smoke["env"], "MMX_RUNS_DIR": str(runs), **env})
+    assert proc.returncode == 2 and msg in proc.stderr and "Traceback" not in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
+    assert not runs.exists()  # nothing written

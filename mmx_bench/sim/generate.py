@@ -1,10 +1,11 @@
 """Simulate a whole dataset: maps per split, the expert's drive, both sensors, on disk.
 
-Work is cut into chunks of at most :data:`CHUNK` frames of one map. A chunk rebuilds
-its map and re-drives it (cheap, deterministic from the map's seed) and renders
-only its frames with its own seed, so the bytes depend on (cfg, chunk layout) only,
-never on the number of workers. Workers write straight into the output's memory
-maps; the writer hashes and renames the folder into place when all chunks are done.
+Work is cut into chunks of at most :data:`CHUNK` frames of one map. A work item is
+one map's chunks: it builds the map and drives it once (deterministic from the map's
+seed) and renders each chunk with the chunk's own seed, so the bytes depend on (cfg,
+chunk layout) only, never on the number of workers. Items go out largest first so
+both workers stay busy to the end. Workers write straight into the output's .npy
+files; the writer hashes and renames the folder into place when all items are done.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import multiprocessing as mp
 import os
 import sys
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -23,11 +25,11 @@ from tqdm import tqdm
 from mmx_bench import sensors
 from mmx_bench.config import DataConfig
 from mmx_bench.data.format import SPLITS, DatasetError, DatasetWriter, open_dataset
-from mmx_bench.sim.driver import drive
+from mmx_bench.sim.driver import Drive, drive
 from mmx_bench.sim.render import Renderer, geometry
 from mmx_bench.sim.world import make_style, make_world
 
-SIM_VERSION = 1  # bump when the simulator's output changes for the same config
+SIM_VERSION = 2  # bump when the simulator's output changes for the same config
 CHUNK = 128  # frames per work item
 _SPLIT_CODE = {"train": 1, "val": 2, "test": 3}
 
@@ -76,13 +78,28 @@ def route_length(frames: int) -> float:
     return float(np.clip(frames * 0.2, 40.0, 250.0))
 
 
-def render_chunk(cfg: DataConfig, ch: Chunk) -> dict[str, np.ndarray]:
-    """The arrays of one chunk (every field of the format)."""
+def render_chunks(cfg: DataConfig, chunks: list[Chunk]) -> Iterator[tuple[Chunk, dict[str, np.ndarray]]]:
+    """The arrays (every field of the format) of chunks of one map, in order."""
+    ch = chunks[0]
+    assert all((c.split, c.map_index) == (ch.split, ch.map_index) for c in chunks), "one map per call"
     style = make_style(_seed(cfg, 0))  # one building style per dataset seed
     key = (_SPLIT_CODE[ch.split], ch.map_index)
     world = make_world(_seed(cfg, *key, 1), style, route_length(ch.map_frames))
-    rec = drive(world, ch.first + ch.n, _seed(cfg, *key, 2))  # a prefix of the map's whole drive
-    r = Renderer(world, _seed(cfg, *key, 3, ch.first))
+    rec = drive(world, max(c.first + c.n for c in chunks), _seed(cfg, *key, 2))  # a prefix of the whole drive
+    r = Renderer(world, _seed(cfg, *key, 3, ch.first))  # the per-map work (textures, falloffs) once
+    for i, ch in enumerate(chunks):
+        if i:
+            r.reseed(_seed(cfg, *key, 3, ch.first))  # each chunk its own noise, as if rendered alone
+        yield ch, _render(r, rec, ch)
+
+
+def render_chunk(cfg: DataConfig, ch: Chunk) -> dict[str, np.ndarray]:
+    """The arrays of one chunk (every field of the format)."""
+    return next(render_chunks(cfg, [ch]))[1]
+
+
+def _render(r: Renderer, rec: Drive, ch: Chunk) -> dict[str, np.ndarray]:
+    """Both sensors at the chunk's poses, and the rest of the format's fields."""
     poses = rec.pose[ch.first : ch.first + ch.n]
     cams = np.empty((ch.n, *sensors.CAMS_SHAPE), dtype=np.uint8)
     lidar = np.empty((ch.n, *sensors.LIDAR_SHAPE), dtype=np.float16)
@@ -98,19 +115,23 @@ def render_chunk(cfg: DataConfig, ch: Chunk) -> dict[str, np.ndarray]:
     }
 
 
-def _work(args: tuple[DataConfig, Chunk, str]) -> int:
-    cfg, ch, tmp = args
-    arrays = render_chunk(cfg, ch)
+def _work(args: tuple[DataConfig, list[Chunk], str]) -> int:
+    cfg, chunks, tmp = args
+    for ch, arrays in render_chunks(cfg, chunks):
+        _write(Path(tmp), ch, arrays)
+    return sum(ch.n for ch in chunks)
+
+
+def _write(tmp: Path, ch: Chunk, arrays: dict[str, np.ndarray]) -> None:
     for field, value in arrays.items():
         # plain positioned writes into the .npy files: cheaper than faulting in and syncing a memory map
-        with open(Path(tmp) / ch.split / f"{field}.npy", "r+b") as f:
+        with open(tmp / ch.split / f"{field}.npy", "r+b") as f:
             major, _ = np.lib.format.read_magic(f)
             shape, _, dtype = (np.lib.format.read_array_header_1_0 if major == 1 else
                                np.lib.format.read_array_header_2_0)(f)
             value = np.ascontiguousarray(value, dtype=dtype)
             assert value.shape[1:] == tuple(shape[1:]) and ch.offset + ch.n <= shape[0], (field, value.shape, shape)
             os.pwrite(f.fileno(), memoryview(value.reshape(-1)).cast("B"), f.tell() + ch.offset * value[0].nbytes)
-    return ch.n
 
 
 def source_of(cfg: DataConfig) -> dict:
@@ -140,7 +161,11 @@ def simulate_dataset(out: Path, cfg: DataConfig, workers: int = 2, progress: boo
     maps = {s: sorted({c.map_id for c in chunks if c.split == s}) for s in SPLITS}
     t0 = time.perf_counter()
     with DatasetWriter(out, sizes, geometry, {"source": source, "maps": maps}, overwrite=overwrite) as w:
-        jobs = [(cfg, c, str(w.tmp)) for c in chunks]
+        by_map: dict[int, list[Chunk]] = {}
+        for c in chunks:
+            by_map.setdefault(c.map_id, []).append(c)
+        items = sorted(by_map.values(), key=lambda cs: -sum(c.n for c in cs))  # largest first (stable)
+        jobs = [(cfg, cs, str(w.tmp)) for cs in items]
         bar = tqdm(total=sum(sizes.values()), unit="frame", desc=f"simulate {out.name}", disable=not progress,
                    file=sys.stderr)
         if workers <= 1:

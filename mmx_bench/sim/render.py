@@ -256,13 +256,18 @@ class Renderer:
     """Renders one map's frames; holds what is fixed per map (noise bank, falloffs)."""
 
     def __init__(self, w: World, rng: np.random.Generator, n_noise: int = 12) -> None:
-        self.w, self.rng = w, rng
-        self.noise = rng.standard_normal((n_noise, sensors.CAM_H, 3 * sensors.CAM_W), dtype=F32)
-        self.noise *= 3.0
+        self.w, self.n_noise = w, n_noise
+        self.reseed(rng)
         yy, xx = np.meshgrid(np.linspace(-1, 1, sensors.CAM_H), np.linspace(-1, 1, sensors.CAM_W), indexing="ij")
         self.vignette = np.tile(1.0 - 0.18 * (xx**2 + 0.6 * yy**2), 3).astype(F32)  # [H, 3W]
         self.cam_falloff = _fc_falloff(w, CAM_DIRS.reshape(-1, 2), CAM_RISE, CAM_HEIGHT)
         self.tex = np.ascontiguousarray((w.tex_rgb * w.tint).T)  # [3, T] planar, tinted by the map's light
+
+    def reseed(self, rng: np.random.Generator) -> None:
+        """Start a new chunk of frames: its own noise stream and camera noise bank (the rest is per map)."""
+        self.rng = rng
+        self.noise = rng.standard_normal((self.n_noise, sensors.CAM_H, 3 * sensors.CAM_W), dtype=F32)
+        self.noise *= 3.0
 
     def frame(self, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Both sensors at a rig pose (x, y, yaw): cameras, then LiDAR (see :meth:`cameras`, :meth:`lidar`)."""

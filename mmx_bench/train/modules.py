@@ -134,7 +134,8 @@ class StageModule(L.LightningModule):
             raise FloatingPointError(f"non-finite training loss at epoch {self.current_epoch}, step {self.global_step} "
                                      f"(batch indices {batch['index'][:8].tolist()}...): check the data with "
                                      "`mmx-bench data validate`")
-        self.log("train_loss", loss, prog_bar=True, on_step=True, on_epoch=True, batch_size=batch["steer"].shape[0])
+        self.log("train_loss", loss, prog_bar=True, on_step=True, on_epoch=True, sync_dist=True,
+                 batch_size=batch["steer"].shape[0])
         return loss
 
     def on_validation_epoch_start(self) -> None:

@@ -31,3 +31,26 @@ class EpochPrinter(L.Callback):
         parts = [f"{k} {float(m[k]):.4f}" for k in ("train_loss", "val_loss") if k in m]
         print(f"[{self.stage} seed {self.seed}] epoch {trainer.current_epoch + 1}/{trainer.max_epochs} "
               f"{' '.join(parts)} ({fmt_s(elapsed)} elapsed, ETA {fmt_s(eta)})", flush=True)
+
+
+class FaultInjection(L.Callback):
+    """For the reliability tests: ``MMX_FAULT=kill@N`` SIGKILLs the process, ``raise@N`` raises, at global step N.
+
+    Only added to the Trainer when ``MMX_FAULT`` is set.
+    """
+
+    def __init__(self, spec: str) -> None:
+        kind, _, step = spec.partition("@")
+        if kind not in ("kill", "raise") or not step.isdigit():
+            raise ValueError(f"MMX_FAULT={spec!r}: expected kill@STEP or raise@STEP")
+        self.kind, self.step = kind, int(step)
+
+    def on_train_batch_start(self, trainer: L.Trainer, pl_module: L.LightningModule, batch: object,
+                             batch_idx: int) -> None:
+        if trainer.global_step == self.step:
+            if self.kind == "kill":
+                import os
+                import signal
+
+                os.kill(os.getpid(), signal.SIGKILL)
+            raise RuntimeError(f"MMX_FAULT: injected failure at step {self.step}")

@@ -318,10 +318,11 @@ def run_stage(stage: str, profile_name: str, seed: int, data_dir: Path | None = 
     import lightning as L
     from lightning.pytorch.callbacks import ModelCheckpoint
     from lightning.pytorch.loggers import MLFlowLogger
+    from lightning.pytorch.utilities import rank_zero_only
 
     from mmx_bench.data.format import open_dataset
     from mmx_bench.data.module import DriveDataModule
-    from mmx_bench.train.progress import EpochPrinter
+    from mmx_bench.train.progress import EpochPrinter, FaultInjection
 
     quiet_lightning()
     # Everything that can be refused is checked before any long work.
@@ -342,6 +343,7 @@ def run_stage(stage: str, profile_name: str, seed: int, data_dir: Path | None = 
     for need in cfg.needs:
         load_final(paths.final(need), fp, build_net(load_stage(need)))
 
+    t0 = time.time()
     L.seed_everything(seed, workers=True, verbose=False)
     rt = Runtime.of(profile)
     net = build_net(cfg)  # initialised after seeding
@@ -358,33 +360,41 @@ def run_stage(stage: str, profile_name: str, seed: int, data_dir: Path | None = 
 
     work = paths.workdir(stage)
     work.mkdir(parents=True, exist_ok=True)
-    c = tracking.client(uri)
-    exp_name = tracking.experiment_name(profile_name)
-    exp_id = tracking.experiment_id(c, exp_name)
-    tags = tracking.run_tags("train", stage if is_mmen_stage(stage) else "end_to_end", run_network_id(stage, cfg),
-                             tag, seed, fp)
-    run_id = resume_run_id(c, work)
-    if run_id is None:
-        run_id = c.create_run(exp_id, run_name=f"{stage}-seed{seed}", tags=tags).info.run_id
-        atomic_write_text(work / "mlflow_run_id", run_id)
-    else:
-        c.update_run(run_id, status="RUNNING")
-        print(f"[{stage} seed {seed}] resuming MLflow run {run_id}")
-    logger = MLFlowLogger(experiment_name=exp_name, tracking_uri=uri, run_id=run_id, log_model=False)
+    # Only rank 0 talks to MLflow and evaluates; DDP's other ranks train and leave (Lightning logs on rank 0).
+    rank0 = rank_zero_only.rank == 0
+    c = tracking.client(uri) if rank0 else None
+    run_id = None
+    if rank0:
+        exp_name = tracking.experiment_name(profile_name)
+        exp_id = tracking.experiment_id(c, exp_name)
+        tags = tracking.run_tags("train", stage if is_mmen_stage(stage) else "end_to_end",
+                                 run_network_id(stage, cfg), tag, seed, fp)
+        run_id = resume_run_id(c, work)
+        if run_id is None:
+            run_id = c.create_run(exp_id, run_name=f"{stage}-seed{seed}", tags=tags).info.run_id
+            atomic_write_text(work / "mlflow_run_id", run_id)
+        else:
+            c.update_run(run_id, status="RUNNING")
+            print(f"[{stage} seed {seed}] resuming MLflow run {run_id}")
+    logger = MLFlowLogger(experiment_name=exp_name, tracking_uri=uri, run_id=run_id, log_model=False) if rank0 \
+        else False
     params = {"stage": stage, "train_cases": ",".join(map(str, cfg.cases)), "epochs": epochs, "samples_per_bin": k,
               "data_dir": str(data_path), **{f"cfg.{a}": v for a, v in asdict(cfg).items()},
               **{f"train.{a}": v for a, v in asdict(tp).items()}}
     try:
-        existing = c.get_run(run_id).data.params
-        c.log_batch(run_id, params=[_param(a, v) for a, v in params.items() if a not in existing])
+        if rank0:
+            existing = c.get_run(run_id).data.params
+            c.log_batch(run_id, params=[_param(a, v) for a, v in params.items() if a not in existing])
         ckpt_cb = ModelCheckpoint(dirpath=work / "checkpoints", filename="best", monitor="val_loss", mode="min",
                                   save_last=True)
-        trainer = L.Trainer(max_epochs=epochs, logger=logger, callbacks=[ckpt_cb, EpochPrinter(stage, seed)],
+        callbacks = [ckpt_cb, EpochPrinter(stage, seed)]
+        if os.environ.get("MMX_FAULT"):
+            callbacks.append(FaultInjection(os.environ["MMX_FAULT"]))
+        trainer = L.Trainer(max_epochs=epochs, logger=logger, callbacks=callbacks,
                             deterministic=True, num_sanity_val_steps=0, enable_model_summary=False,
                             enable_progress_bar=sys.stderr.isatty(), default_root_dir=work, log_every_n_steps=5,
-                            reload_dataloaders_every_n_epochs=1, **trainer_kwargs(profile))
+                            **trainer_kwargs(profile))
         last = work / "checkpoints" / "last.ckpt"
-        t0 = time.time()
         trainer.fit(module, datamodule=dm, ckpt_path=str(last) if last.is_file() else None)
         if trainer.global_rank != 0:
             return final
@@ -410,7 +420,8 @@ def run_stage(stage: str, profile_name: str, seed: int, data_dir: Path | None = 
         c.set_terminated(run_id, "FINISHED")
         os.replace(weights, final)  # last: the make target exists only for a finished, recorded stage
     except BaseException:
-        c.set_terminated(run_id, "FAILED")
+        if rank0:
+            c.set_terminated(run_id, "FAILED")
         raise
     summary = ", ".join(f"{a} {v:.4g}" for a, v in metrics.items() if a.startswith(("test_mse", "gate_acc")))
     print(f"[{stage} seed {seed}] done in {metrics['wall_time_s']:.0f}s: {summary}", flush=True)

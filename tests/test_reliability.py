@@ -1,0 +1,83 @@
+"""Refusals and atomic writes: stale checkpoints, missing table cells, bad tracking URIs, disk full."""
+
+import errno
+import os
+
+import pytest
+import torch
+
+from mmx_bench import io as mio
+from mmx_bench import tracking
+from mmx_bench.report import tables
+from mmx_bench.train import stages
+from mmx_bench.train.progress import FaultInjection
+
+
+def test_checkpoint_from_another_dataset_or_network_version_is_refused(tmp_path) -> None:
+    net = stages.build_net(stages.load_stage("lidar_only"))
+    path = tmp_path / "lidar_only.pt"
+    stages.save_final(path, net, {"dataset": "fpA", "arch": stages.arch_id(net), "network": "lidar_only"})
+    assert stages.load_final(path, "fpA", net)["meta"]["dataset"] == "fpA"
+    with pytest.raises(stages.StageError, match="made from dataset fpA, this run uses fpB"):
+        stages.load_final(path, "fpB", net)
+    other = stages.build_net(stages.load_stage("single_camera"))
+    with pytest.raises(stages.StageError, match="made by another version of network 'lidar_only'"):
+        stages.load_final(path, "fpA", other)
+    with pytest.raises(stages.StageError, match="missing; run its stage first"):
+        stages.load_final(tmp_path / "nope.pt", "fpA")
+
+
+def test_disk_full_while_writing_keeps_the_previous_file(tmp_path, monkeypatch) -> None:
+    path = tmp_path / "s3.pt"
+    mio.atomic_write_bytes(path, b"previous checkpoint")
+
+    def full(fd: int) -> None:
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(os, "fsync", full)
+    with pytest.raises(OSError, match="No space left"):
+        mio.atomic_write_bytes(path, b"x" * 1000)
+    assert path.read_bytes() == b"previous checkpoint"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["s3.pt"]  # no temp file left behind
+
+
+def test_lightning_checkpoint_writes_are_atomic_too(tmp_path, monkeypatch) -> None:
+    from lightning.fabric.utilities import cloud_io
+
+    path = tmp_path / "last.ckpt"
+    cloud_io._atomic_save({"epoch": 1}, path)
+
+    def full(self, data):  # the disk fills up in the middle of the write
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    import fsspec.implementations.local as local
+
+    monkeypatch.setattr(local.LocalFileOpener, "write", full)
+    with pytest.raises(OSError):
+        cloud_io._atomic_save({"epoch": 2}, path)
+    assert torch.load(path, weights_only=True) == {"epoch": 1}
+
+
+def test_table_with_missing_cells_is_marked_and_fails(tmp_path) -> None:
+    idx = tables.RunIndex()
+    with pytest.raises(tables.IncompleteTable, match=r"24 cells have no finished run.*mmen/case1"):
+        tables.table2(idx, tmp_path, "tiny", "fp")
+    assert "**Incomplete:**" in (tmp_path / "table2.md").read_text()
+    assert "nan" not in (tmp_path / "table2.csv").read_text()
+
+
+@pytest.mark.parametrize(("uri", "msg"), [
+    ("http://127.0.0.1:9", "unreachable"),
+    ("file:///tmp/mlruns", "a file store"),
+    ("./mlruns", "a file store"),
+    ("sqlite:////nonexistent-dir/mlflow.db", "does not exist or is not writable"),
+])
+def test_unusable_tracking_uris_are_refused(uri: str, msg: str) -> None:
+    with pytest.raises(tracking.TrackingError, match=msg):
+        tracking.check_tracking_uri(uri, timeout_s=2)
+
+
+def test_fault_injection_spec_is_checked() -> None:
+    assert FaultInjection("kill@3").step == 3
+    with pytest.raises(ValueError, match="expected kill@STEP or raise@STEP"):
+        FaultInjection("boom")
