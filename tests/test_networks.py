@@ -146,3 +146,14 @@ def test_sensor_dropout_rescales_kept_blocks() -> None:
     full, dropped = seen[0].view(4, 512), seen[1].view(4, 512)
     torch.testing.assert_close(dropped[0], 2 * full[0])
     assert (dropped[1:3] == 0).all()
+
+
+@pytest.mark.parametrize("nid", list_networks())
+def test_bf16_autocast_forward_works_on_a_mixed_batch(nid: str) -> None:
+    """The cpu and paper profiles train and evaluate under bf16 autocast."""
+    net = create_network(nid).eval()
+    cams, lidar = batch(6)
+    kwargs = {"route": torch.tensor([3, 0, 3, 1, 2, 3])} if nid == "mmen" else {}
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        out = net.forward_aux(cams, lidar, **kwargs)
+    assert out["steer"].shape == (6,) and torch.isfinite(out["steer"].float()).all()

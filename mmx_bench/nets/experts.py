@@ -138,8 +138,9 @@ class MMEN(SteeringNet):
                 feat, g = self._branch(r, cams, lidar, idx)
                 parts.append(feat)
                 if g is not None:
-                    g_l = g_l.index_copy(0, idx, g)
-            v = lidar.new_empty(b, FEAT + 1).index_copy_(0, order, torch.cat(parts))
+                    g_l = g_l.index_copy(0, idx, g.to(g_l.dtype))
+            feats = torch.cat(parts)  # under autocast the experts' dtype, not the input's
+            v = feats.new_empty(b, FEAT + 1).index_copy_(0, order, feats)
         onehot = nn.functional.one_hot(route, N_SENSORS).to(v.dtype)
         steer = self.head(torch.cat([v, onehot], 1))
         return {"steer": steer, "route": route, "gate_logits": gate_logits, "g_l": g_l}
