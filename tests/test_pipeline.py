@@ -232,3 +232,25 @@ def test_bad_input_is_refused_in_one_line_before_any_work(smoke, tmp_path, env, 
     assert proc.returncode == 2 and msg in proc.stderr and "Traceback" not in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1
     assert not runs.exists()  # nothing written
+
+
+def test_nan_in_the_data_stops_training_with_one_line_naming_the_samples(smoke, tmp_path) -> None:
+    import shutil
+
+    import numpy as np
+
+    ds = tmp_path / "nan_ds"
+    shutil.copytree(smoke["root"] / "data" / "tiny", ds)
+    lidar = np.load(ds / "train" / "lidar.npy", mmap_mode="r+")
+    lidar[:, 0, 8, 200] = np.nan  # every training sample: the first batch meets it
+    lidar.flush()
+    del lidar
+    proc = subprocess.run([sys.executable, "-m", "mmx_bench", "train", "lidar_only", "--profile", "tiny", "--data",
+                           str(ds)], cwd=REPO_ROOT, env={**smoke["env"], "MMX_RUNS_DIR": str(tmp_path / "runs")},
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 2
+    assert "non-finite training loss at epoch 0, step 0" in proc.stderr and "data validate" in proc.stderr
+    assert "Traceback" not in proc.stderr
+    val = subprocess.run([sys.executable, "-m", "mmx_bench", "data", "validate", str(ds)], cwd=REPO_ROOT,
+                         capture_output=True, text=True, timeout=120)
+    assert val.returncode == 1 and "lidar.npy" in val.stdout + val.stderr and "NaN" in val.stdout + val.stderr

@@ -24,3 +24,53 @@ def test_matrix_rules_are_in_sync_with_the_stage_files() -> None:
 def test_s3_needs_s13_s21_case2_and_s22() -> None:
     rules = matrix.rules()
     assert "$(RUNS)/seed%/s3.pt: $(RUNS)/seed%/s13.pt $(RUNS)/seed%/s21_case2.pt $(RUNS)/seed%/s22.pt" in rules
+
+
+class FakeRun:
+    """Just enough of an MLflow run for the table builders."""
+
+    def __init__(self, network: str, seed: int, metrics: dict[str, float]) -> None:
+        from types import SimpleNamespace
+
+        tags = {"mmx.network": network, "mmx.seed": str(seed), "mlflow.source.git.commit": "abc123"}
+        self.data = SimpleNamespace(metrics=metrics, tags=tags)
+
+
+def three_seed_index():
+    from mmx_bench.report.tables import TABLE2_NETWORKS, RunIndex
+
+    idx = RunIndex()
+    for s in (0, 1, 2):
+        for k, net in enumerate(TABLE2_NETWORKS):
+            m = {f"test_mse_case{c}": 0.02 + 0.01 * k + 0.001 * s + 0.0001 * c for c in range(1, 6)}
+            m["test_mse_avg"] = sum(m.values()) / 5
+            idx.runs[(net, s)] = FakeRun(net, s, m)
+    return idx
+
+
+def test_table2_with_three_seeds_reports_mean_std_interval_and_paired_differences(tmp_path) -> None:
+    import csv
+
+    from mmx_bench.report import tables
+
+    tables.table2(three_seed_index(), tmp_path, "cpu", "fp")
+    rows = {(r["case"], r["network"]): r for r in csv.DictReader(open(tmp_path / "table2.csv"))}
+    r = rows[("1", "mmen")]
+    assert float(r["mse_mean"]) == pytest.approx(0.0211) and float(r["mse_std"]) == pytest.approx(0.001)
+    assert float(r["ci95_low"]) == pytest.approx(0.0211 - 4.303 * 0.001 / math.sqrt(3), rel=1e-4)
+    assert r["n_seeds"] == "3"
+    md = (tmp_path / "table2.md").read_text()
+    assert "0.021 ± 0.001 / 0.031 ± 0.001 / 0.041 ± 0.001 / 0.051 ± 0.001" in md
+    # MMEN is 0.01 better than BL on every seed: the paired difference is exact, its interval is a point.
+    assert "| Ours - BL | 1 | -0.0100 | [-0.0100, -0.0100] | 3 |" in md
+
+
+def test_table1_and_table3_missing_cells_name_what_is_missing(tmp_path) -> None:
+    from mmx_bench.report import tables
+
+    idx = three_seed_index()
+    with pytest.raises(tables.IncompleteTable, match="main_gate/case1"):
+        tables.table1(idx, tmp_path, "cpu", "fp")
+    with pytest.raises(tables.IncompleteTable, match="lidar_only"):
+        tables.table3(idx, tmp_path, "cpu", "fp")
+    assert "missing" in (tmp_path / "table3.md").read_text()

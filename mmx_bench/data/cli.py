@@ -1,0 +1,102 @@
+"""``mmx-bench data simulate | validate | show | import-bag | import-pcap``."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from mmx_bench.config import DataConfig, data_root, load_profile
+
+
+def _simulate(args: argparse.Namespace) -> int:
+    from mmx_bench.sim.generate import simulate_dataset
+
+    cfg = load_profile(args.profile).data if args.profile else DataConfig()
+    for key in ("train", "val", "test", "seed", "maps_train", "maps_val", "maps_test"):
+        if getattr(args, key) is not None:
+            setattr(cfg, key, getattr(args, key))
+    out = Path(args.out) if args.out else data_root() / (args.profile or "custom")
+    path = simulate_dataset(out, cfg, workers=args.workers, progress=not args.quiet, overwrite=args.overwrite)
+    print(path)
+    return 0
+
+
+def _validate(args: argparse.Namespace) -> int:
+    from mmx_bench.data.format import validate_dataset
+    from mmx_bench.data.module import bin_counts
+
+    ds = validate_dataset(args.path)
+    sizes = ", ".join(f"{s} {len(ds.split(s))}" for s in ds.splits)
+    bins = "/".join(str(c) for c in bin_counts(ds.split("train").steer)) if "train" in ds.splits else "-"
+    print(f"ok: {ds.path} format {ds.manifest['format_version']}, {sizes}; train steering bins {bins}; "
+          f"max_range_m {ds.max_range_m:g}; fingerprint {ds.fingerprint[:16]}")
+    return 0
+
+
+def _show(args: argparse.Namespace) -> int:
+    from mmx_bench.data.format import open_dataset
+    from mmx_bench.data.show import histogram, montage
+
+    ds = open_dataset(args.path)
+    out = Path(args.out) if args.out else ds.path / "figures"
+    for p in (montage(ds, args.split, out / f"montage_{args.split}.png", args.frames),
+              histogram(ds, out / "steering_histogram.png")):
+        print(p)
+    return 0
+
+
+def _run(fn):
+    """One-line errors and exit code 1 for bad input, never a traceback."""
+    def run(args: argparse.Namespace) -> int:
+        from mmx_bench.config import ConfigError
+        from mmx_bench.data.format import DatasetError
+
+        try:
+            return fn(args)
+        except (DatasetError, ConfigError, ValueError) as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 1
+    return run
+
+
+def add_data_commands(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``data`` with its subcommands; each sets ``func(args) -> exit code``."""
+    p = subparsers.add_parser("data", help="simulate, validate and look at datasets")
+    sub = p.add_subparsers(dest="data_command", required=True)
+
+    sim = sub.add_parser("simulate", help="simulate a dataset (indoor corridors, the paper's sensors)")
+    sim.add_argument("--profile", help="take sizes and seed from experiments/profiles/NAME.yaml")
+    for key in ("train", "val", "test", "seed", "maps_train", "maps_val", "maps_test"):
+        sim.add_argument(f"--{key.replace('_', '-')}", dest=key, type=int, help=f"override data.{key}")
+    sim.add_argument("--out", help="output folder (default data/<profile>)")
+    sim.add_argument("--workers", type=int, default=2, help="processes (default 2)")
+    sim.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
+    sim.add_argument("--quiet", action="store_true", help="no progress bar")
+    sim.set_defaults(func=_run(_simulate))
+
+    val = sub.add_parser("validate", help="check a dataset; explains the first fault")
+    val.add_argument("path")
+    val.set_defaults(func=_run(_validate))
+
+    show = sub.add_parser("show", help="write a montage and a steering histogram (PNG)")
+    show.add_argument("path")
+    show.add_argument("--split", default="test")
+    show.add_argument("--out", help="folder for the PNGs (default PATH/figures)")
+    show.add_argument("--frames", type=int, default=6)
+    show.set_defaults(func=_run(_show))
+
+    from mmx_bench.data.importers import add_import_commands
+
+    add_import_commands(sub, wrap=_run)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="mmx-bench")
+    add_data_commands(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

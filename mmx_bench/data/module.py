@@ -1,0 +1,182 @@
+"""Batches for training and evaluation: memory-mapped reads and the paper's balanced sampling.
+
+Batches are clean: failure masks are applied by the training and evaluation code
+with :func:`mmx_bench.sensors.apply_failure` (the one masking function), using the
+batch's ``index`` for the draws of :func:`mmx_bench.sensors.train_draws` and
+:func:`mmx_bench.sensors.eval_camera_choice`. Cameras stay uint8 (the networks
+normalise); LiDAR is converted from float16 to float32 on the fly.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from pathlib import Path
+from typing import NamedTuple
+
+import lightning as L
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch.utils.data import DataLoader, DistributedSampler
+
+from mmx_bench.data.format import Dataset, Split, open_dataset
+
+
+class SteerBin(NamedTuple):
+    label: str
+    lo: float
+    hi: float
+
+
+# DESIGN.md section 5: the paper's 7 categories; the exactly-zero bin is |y| < 1e-6
+STEER_BINS = (
+    SteerBin("[-1, -0.67)", -1.0, -0.67),
+    SteerBin("[-0.67, -0.33)", -0.67, -0.33),
+    SteerBin("[-0.33, 0)", -0.33, 0.0),
+    SteerBin("0", 0.0, 0.0),
+    SteerBin("(0, 0.33]", 0.0, 0.33),
+    SteerBin("(0.33, 0.67]", 0.33, 0.67),
+    SteerBin("(0.67, 1]", 0.67, 1.0),
+)
+ZERO_EPS = 1e-6
+
+
+def steer_bin(steer: np.ndarray) -> np.ndarray:
+    """Bin index 0..6 of each steering value (left bins closed below, right bins closed above)."""
+    y = np.asarray(steer, dtype=np.float64)
+    left = np.digitize(y, [-0.67, -0.33])  # 0, 1, 2 for y < 0
+    right = 4 + np.digitize(y, [0.33, 0.67], right=True)  # 4, 5, 6 for y > 0
+    return np.where(np.abs(y) < ZERO_EPS, 3, np.where(y < 0, left, right)).astype(np.int64)
+
+
+def bin_counts(steer: np.ndarray) -> np.ndarray:
+    return np.bincount(steer_bin(steer), minlength=len(STEER_BINS))
+
+
+def balanced_indices(steer: np.ndarray, k: int, seed: int, epoch: int) -> np.ndarray:
+    """K indices per non-empty bin, drawn with replacement, shuffled; a pure function of
+    (steer, k, seed, epoch). An empty bin is skipped with a warning."""
+    bins = steer_bin(steer)
+    rng = np.random.default_rng(np.random.SeedSequence([seed, epoch, 0xBA1A]))
+    picks = []
+    for b, sb in enumerate(STEER_BINS):
+        members = np.flatnonzero(bins == b)
+        if len(members) == 0:
+            warnings.warn(f"steering bin {sb.label} is empty: skipped in balanced sampling", stacklevel=2)
+            continue
+        picks.append(members[rng.integers(0, len(members), k)])
+    if not picks:
+        raise ValueError("balanced sampling: no samples at all")
+    return rng.permutation(np.concatenate(picks)).astype(np.int64)
+
+
+class BalancedSampler(DistributedSampler):
+    """An epoch's balanced draw, split across ranks like DistributedSampler.
+
+    Subclassing DistributedSampler tells Lightning not to wrap it under DDP, and
+    Lightning calls :meth:`set_epoch` every epoch, so the draw depends only on
+    (seed, epoch) and every rank takes a disjoint, equally long share of it.
+    """
+
+    def __init__(self, steer: np.ndarray, k: int, seed: int, num_replicas: int | None = None,
+                 rank: int | None = None) -> None:
+        if num_replicas is None:
+            num_replicas = dist.get_world_size() if dist.is_available() and dist.is_initialized() else 1
+        if rank is None:
+            rank = dist.get_rank() if dist.is_available() and dist.is_initialized() else 0
+        self.steer, self.k = np.asarray(steer), int(k)
+        self.n_draw = len(balanced_indices(self.steer, self.k, seed, 0))
+        super().__init__(range(self.n_draw), num_replicas=num_replicas, rank=rank, shuffle=False, seed=seed)
+        self.num_samples = math.ceil(self.n_draw / self.num_replicas)
+        self.total_size = self.num_samples * self.num_replicas
+
+    def __iter__(self):
+        idx = balanced_indices(self.steer, self.k, self.seed, self.epoch)
+        idx = np.resize(idx, self.total_size)  # pad by wrapping so every rank gets as many
+        return iter(idx[self.rank : self.total_size : self.num_replicas].tolist())
+
+    def __len__(self) -> int:
+        return self.num_samples
+
+
+class DriveDataset(torch.utils.data.Dataset):
+    """One split as torch samples ``{"cams", "lidar", "steer", "index"}``.
+
+    The memory maps are opened lazily per process (DataLoader workers reopen them
+    instead of pickling arrays). :meth:`__getitems__` reads a whole batch with one
+    sorted fancy-indexed read per field.
+    """
+
+    def __init__(self, path: str | Path, split: str) -> None:
+        self.path, self.split_name = Path(path), split
+        self._split: Split | None = None
+        self.n = len(self.arrays)
+
+    @property
+    def arrays(self) -> Split:
+        if self._split is None:
+            self._split = open_dataset(self.path).split(self.split_name)
+        return self._split
+
+    def __getstate__(self) -> dict:
+        return {**self.__dict__, "_split": None}
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        return self.__getitems__([i])[0]
+
+    def __getitems__(self, indices: list[int]) -> list[dict[str, torch.Tensor]]:
+        idx = np.asarray(indices, dtype=np.int64)
+        if len(idx) and (idx.min() < 0 or idx.max() >= self.n):
+            raise IndexError(f"{self.path}/{self.split_name}: index out of range 0..{self.n - 1}")
+        order = np.argsort(idx, kind="stable")  # sorted reads walk the files forwards
+        inv = np.empty_like(order)
+        inv[order] = np.arange(len(order))
+        s, sidx = self.arrays, idx[order]
+        cams = torch.from_numpy(s.cams[sidx][inv])
+        lidar = torch.from_numpy(s.lidar[sidx][inv].astype(np.float32))
+        steer = torch.from_numpy(s.steer[sidx][inv].astype(np.float32))
+        index = torch.from_numpy(idx)
+        return [{"cams": cams[j], "lidar": lidar[j], "steer": steer[j], "index": index[j]} for j in range(len(idx))]
+
+
+class DriveDataModule(L.LightningDataModule):
+    """Train: the paper's balanced sampling, K per bin per epoch. Val/test: every sample in order."""
+
+    def __init__(self, path: str | Path, batch_size: int, samples_per_bin: int, seed: int, num_workers: int = 0,
+                 eval_batch_size: int = 128) -> None:
+        super().__init__()
+        self.path = Path(path)
+        self.dataset: Dataset = open_dataset(self.path)
+        self.batch_size, self.samples_per_bin, self.seed = batch_size, samples_per_bin, seed
+        self.num_workers, self.eval_batch_size = num_workers, eval_batch_size
+        self._sets: dict[str, DriveDataset] = {}
+
+    @property
+    def fingerprint(self) -> str:
+        return self.dataset.fingerprint
+
+    def data(self, split: str) -> DriveDataset:
+        if split not in self._sets:
+            self._sets[split] = DriveDataset(self.path, split)
+        return self._sets[split]
+
+    def _loader(self, split: str, batch_size: int, sampler: torch.utils.data.Sampler | None) -> DataLoader:
+        return DataLoader(self.data(split), batch_size=batch_size, sampler=sampler, shuffle=False,
+                          num_workers=self.num_workers, persistent_workers=self.num_workers > 0,
+                          pin_memory=torch.cuda.is_available())
+
+    def train_sampler(self) -> BalancedSampler:
+        return BalancedSampler(self.dataset.split("train").steer, self.samples_per_bin, self.seed)
+
+    def train_dataloader(self) -> DataLoader:
+        return self._loader("train", self.batch_size, self.train_sampler())
+
+    def val_dataloader(self) -> DataLoader:
+        return self._loader("val", self.eval_batch_size, None)
+
+    def test_dataloader(self) -> DataLoader:
+        return self._loader("test", self.eval_batch_size, None)
