@@ -40,7 +40,7 @@ export PYTHONHASHSEED := 0
 export MMX_THREADS
 
 .DEFAULT_GOAL := help
-.PHONY: help setup test test-fast check lint flops data matrix table1 table2 table3 figures smoke ui matrix-rules
+.PHONY: help setup test test-fast check lint flops bench data matrix table1 table2 table3 figures smoke ui matrix-rules
 .DELETE_ON_ERROR:
 # Finished stages and the dataset are never remade as intermediates.
 .SECONDARY:
@@ -71,6 +71,9 @@ check: lint test ## ruff and the tests
 
 flops: $(STAMP) ## Table III FLOPs with fvcore -> results/flops.{csv,md}, runs in MLflow mmx-flops
 	$(PY) -m mmx_bench flops
+
+bench: $(STAMP) ## latency (batch 1) and throughput (batch 256) of every network, eager and optimized -> results/bench.*
+	$(PY) -m mmx_bench bench $(BENCH_ARGS)
 
 data: $(DATASET) ## simulate the PROFILE's dataset into data/PROFILE
 

@@ -329,23 +329,13 @@ def run_bench(out_dir: Path, *, batches: tuple[int, ...] = (1, 256), threads: in
     return rows
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--out", default=None, help="default: results/ (MMX_RESULTS_DIR)")
-    p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--batches", default="1 256", help="batch sizes (default: '1 256')")
-    p.add_argument("--rounds", type=int, default=5, help="interleaved measurement rounds")
-    p.add_argument("--min-run-time", type=float, default=0.5, help="seconds per blocked_autorange")
-    p.add_argument("--ablation", action="store_true", help="also time each rewrite alone (batch 1, 3 rows)")
-    p.add_argument("--profile", default=None, help="take the mixed batch from runs/<profile> (default: any)")
-    p.add_argument("--quick", action="store_true", help="few repetitions, batches 1 and 8 (tests)")
-    p.add_argument("--no-mlflow", action="store_true", help="do not record runs in MLflow")
-
-
 def main(args: argparse.Namespace | None = None) -> list[dict[str, object]]:
-    if args is None:
-        p = argparse.ArgumentParser(prog="mmx-bench bench", description=__doc__)
-        add_arguments(p)
-        args = p.parse_args()
+    if args is None:  # called as a script: the one argument list is the CLI's
+        import sys
+
+        from mmx_bench.cli import build_parser
+
+        args = build_parser().parse_args(["bench", *sys.argv[1:]])
     batches = tuple(int(b) for b in args.batches.split())
     rounds, min_run_time, warmup = args.rounds, args.min_run_time, 10
     if args.quick:

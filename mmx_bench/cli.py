@@ -24,6 +24,12 @@ def _cmd_flops(args: argparse.Namespace) -> None:
     flops.main(Path(args.out) if args.out else results_root(), log=not args.no_mlflow)
 
 
+def _cmd_bench(args: argparse.Namespace) -> None:
+    from mmx_bench import bench
+
+    bench.main(args)
+
+
 def _cmd_train(args: argparse.Namespace) -> None:
     from mmx_bench.train import matrix, stages
 
@@ -86,6 +92,19 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", default=None, help="default: results/ (MMX_RESULTS_DIR)")
     s.add_argument("--no-mlflow", action="store_true", help="do not record runs in MLflow")
     s.set_defaults(func=_cmd_flops)
+
+    s = sub.add_parser("bench", help="batch-1 latency and batch-256 throughput of every network, eager and "
+                       "optimized; results/bench.{csv,md}; MLflow mmx-bench")
+    s.add_argument("--out", default=None, help="default: results/ (MMX_RESULTS_DIR)")
+    s.add_argument("--threads", type=int, default=2)
+    s.add_argument("--batches", default="1 256", help="batch sizes (default: '1 256')")
+    s.add_argument("--rounds", type=int, default=5, help="interleaved measurement rounds")
+    s.add_argument("--min-run-time", type=float, default=0.5, help="seconds per blocked_autorange")
+    s.add_argument("--ablation", action="store_true", help="also time each rewrite alone (batch 1, 3 rows)")
+    s.add_argument("--profile", default=None, help="take the mixed batch from runs/<profile> (default: any)")
+    s.add_argument("--quick", action="store_true", help="few repetitions, batches 1 and 8 (tests)")
+    s.add_argument("--no-mlflow", action="store_true", help="do not record runs in MLflow")
+    s.set_defaults(func=_cmd_bench)
 
     s = sub.add_parser("train", help="run one stage of the matrix (train, pick on val, evaluate on test, log)")
     s.add_argument("stage")
