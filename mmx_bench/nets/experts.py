@@ -14,7 +14,7 @@ from torch import nn
 
 from mmx_bench.nets.base import FlopRow, Head, SteeringNet, check_inputs, register_network
 from mmx_bench.nets.extractors import CAMERA_EXPERT, LIDAR_EXPERT, Extractor
-from mmx_bench.nets.fusion import FEAT, N_SENSORS, FourSensorFeatures
+from mmx_bench.nets.fusion import FEAT, N_SENSORS, NetGated
 from mmx_bench.nets.gates import GateMLP, LidarGate, MainGate
 from mmx_bench.sensors import LIDAR, N_CAMS, WINDOW, WINDOW_STARTS, crop_lidar
 
@@ -65,24 +65,13 @@ class LidarGating(SteeringNet):
 
 
 @register_network("s21", stage="s21", multimodal=True)
-class SensorExperts(SteeringNet):
+class SensorExperts(NetGated):
     """Stage 2.1: three camera experts and LiDAR_full, soft gate over the four, head.
 
-    The four features feed the gate and, scaled by it and concatenated, the head.
+    The same architecture as NetGated (the four features feed the gate and, scaled by it
+    and concatenated, the head); it differs in training: one failure case per network and
+    the sparsity loss, so that its gate learns which sensor matters.
     """
-
-    def __init__(self) -> None:
-        super().__init__()
-        self.features = FourSensorFeatures()
-        self.gate = GateMLP(N_SENSORS * FEAT, N_SENSORS)
-        self.head = Head(N_SENSORS * FEAT)
-
-    def forward_aux(self, cams: torch.Tensor, lidar: torch.Tensor) -> dict[str, torch.Tensor]:
-        check_inputs(cams, lidar)
-        f = self.features(cams, lidar)
-        logits = self.gate(f.flatten(1))
-        g = logits.softmax(-1)
-        return {"steer": self.head((f * g[:, :, None]).flatten(1)), "gate": g, "gate_logits": logits}
 
 
 @register_network(

@@ -60,8 +60,9 @@ class NetGated(SteeringNet):
     def forward_aux(self, cams: torch.Tensor, lidar: torch.Tensor) -> dict[str, torch.Tensor]:
         check_inputs(cams, lidar)
         f = self.features(cams, lidar)
-        g = self.gate(f.flatten(1)).softmax(-1)
-        return {"steer": self.head((f * g[:, :, None]).flatten(1)), "gate": g}
+        logits = self.gate(f.flatten(1))
+        g = logits.softmax(-1)
+        return {"steer": self.head((f * g[:, :, None]).flatten(1)), "gate": g, "gate_logits": logits}
 
 
 @register_network("sensor_dropout", multimodal=True, paper_row="Sensor Dropout (SD)", paper_mflops=204.69)

@@ -206,6 +206,10 @@ def evaluate_stage(
     tables = []
     if cfg.network in GATE_MODULES:
         eval_cases = [0] if cfg.objective == "distill_lidar_gate" else list(FAILURE_CASES)
+    elif network_spec(cfg.network).stage == "s21":
+        # A stage-2.1 network only ever saw its own case: elsewhere (say LiDAR on, for the one
+        # trained with LiDAR off) its BatchNorm statistics make the outputs meaningless.
+        eval_cases = list(cfg.cases)
     else:
         eval_cases = [0, *FAILURE_CASES] if network_spec(cfg.network).multimodal else [0]
     teachers = load_teachers(cfg, paths, fingerprint, rt) if cfg.objective != "regress" else {}
