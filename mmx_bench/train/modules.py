@@ -21,6 +21,7 @@ from torch import nn
 from mmx_bench.config import StageConfig
 from mmx_bench.nets.base import camera_input
 from mmx_bench.nets.fusion import SensorDropout, sample_sensor_subsets
+from mmx_bench.nets.gates import LidarGate
 from mmx_bench.sensors import N_CAMS, WINDOW_R, apply_failure, eval_camera_choice, keyed_uniform_int, train_draws
 from mmx_bench.train import losses
 
@@ -40,8 +41,6 @@ def slot_inputs() -> list[tuple[int, int]]:
 
 def gate_outputs(net: nn.Module, cams: torch.Tensor, lidar: torch.Tensor) -> dict[str, torch.Tensor]:
     """Outputs of a gate module (G^L or G^M) on the raw batch, named like the networks' aux outputs."""
-    from mmx_bench.nets.gates import LidarGate
-
     if isinstance(net, LidarGate):
         logits, g_l = net(lidar.float())
         return {"gate_logits": logits, "g_l": g_l}
