@@ -81,3 +81,32 @@ def test_fault_injection_spec_is_checked() -> None:
     assert FaultInjection("kill@3").step == 3
     with pytest.raises(ValueError, match="expected kill@STEP or raise@STEP"):
         FaultInjection("boom")
+
+
+def test_frozen_parts_stay_frozen_through_fit(tiny_dataset) -> None:
+    """s13's G^L: no gradient, and BatchNorm in eval mode (running statistics unchanged)."""
+    import lightning as L
+
+    from mmx_bench.data.format import open_dataset
+    from mmx_bench.data.module import DriveDataModule
+    from mmx_bench.train.modules import StageModule
+
+    cfg = stages.load_stage("s13")
+    net = stages.build_net(cfg)
+    before = {k: v.clone() for k, v in net.lidar_gate.state_dict().items()}
+    expert_before = net.lidar_expert.state_dict()["body.1.running_mean"].clone()
+    fp = open_dataset(tiny_dataset).fingerprint
+    module = StageModule(net, cfg, seed=0, fingerprint=fp)
+    seen = []
+
+    class Probe(L.Callback):
+        def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:
+            seen.append((pl_module.net.lidar_gate.training, pl_module.net.lidar_expert.training))
+
+    dm = DriveDataModule(tiny_dataset, batch_size=8, samples_per_bin=4, seed=0, eval_batch_size=32)
+    L.Trainer(max_epochs=2, logger=False, enable_checkpointing=False, enable_progress_bar=False,
+              enable_model_summary=False, num_sanity_val_steps=0, callbacks=[Probe()]).fit(module, datamodule=dm)
+    assert seen and all(gate is False and expert is True for gate, expert in seen)
+    after = net.lidar_gate.state_dict()
+    assert all(torch.equal(before[k], after[k]) for k in before)  # weights and BatchNorm statistics
+    assert not torch.equal(expert_before, net.lidar_expert.state_dict()["body.1.running_mean"])  # the expert trains

@@ -195,7 +195,7 @@ def table3(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str) -> list
         suffix = {None: "", 3: "_lidar"}.get(row.route, "_camera")
         flops = idx.values(spec.id, f"flops_paper{suffix}")
         mflops = flops[0] / 1e6 if flops else math.nan
-        if s.n == 0:
+        if s.n == 0 or math.isnan(mflops):
             missing.append(row.id)
         rows.append([row.id, s.mean, s.std, mflops, row.paper_mflops])
         md_rows.append((row.paper_row, row.id, s.cell(), "missing" if math.isnan(mflops) else f"{mflops:.2f}M",

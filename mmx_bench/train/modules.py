@@ -58,10 +58,11 @@ def channels_last_inputs(cams: torch.Tensor, lidar: torch.Tensor) -> tuple[torch
 
 
 def freeze(net: nn.Module, prefixes: list[str]) -> list[nn.Module]:
-    """No gradient for the modules under ``prefixes``; returns them so BatchNorm can stay in eval mode."""
+    """No gradient and eval mode (BatchNorm's running statistics) for the modules under ``prefixes``."""
     mods = [net.get_submodule(p) if p else net for p in prefixes]
     for m in mods:
         m.requires_grad_(False)
+        m.eval()
     return mods
 
 
@@ -85,12 +86,17 @@ class StageModule(L.LightningModule):
         self.register_buffer("window_r", torch.tensor(WINDOW_R), persistent=False)
         self._val: list[tuple[float, int]] = []
 
-    # Frozen parts keep BatchNorm in eval mode whenever Lightning switches the module to train.
+    # Frozen parts keep BatchNorm in eval mode whatever Lightning does to the module's mode:
+    # a whole-module train() and the start of every training epoch both put them back.
     def train(self, mode: bool = True) -> StageModule:
         super().train(mode)
         for m in self.frozen:
             m.eval()
         return self
+
+    def on_train_epoch_start(self) -> None:
+        for m in self.frozen:
+            m.eval()
 
     def configure_optimizers(self) -> torch.optim.Optimizer:
         params = [p for p in self.net.parameters() if p.requires_grad]

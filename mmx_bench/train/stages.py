@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from lightning.pytorch.loggers import MLFlowLogger
 from torch import nn
 from torch.utils.data import DataLoader
 
@@ -32,6 +33,15 @@ from mmx_bench.sensors import FAILURE_CASES, WINDOW_R, apply_failure
 from mmx_bench.train.modules import N_TEACHER_SLOTS, StageModule, channels_last_inputs, gate_outputs, slot_inputs
 
 GATE_MODULES = {"lidar_gate": LidarGate, "main_gate": MainGate}
+
+
+class StageLogger(MLFlowLogger):
+    """Lightning's MLflow logger, except that it leaves the run open when ``fit`` ends: the
+    stage marks it FINISHED itself, once the test evaluation is logged, so a FINISHED run
+    always has its test metrics."""
+
+    def finalize(self, status: str = "success") -> None:
+        pass
 
 
 class StageError(RuntimeError):
@@ -321,7 +331,6 @@ def quiet_lightning() -> None:
 def run_stage(stage: str, profile_name: str, seed: int, data_dir: Path | None = None) -> Path:
     import lightning as L
     from lightning.pytorch.callbacks import ModelCheckpoint
-    from lightning.pytorch.loggers import MLFlowLogger
     from lightning.pytorch.utilities import rank_zero_only
 
     from mmx_bench.data.format import open_dataset
@@ -380,7 +389,7 @@ def run_stage(stage: str, profile_name: str, seed: int, data_dir: Path | None = 
         else:
             c.update_run(run_id, status="RUNNING")
             print(f"[{stage} seed {seed}] resuming MLflow run {run_id}")
-    logger = MLFlowLogger(experiment_name=exp_name, tracking_uri=uri, run_id=run_id, log_model=False) if rank0 \
+    logger = StageLogger(experiment_name=exp_name, tracking_uri=uri, run_id=run_id, log_model=False) if rank0 \
         else False
     params = {"stage": stage, "train_cases": ",".join(map(str, cfg.cases)), "epochs": epochs, "samples_per_bin": k,
               "data_dir": str(data_path), **{f"cfg.{a}": v for a, v in asdict(cfg).items()},
@@ -402,7 +411,6 @@ def run_stage(stage: str, profile_name: str, seed: int, data_dir: Path | None = 
         trainer.fit(module, datamodule=dm, ckpt_path=str(last) if last.is_file() else None)
         if trainer.global_rank != 0:
             return final
-        c.update_run(run_id, status="RUNNING")  # the logger marks it FINISHED; it is not, until evaluated
         best = torch.load(ckpt_cb.best_model_path, map_location="cpu", weights_only=False)["state_dict"]
         net.load_state_dict({k.removeprefix("net."): v for k, v in best.items() if k.startswith("net.")})
         net = net.float().cpu().to(memory_format=torch.contiguous_format)
