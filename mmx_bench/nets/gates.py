@@ -26,6 +26,12 @@ class GateMLP(nn.Module):
         return self.net(features)
 
 
+def window_gate_value(logits: torch.Tensor) -> torch.Tensor:
+    """g_L = sum_i softmax(o)_i r_i over the five LiDAR windows, in [-1, 1] (DESIGN.md section 3)."""
+    r = torch.tensor(WINDOW_R, dtype=torch.float32, device=logits.device)
+    return (logits.softmax(-1) * r).sum(-1)
+
+
 class LidarGate(nn.Module):
     """G^L: the appendix's LiDAR gating extractor and an FC layer to 5 window logits.
 
@@ -37,11 +43,10 @@ class LidarGate(nn.Module):
         super().__init__()
         self.extractor = Extractor(LIDAR_GATE)
         self.fc = nn.Linear(LIDAR_GATE.out_dim, len(WINDOW_R))
-        self.register_buffer("r", torch.tensor(WINDOW_R), persistent=False)
 
     def forward(self, lidar: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         logits = self.fc(self.extractor(lidar))
-        return logits, (logits.softmax(-1) * self.r).sum(-1)
+        return logits, window_gate_value(logits)
 
 
 class MainGate(nn.Module):

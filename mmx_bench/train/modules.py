@@ -21,8 +21,8 @@ from torch import nn
 from mmx_bench.config import StageConfig
 from mmx_bench.nets.base import camera_input
 from mmx_bench.nets.fusion import SensorDropout, sample_sensor_subsets
-from mmx_bench.nets.gates import LidarGate
-from mmx_bench.sensors import N_CAMS, WINDOW_R, apply_failure, eval_camera_choice, keyed_uniform_int, train_draws
+from mmx_bench.nets.gates import LidarGate, window_gate_value
+from mmx_bench.sensors import N_CAMS, apply_failure, eval_camera_choice, keyed_uniform_int, train_draws
 from mmx_bench.train import losses
 
 # Teacher outputs of the main-gate distillation are cached per sample in 8 slots: case 1
@@ -83,7 +83,6 @@ class StageModule(L.LightningModule):
         self.channels_last = channels_last
         if channels_last:
             self.net.to(memory_format=torch.channels_last)
-        self.register_buffer("window_r", torch.tensor(WINDOW_R), persistent=False)
         self._val: list[tuple[float, int]] = []
 
     # Frozen parts keep BatchNorm in eval mode whatever Lightning does to the module's mode:
@@ -93,6 +92,9 @@ class StageModule(L.LightningModule):
         for m in self.frozen:
             m.eval()
         return self
+
+    def on_fit_start(self) -> None:
+        self.teacher = {s: t.to(self.device) for s, t in self.teacher.items()}  # once, not every step
 
     def on_train_epoch_start(self) -> None:
         for m in self.frozen:
@@ -124,9 +126,9 @@ class StageModule(L.LightningModule):
             return mse, out
         out = gate_outputs(self.net, cams, lidar)
         slot = teacher_slot(case, cam) if cfg.objective == "distill_main_gate" else torch.zeros_like(case)
-        t_logits = self.teacher[split].to(lidar.device)[batch["index"], slot]
+        t_logits = self.teacher[split][batch["index"], slot]
         if cfg.objective == "distill_lidar_gate":
-            t_gl = (t_logits.softmax(-1) * self.window_r).sum(-1)
+            t_gl = window_gate_value(t_logits)
             student = F.mse_loss(out["g_l"], t_gl)
         else:
             student = F.cross_entropy(out["gate_logits"], t_logits.argmax(-1))

@@ -28,8 +28,8 @@ from mmx_bench import evaluate, tracking
 from mmx_bench.config import Profile, StageConfig, data_root, load_profile, load_stage, runs_root
 from mmx_bench.io import atomic_write_bytes, atomic_write_text
 from mmx_bench.nets import create_network, network_spec
-from mmx_bench.nets.gates import LidarGate, MainGate
-from mmx_bench.sensors import FAILURE_CASES, WINDOW_R, apply_failure
+from mmx_bench.nets.gates import LidarGate, MainGate, window_gate_value
+from mmx_bench.sensors import FAILURE_CASES, apply_failure
 from mmx_bench.train.modules import N_TEACHER_SLOTS, StageModule, channels_last_inputs, gate_outputs, slot_inputs
 
 GATE_MODULES = {"lidar_gate": LidarGate, "main_gate": MainGate}
@@ -236,7 +236,7 @@ def evaluate_stage(
             metrics[f"gate_acc_case{case}"] = float(100 * np.mean(route == pred["teacher_route"]))
         if cfg.objective == "distill_lidar_gate":
             t = evaluate.predict(teachers[cfg.needs[0]], dm.test_dataloader(), 0, fingerprint, "test", rt.device)
-            t_gl = (t["gate"] * np.asarray(WINDOW_R, dtype=np.float32)).sum(1)
+            t_gl = window_gate_value(torch.from_numpy(t["gate_logits"])).numpy()
             pred["teacher_g_l"] = t_gl
             metrics["test_gl_mse"] = float(np.mean((pred["g_l"] - t_gl) ** 2))
             metrics["test_window_acc"] = float(100 * np.mean(pred["gate_logits"].argmax(1) == t["gate"].argmax(1)))
