@@ -61,10 +61,6 @@ class MainGate(nn.Module):
         self.lidar = Extractor(LIDAR_GATE)
         self.fc = nn.Linear((N_CAMS * CAMERA_GATE.out_dim) + LIDAR_GATE.out_dim, N_CAMS + 1)
 
-    def forward(self, cams: torch.Tensor | list[torch.Tensor], lidar: torch.Tensor) -> torch.Tensor:
-        """``cams``: the raw ``uint8 [B, 3, 3, H, W]`` batch (MMEN), or the three float cameras (stage 2.2)."""
-        if isinstance(cams, torch.Tensor):
-            f = per_camera(self.cams, cams).flatten(1)
-        else:
-            f = torch.cat([ex(x) for ex, x in zip(self.cams, cams, strict=True)], 1)
-        return self.fc(torch.cat([f, self.lidar(lidar)], 1))
+    def forward(self, cams: torch.Tensor, lidar: torch.Tensor) -> torch.Tensor:
+        """``cams``: the raw ``uint8 [B, 3, 3, H, W]`` batch; each camera extractor converts what it reads."""
+        return self.fc(torch.cat([per_camera(self.cams, cams).flatten(1), self.lidar(lidar)], 1))

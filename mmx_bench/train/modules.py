@@ -19,10 +19,9 @@ import torch.nn.functional as F
 from torch import nn
 
 from mmx_bench.config import StageConfig
-from mmx_bench.nets.base import camera_input
 from mmx_bench.nets.fusion import SensorDropout, sample_sensor_subsets
 from mmx_bench.nets.gates import LidarGate, window_gate_value
-from mmx_bench.sensors import N_CAMS, apply_failure, eval_camera_choice, keyed_uniform_int, train_draws
+from mmx_bench.sensors import apply_failure, eval_camera_choice, keyed_uniform_int, train_draws
 from mmx_bench.train import losses
 
 # Teacher outputs of the main-gate distillation are cached per sample in 8 slots: case 1
@@ -44,7 +43,7 @@ def gate_outputs(net: nn.Module, cams: torch.Tensor, lidar: torch.Tensor) -> dic
     if isinstance(net, LidarGate):
         logits, g_l = net(lidar.float())
         return {"gate_logits": logits, "g_l": g_l}
-    return {"gate_logits": net([camera_input(cams, i) for i in range(N_CAMS)], lidar.float())}
+    return {"gate_logits": net(cams, lidar.float())}
 
 
 def channels_last_inputs(cams: torch.Tensor, lidar: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
