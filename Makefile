@@ -40,13 +40,14 @@ export PYTHONHASHSEED := 0
 export MMX_THREADS
 
 .DEFAULT_GOAL := help
-.PHONY: help setup test test-fast check lint flops bench data matrix table1 table2 table3 figures smoke ui matrix-rules
+.PHONY: help setup test test-fast check lint flops bench data matrix table1 table2 table3 figures smoke ui matrix-rules \
+	ablations table-ablations table-precision
 .DELETE_ON_ERROR:
 # Finished stages and the dataset are never remade as intermediates.
 .SECONDARY:
 
 help: ## list the targets
-	@grep -hE '^[a-zA-Z0-9_-]+:.*## ' $(MAKEFILE_LIST) | awk 'BEGIN {FS = ":.*## "}; {printf "  make %-13s %s\n", $$1, $$2}'
+	@grep -hE '^[a-zA-Z0-9_-]+:.*## ' $(MAKEFILE_LIST) | awk 'BEGIN {FS = ":.*## "}; {printf "  make %-16s %s\n", $$1, $$2}'
 
 $(STAMP): pyproject.toml constraints.txt
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -103,8 +104,16 @@ table3: $(call stages_for,lidar_only single_camera three_cameras baseline netgat
 figures: $(call stages_for,s11 s13 s21_case1 s21_case2 s21_case3 s21_case4 s21_case5 s3) ## Fig. 5-7 -> results/PROFILE/figures/
 	$(call TABLE_CMD,figures)
 
-smoke: ## the whole matrix and every table and figure on PROFILE=tiny
-	$(MAKE) PROFILE=tiny SEEDS=0 table1 table2 table3 figures
+ablations: $(call stages_for,$(ABLATIONS_STAGES)) ## the paper's ablations (section IV-D) as extra stages (PROFILE, SEEDS)
+
+table-ablations: $(call stages_for,$(ABLATIONS_STAGES) s11 s21_case1 s21_case2 s21_case3 s21_case4 s21_case5 s22 s3) ## -> results/PROFILE/ablations.* and figures/fig8_*
+	$(call TABLE_CMD,table-ablations)
+
+table-precision: $(call stages_for,baseline $(CHECKS_STAGES)) ## bf16 vs fp32 test MSE over SEEDS -> results/PROFILE/precision.*
+	$(call TABLE_CMD,table-precision)
+
+smoke: ## the whole matrix, the ablations and every table and figure on PROFILE=tiny
+	$(MAKE) PROFILE=tiny SEEDS=0 table1 table2 table3 figures table-ablations table-precision
 
 ui: $(STAMP) ## the MLflow UI on 127.0.0.1:PORT over the same store, with links to the runs tables
 	$(PY) -m mmx_bench ui --port $(PORT)

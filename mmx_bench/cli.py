@@ -59,10 +59,19 @@ def _cmd_table(args: argparse.Namespace) -> None:
     tag = stages.profile_tag(args.profile, Path(args.data) if args.data else None)
     fp = open_dataset(data).fingerprint
     seeds = [int(s) for s in args.seeds.split()] if args.seeds else None
-    idx = tables.load_runs(args.profile, tag, fp, seeds)
     out = results_root() / tag
-    make = figures.figures if args.which == "figures" else tables.TABLES[args.which]
-    paths = make(idx, out) if args.which == "figures" else make(idx, out, tag, fp)
+    if args.which in ("table-ablations", "table-precision"):
+        from mmx_bench.report import ablations, precision
+
+        idx = tables.load_runs(args.profile, tag, fp, seeds, kinds=("train", "ablation"))
+        if args.which == "table-precision":
+            paths = precision.precision_table(idx, out, tag, fp)
+        else:
+            paths = ablations.ablation_tables(idx, out, tag, fp) + ablations.fig8(idx, out)
+    else:
+        idx = tables.load_runs(args.profile, tag, fp, seeds)
+        make = figures.figures if args.which == "figures" else tables.TABLES[args.which]
+        paths = make(idx, out) if args.which == "figures" else make(idx, out, tag, fp)
     for p in paths:
         if p.suffix == ".md":
             print(p.read_text())
@@ -114,7 +123,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--matrix-seeds", default="", help="the matrix's seeds, for the progress line")
     s.set_defaults(func=_cmd_train)
 
-    for which in ("table1", "table2", "table3", "figures"):
+    for which in ("table1", "table2", "table3", "figures", "table-ablations", "table-precision"):
         s = sub.add_parser(which, help=f"build {which} from MLflow into results/<profile>/")
         s.add_argument("--profile", default="cpu")
         s.add_argument("--data")

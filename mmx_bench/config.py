@@ -91,6 +91,10 @@ class StageConfig:
     sd_lambda: float = 0.0  # Sensor Dropout's auxiliary loss weight
     epochs: int | None = None  # None: the profile's
     samples_per_bin: int | None = None  # None: the profile's
+    precision: str | None = None  # None: the profile's (a precision ablation sets it)
+    channels_last: bool | None = None  # None: the profile's
+    per_case: bool = False  # one stage per failure case: <stem>_case1 .. <stem>_case5, each with cases [N]
+    gate_relaxation: str = "none"  # mmen only: "soft" trains the main gate jointly (see train/modules.py)
 
 
 @dataclass
@@ -138,7 +142,12 @@ def from_dict(cls: type, raw: object, where: str) -> object:
     return cls(**kwargs)
 
 
-STAGES_DIR = EXPERIMENTS / "stages"
+STAGES_DIR = EXPERIMENTS / "stages"  # the main matrix
+ABLATIONS_DIR = EXPERIMENTS / "ablations"  # the paper's ablations, beside the matrix (``make ablations``)
+CHECKS_DIR = EXPERIMENTS / "checks"  # the suite's own checks, e.g. bf16 against fp32 (``make table-precision``)
+STAGE_DIRS = {"matrix": STAGES_DIR, "ablations": ABLATIONS_DIR, "checks": CHECKS_DIR}
+OBJECTIVES = ("regress", "distill_lidar_gate", "distill_main_gate")
+RELAXATIONS = ("none", "soft")
 
 
 def _read_yaml(path: Path) -> dict:
@@ -168,29 +177,61 @@ def load_profile(name: str) -> Profile:
     return profile
 
 
+def _stage_files() -> dict[str, Path]:
+    """Stage file stem -> path, over the main matrix and the ablations (stems are unique)."""
+    files: dict[str, Path] = {}
+    for d in STAGE_DIRS.values():
+        for p in sorted(d.glob("*.yaml")):
+            if p.stem in files:
+                raise ConfigError(f"{p}: stage {p.stem!r} is also defined in {files[p.stem]}")
+            files[p.stem] = p
+    return files
+
+
+def _stage_raw(path: Path, files: dict[str, Path], seen: tuple[str, ...] = ()) -> dict:
+    """A stage file's mapping, on top of the file it ``extends`` (an ablation sets only what it changes)."""
+    raw = _read_yaml(path)
+    base = raw.pop("extends", None)
+    if base is None:
+        return raw
+    if base not in files or base in seen:
+        raise ConfigError(f"{path}.extends: {base!r} is not another stage file (expected one of {sorted(files)})")
+    return _stage_raw(files[base], files, (*seen, path.stem)) | raw
+
+
+def _split_case(stage: str, files: dict[str, Path]) -> tuple[str, int | None]:
+    stem, sep, n = stage.rpartition("_case")
+    if sep and n in {"1", "2", "3", "4", "5"} and stem in files:
+        return stem, int(n)
+    return stage, None
+
+
 def load_stage(stage: str) -> StageConfig:
-    """``experiments/stages/<stage>.yaml``; ``s21_caseN`` is ``s21.yaml`` with ``cases: [N]``."""
-    base, case = stage, None
-    if stage.startswith("s21_case") and stage[len("s21_case"):] in {"1", "2", "3", "4", "5"}:
-        base, case = "s21", int(stage[len("s21_case"):])
-    path = STAGES_DIR / f"{base}.yaml"
-    if not path.is_file() or stage == "s21":
-        known = sorted(p.stem for p in STAGES_DIR.glob("*.yaml") if p.stem != "s21")
-        known += [f"s21_case{n}" for n in range(1, 6)]
-        raise ConfigError(f"unknown stage {stage!r}: expected one of {sorted(known)}")
-    cfg = from_dict(StageConfig, _read_yaml(path), str(path))
+    """``experiments/{stages,ablations}/<stage>.yaml``; a ``per_case`` file ``X`` gives ``X_case1`` .. ``X_case5``."""
+    files = _stage_files()
+    base, case = _split_case(stage, files)
+    path = files.get(base)
+    cfg = from_dict(StageConfig, _stage_raw(path, files), str(path)) if path is not None else None
+    if cfg is None or cfg.per_case != (case is not None):
+        known = [s for which in STAGE_DIRS for s in list_stages(which)]
+        raise ConfigError(f"unknown stage {stage!r}: expected one of {known}")
     assert isinstance(cfg, StageConfig)
     if case is not None:
         cfg.cases = [case]
-    if cfg.objective not in {"regress", "distill_lidar_gate", "distill_main_gate"}:
-        raise ConfigError(
-            f"{path}.objective: {cfg.objective!r} is not regress, distill_lidar_gate or distill_main_gate")
+    if cfg.objective not in OBJECTIVES:
+        raise ConfigError(f"{path}.objective: {cfg.objective!r} is not one of {', '.join(OBJECTIVES)}")
+    if cfg.gate_relaxation not in RELAXATIONS or (cfg.gate_relaxation != "none" and cfg.network != "mmen"):
+        raise ConfigError(f"{path}.gate_relaxation: {cfg.gate_relaxation!r} (expected 'none', or 'soft' for "
+                          "network mmen)")
     return cfg
 
 
-def list_stages() -> list[str]:
-    """Every stage of the matrix, s21 expanded into its five cases."""
+def list_stages(which: str = "matrix") -> list[str]:
+    """Every stage of the main matrix, the ablations or the checks (``which``), per-case files expanded."""
+    folder = STAGE_DIRS[which]
+    files = _stage_files()
     out = []
-    for p in sorted(STAGES_DIR.glob("*.yaml")):
-        out += [f"s21_case{n}" for n in range(1, 6)] if p.stem == "s21" else [p.stem]
+    for p in sorted(folder.glob("*.yaml")):
+        per_case = bool(_stage_raw(p, files).get("per_case", False))
+        out += [f"{p.stem}_case{n}" for n in range(1, 6)] if per_case else [p.stem]
     return out

@@ -12,7 +12,7 @@ from collections.abc import Callable, Iterable
 import numpy as np
 import torch
 
-from mmx_bench.sensors import SENSOR_NAMES, apply_failure, eval_camera_choice
+from mmx_bench.sensors import SENSOR_NAMES, WINDOW_NAMES, apply_failure, eval_camera_choice
 
 Outputs = dict[str, torch.Tensor]
 
@@ -62,6 +62,37 @@ def selection_fractions(route: np.ndarray) -> dict[str, float]:
     """Fraction of samples routed to each sensor, keyed left/center/right/lidar."""
     n = max(len(route), 1)
     return {name: float(np.sum(route == i) / n) for i, name in enumerate(SENSOR_NAMES)}
+
+
+def gate_probabilities(pred: dict[str, np.ndarray]) -> np.ndarray | None:
+    """Per-sample gate values ``[N, k]``: a soft gate's ``gate``, else the softmax of ``gate_logits``."""
+    if "gate" in pred:
+        return pred["gate"].astype(np.float64)
+    if "gate_logits" not in pred:
+        return None
+    z = pred["gate_logits"].astype(np.float64)
+    e = np.exp(z - z.max(1, keepdims=True))
+    return e / e.sum(1, keepdims=True)
+
+
+def expert_names(k: int) -> tuple[str, ...]:
+    """Names of a k-way gate's experts: step 1.1's five windows or the four sensors."""
+    return {len(WINDOW_NAMES): WINDOW_NAMES, len(SENSOR_NAMES): SENSOR_NAMES}.get(k, tuple(map(str, range(k))))
+
+
+def gate_stats(g: np.ndarray) -> dict[str, float]:
+    """What Fig. 8 shows of a gate ``g [N, k]``: its confidence and which experts it uses.
+
+    ``gate_max``: mean over samples of the largest gate value (1 = one-hot, 1/k = uniform);
+    ``gate_entropy``: mean per-sample entropy in nats (0 = one-hot, log k = uniform);
+    ``usage_<expert>``: fraction of samples whose largest gate value is that expert's.
+    """
+    g = np.clip(g, 1e-12, 1.0)
+    top = g.argmax(1)
+    out = {"gate_max": float(g.max(1).mean()), "gate_entropy": float(-(g * np.log(g)).sum(1).mean())}
+    for j, name in enumerate(expert_names(g.shape[1])):
+        out[f"usage_{name}"] = float(np.mean(top == j))
+    return out
 
 
 def flatten_for_csv(pred: dict[str, np.ndarray]) -> dict[str, np.ndarray]:

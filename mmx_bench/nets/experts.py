@@ -134,6 +134,21 @@ class MMEN(SteeringNet):
         steer = self.head(torch.cat([v, onehot], 1))
         return {"steer": steer, "route": route, "gate_logits": gate_logits, "g_l": g_l}
 
+    def forward_soft(self, cams: torch.Tensor, lidar: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The relaxation that trains the main gate jointly with the experts (ablation ``mmen_e2e``).
+
+        Every expert runs on every sample and the head sees [sum_i g_i v_i, g] with g the main
+        gate's softmax instead of its one-hot argmax; at g one-hot this is ``forward_aux``.
+        The crop at g_L is an index, so G^L learns only through the g_L fed to the head.
+        """
+        check_inputs(cams, lidar)
+        lidar = lidar.float()
+        logits = self.main_gate(cams, lidar)
+        v = torch.stack([self._branch(r, cams, lidar)[0] for r in range(N_SENSORS)], 1)  # [B, 4, 513]
+        g = logits.softmax(-1).to(v.dtype)
+        steer = self.head(torch.cat([(v * g[:, :, None]).sum(1), g], 1))
+        return {"steer": steer, "gate": g.float(), "gate_logits": logits}
+
     def _branch(
         self, r: int, cams: torch.Tensor, lidar: torch.Tensor, idx: torch.Tensor | None = None
     ) -> tuple[torch.Tensor, torch.Tensor | None]:

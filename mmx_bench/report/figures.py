@@ -6,6 +6,7 @@ shows (the s13 run for Fig. 5, the s21_case5 run for Fig. 6, the s3 run for Fig.
 
 from __future__ import annotations
 
+import functools
 import tempfile
 from pathlib import Path
 
@@ -18,20 +19,24 @@ import pandas as pd
 from mmx_bench import tracking
 from mmx_bench.io import atomic_write_bytes
 from mmx_bench.report.tables import IncompleteTable, RunIndex
-from mmx_bench.sensors import FAILURE_CASES, SENSOR_NAMES
+from mmx_bench.sensors import FAILURE_CASES, SENSOR_NAMES, WINDOW_NAMES
 
 N_FRAMES = 250  # "Only the first 250 test frames are shown here due to the space limitation."
-WINDOW_NAMES = ("leftmost", "left", "center", "right", "rightmost")
 SENSOR_COLORS = {"left": "tab:blue", "center": "tab:green", "right": "tab:orange", "lidar": "tab:purple"}
 
 
 def predictions(run) -> pd.DataFrame:
-    c = tracking.client()
+    """The run's per-sample test outputs (downloaded once per run and process)."""
+    return _predictions(run.info.run_id).copy()
+
+
+@functools.lru_cache(maxsize=64)
+def _predictions(run_id: str) -> pd.DataFrame:
     with tempfile.TemporaryDirectory() as d:
-        return pd.read_csv(c.download_artifacts(run.info.run_id, "predictions_test.csv", d))
+        return pd.read_csv(tracking.client().download_artifacts(run_id, "predictions_test.csv", d))
 
 
-def _save(fig, path: Path, run) -> Path:
+def save_figure(fig, path: Path, run) -> Path:
     with tempfile.NamedTemporaryFile(suffix=".png") as f:
         fig.savefig(f.name, dpi=110, bbox_inches="tight")
         atomic_write_bytes(path, Path(f.name).read_bytes())
@@ -44,8 +49,8 @@ def _case(df: pd.DataFrame, case: int) -> pd.DataFrame:
     return df[df["case"] == case].sort_values("index").head(N_FRAMES)
 
 
-def fig5(idx: RunIndex, out: Path) -> Path:
-    s11, s13 = idx.latest("s11"), idx.latest("lidar_gating")
+def fig5(idx: RunIndex, out: Path, seed: int) -> Path:
+    s11, s13 = idx.runs[("s11", seed)], idx.runs[("lidar_gating", seed)]
     a, b = _case(predictions(s11), 0), _case(predictions(s13), 0)
     fig, (top, bot) = plt.subplots(2, 1, figsize=(10, 5.5), sharex=True)
     for j, name in enumerate(WINDOW_NAMES):
@@ -59,14 +64,14 @@ def fig5(idx: RunIndex, out: Path) -> Path:
     bot.set_xlabel("test frame")
     bot.set_ylabel("steering / g_L")
     bot.legend(ncol=3, fontsize=8, loc="upper right")
-    return _save(fig, out / "fig5_lidar_gating.png", s13)
+    return save_figure(fig, out / "fig5_lidar_gating.png", s13)
 
 
-def fig6(idx: RunIndex, out: Path) -> Path:
+def fig6(idx: RunIndex, out: Path, seed: int) -> Path:
     fig, axes = plt.subplots(len(FAILURE_CASES) + 1, 1, figsize=(10, 10), sharex=True)
     last = None
     for ax, c in zip(axes, FAILURE_CASES, strict=False):
-        run = idx.latest(f"s21_case{c}")
+        run = idx.runs[(f"s21_case{c}", seed)]
         df = _case(predictions(run), c)
         for j, name in enumerate(SENSOR_NAMES):
             ax.plot(df["index"], df[f"gate_{j}"], lw=1, color=SENSOR_COLORS[name], label=name)
@@ -79,11 +84,11 @@ def fig6(idx: RunIndex, out: Path) -> Path:
     axes[-1].plot(df["index"], df["pred"], "tab:blue", lw=1, label="predicted")
     axes[-1].legend(fontsize=8, loc="upper right")
     axes[-1].set_xlabel("test frame")
-    return _save(fig, out / "fig6_sensor_gates.png", run)
+    return save_figure(fig, out / "fig6_sensor_gates.png", run)
 
 
-def fig7(idx: RunIndex, out: Path) -> Path:
-    run = idx.latest("mmen")
+def fig7(idx: RunIndex, out: Path, seed: int) -> Path:
+    run = idx.runs[("mmen", seed)]
     all_df = predictions(run)
     fig, axes = plt.subplots(len(FAILURE_CASES), 1, figsize=(10, 9), sharex=True)
     for ax, c in zip(axes, FAILURE_CASES, strict=True):
@@ -99,14 +104,15 @@ def fig7(idx: RunIndex, out: Path) -> Path:
     axes[0].legend(ncol=6, fontsize=8, loc="upper right")
     axes[0].set_title("Fig. 7: MMEN per failure case; shading shows the main gate's selection")
     axes[-1].set_xlabel("test frame")
-    return _save(fig, out / "fig7_mmen.png", run)
+    return save_figure(fig, out / "fig7_mmen.png", run)
 
 
 def figures(idx: RunIndex, out: Path) -> list[Path]:
     need = ["s11", "lidar_gating", *(f"s21_case{c}" for c in FAILURE_CASES), "mmen"]
-    missing = [n for n in need if idx.latest(n) is None]
-    if missing:
-        raise IncompleteTable(f"figures need finished runs of {', '.join(missing)}")
+    seed = idx.common_seed(need)
+    if seed is None:
+        missing = [n for n in need if not idx.seeds(n)]
+        raise IncompleteTable(f"figures need finished runs of one seed for each of {', '.join(need)}; "
+                              f"missing: {', '.join(missing) or 'a seed they all share'}")
     out = out / "figures"
-    return [fig5(idx, out), fig6(idx, out), fig7(idx, out)]
-
+    return [fig5(idx, out, seed), fig6(idx, out, seed), fig7(idx, out, seed)]

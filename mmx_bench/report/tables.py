@@ -28,7 +28,7 @@ class IncompleteTable(RuntimeError):
 
 @dataclass
 class RunIndex:
-    """The latest FINISHED train run per (network, seed) of one profile and dataset."""
+    """The latest FINISHED run per (network, seed) of one profile and dataset."""
 
     runs: dict[tuple[str, int], object] = field(default_factory=dict)
 
@@ -43,21 +43,24 @@ class RunIndex:
                 out.append(float(v))
         return out
 
-    def latest(self, network: str):
-        seeds = self.seeds(network)
-        return self.runs[(network, seeds[0])] if seeds else None
+    def common_seed(self, networks: list[str]) -> int | None:
+        """The lowest seed that every one of ``networks`` has a run of (a figure shows one seed)."""
+        common = set.intersection(*(set(self.seeds(n)) for n in networks)) if networks else set()
+        return min(common) if common else None
 
 
 def load_runs(profile: str, profile_tag: str, fingerprint: str, seeds: list[int] | None = None,
-              uri: str | None = None) -> RunIndex:
+              uri: str | None = None, kinds: tuple[str, ...] = ("train",)) -> RunIndex:
+    """The runs of ``kinds`` (``train``: the main matrix; ``ablation``: ablations and checks)."""
     c = tracking.client(uri)
-    flt = (f"tags.`mmx.kind` = 'train' AND tags.`mmx.profile` = '{profile_tag}' "
-           f"AND tags.`mmx.dataset` = '{fingerprint}'")
     idx = RunIndex()
-    for r in tracking.find_runs(c, tracking.experiment_name(profile), flt):  # newest first
-        key = (r.data.tags["mmx.network"], int(r.data.tags["mmx.seed"]))
-        if (seeds is None or key[1] in seeds) and key not in idx.runs:
-            idx.runs[key] = r
+    for kind in kinds:  # ablation runs carry their stage as network id, so the kinds never share a key
+        flt = (f"tags.`mmx.kind` = '{kind}' AND tags.`mmx.profile` = '{profile_tag}' "
+               f"AND tags.`mmx.dataset` = '{fingerprint}'")
+        for r in tracking.find_runs(c, tracking.experiment_name(profile), flt):  # newest first
+            key = (r.data.tags["mmx.network"], int(r.data.tags["mmx.seed"]))
+            if (seeds is None or key[1] in seeds) and key not in idx.runs:
+                idx.runs[key] = r
     return idx
 
 

@@ -118,7 +118,9 @@ class StageModule(L.LightningModule):
                 keep = sample_sensor_subsets(y.shape[0], gen).to(lidar.device)
                 out = self.net.forward_aux(cams, lidar, keep=keep)
                 return losses.sensor_dropout_loss(out["steer"], out["steer_full"], y, cfg.sd_lambda), out
-            out = self.net.forward_aux(cams, lidar)
+            # mmen_e2e trains through the soft relaxation; validation, like the test, takes the argmax.
+            soft = train and cfg.gate_relaxation == "soft"
+            out = self.net.forward_soft(cams, lidar) if soft else self.net.forward_aux(cams, lidar)
             mse = F.mse_loss(out["steer"], y)
             if train and "gate" in out:
                 return losses.gated_loss(out["steer"], y, out["gate"], cfg.alpha, cfg.beta), out

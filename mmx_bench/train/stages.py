@@ -25,7 +25,7 @@ from torch import nn
 from torch.utils.data import DataLoader
 
 from mmx_bench import evaluate, tracking
-from mmx_bench.config import Profile, StageConfig, data_root, load_profile, load_stage, runs_root
+from mmx_bench.config import Profile, StageConfig, data_root, list_stages, load_profile, load_stage, runs_root
 from mmx_bench.io import atomic_write_bytes, atomic_write_text
 from mmx_bench.nets import create_network, network_spec
 from mmx_bench.nets.gates import LidarGate, MainGate, window_gate_value
@@ -181,11 +181,20 @@ class Runtime:
     channels_last: bool = False
 
     @classmethod
-    def of(cls, profile: Profile) -> Runtime:
+    def of(cls, profile: Profile, cfg: StageConfig | None = None) -> Runtime:
         t = profile.train
-        precision = resolve_precision(t.precision, t.accelerator)
+        precision = resolve_precision(stage_precision(profile, cfg), t.accelerator)
         device = "cuda" if t.accelerator in ("gpu", "cuda", "auto") and torch.cuda.is_available() else "cpu"
-        return cls(device, precision.startswith("bf16"), t.channels_last)
+        return cls(device, precision.startswith("bf16"), stage_channels_last(profile, cfg))
+
+
+def stage_precision(profile: Profile, cfg: StageConfig | None) -> str:
+    """The stage's precision: its own where a check sets one, else the profile's."""
+    return cfg.precision if cfg is not None and cfg.precision is not None else profile.train.precision
+
+
+def stage_channels_last(profile: Profile, cfg: StageConfig | None) -> bool:
+    return cfg.channels_last if cfg is not None and cfg.channels_last is not None else profile.train.channels_last
 
 
 def network_outputs(net: nn.Module, rt: Runtime = Runtime()):
@@ -222,20 +231,21 @@ def evaluate_stage(
         eval_cases = list(cfg.cases)
     else:
         eval_cases = [0, *FAILURE_CASES] if network_spec(cfg.network).multimodal else [0]
-    teachers = load_teachers(cfg, paths, fingerprint, rt) if cfg.objective != "regress" else {}
+    # The five s21 networks score a main gate's choices (Table I's gate_acc): s22's and mmen_e2e's.
+    scored_by_s21 = all(f"s21_case{c}" in cfg.needs for c in FAILURE_CASES)
+    teachers = load_teachers(cfg, paths, fingerprint, rt) if cfg.objective != "regress" or scored_by_s21 else {}
+    loader = dm.test_dataloader()
     for case in eval_cases:
-        pred = evaluate.predict(fn, dm.test_dataloader(), case, fingerprint, "test", rt.device)
+        pred = evaluate.predict(fn, loader, case, fingerprint, "test", rt.device)
         if "pred" in pred:
             metrics[f"test_mse_case{case}"] = evaluate.mse(pred)
-        if cfg.objective == "distill_main_gate":
-            t = evaluate.predict(teachers[f"s21_case{case}"], dm.test_dataloader(), case, fingerprint, "test",
-                                 rt.device)
-            route = pred["gate_logits"].argmax(1)
+        if scored_by_s21 and case in FAILURE_CASES:
+            t = evaluate.predict(teachers[f"s21_case{case}"], loader, case, fingerprint, "test", rt.device)
+            pred.setdefault("route", pred["gate_logits"].argmax(1))
             pred["teacher_route"] = t["gate_logits"].argmax(1)
-            pred["route"] = route
-            metrics[f"gate_acc_case{case}"] = float(100 * np.mean(route == pred["teacher_route"]))
+            metrics[f"gate_acc_case{case}"] = float(100 * np.mean(pred["route"] == pred["teacher_route"]))
         if cfg.objective == "distill_lidar_gate":
-            t = evaluate.predict(teachers[cfg.needs[0]], dm.test_dataloader(), 0, fingerprint, "test", rt.device)
+            t = evaluate.predict(teachers[cfg.needs[0]], loader, 0, fingerprint, "test", rt.device)
             t_gl = window_gate_value(torch.from_numpy(t["gate_logits"])).numpy()
             pred["teacher_g_l"] = t_gl
             metrics["test_gl_mse"] = float(np.mean((pred["g_l"] - t_gl) ** 2))
@@ -243,6 +253,9 @@ def evaluate_stage(
         if "route" in pred and case != 0:
             for name, frac in evaluate.selection_fractions(pred["route"]).items():
                 metrics[f"select_case{case}_{name}"] = frac
+        g = evaluate.gate_probabilities(pred)
+        if g is not None:  # the gate's confidence and expert usage (Fig. 8)
+            metrics |= {_per_case(k, case): v for k, v in evaluate.gate_stats(g).items()}
         tables.append(evaluate.flatten_for_csv(pred))
     if all(f"test_mse_case{c}" in metrics for c in FAILURE_CASES):
         metrics["test_mse_avg"] = float(np.mean([metrics[f"test_mse_case{c}"] for c in FAILURE_CASES]))
@@ -255,6 +268,13 @@ def evaluate_stage(
     pred_path = out_dir / "predictions_test.csv"
     atomic_write_text(pred_path, "\n".join(rows) + "\n")
     return metrics, [pred_path]
+
+
+def _per_case(key: str, case: int) -> str:
+    """gate_max -> gate_max_case2; usage_lidar -> usage_case2_lidar (named like select_case2_lidar)."""
+    if key.startswith("usage_"):
+        return f"usage_case{case}_{key.removeprefix('usage_')}"
+    return f"{key}_case{case}"
 
 
 def _fmt(x: object) -> str:
@@ -309,10 +329,10 @@ def resolve_precision(precision: str, accelerator: str) -> str:
     return precision
 
 
-def trainer_kwargs(profile: Profile) -> dict:
+def trainer_kwargs(profile: Profile, cfg: StageConfig | None = None) -> dict:
     t = profile.train
     return {"accelerator": t.accelerator, "devices": t.devices, "num_nodes": t.num_nodes, "strategy": t.strategy,
-            "precision": resolve_precision(t.precision, t.accelerator)}
+            "precision": resolve_precision(stage_precision(profile, cfg), t.accelerator)}
 
 
 def quiet_lightning() -> None:
@@ -358,7 +378,7 @@ def run_stage(stage: str, profile_name: str, seed: int, data_dir: Path | None = 
 
     t0 = time.time()
     L.seed_everything(seed, workers=True, verbose=False)
-    rt = Runtime.of(profile)
+    rt = Runtime.of(profile, cfg)
     net = build_net(cfg)  # initialised after seeding
     init_from(net, cfg, paths, fp)
     tp = profile.train
@@ -369,7 +389,7 @@ def run_stage(stage: str, profile_name: str, seed: int, data_dir: Path | None = 
     teacher = None
     if cfg.objective != "regress":
         teacher = {s: teacher_cache(cfg, paths, dm, fp, s, rt) for s in ("train", "val")}
-    module = StageModule(net, cfg, seed, fp, teacher, channels_last=tp.channels_last)
+    module = StageModule(net, cfg, seed, fp, teacher, channels_last=rt.channels_last)
 
     work = paths.workdir(stage)
     work.mkdir(parents=True, exist_ok=True)
@@ -380,8 +400,7 @@ def run_stage(stage: str, profile_name: str, seed: int, data_dir: Path | None = 
     if rank0:
         exp_name = tracking.experiment_name(profile_name)
         exp_id = tracking.experiment_id(c, exp_name)
-        tags = tracking.run_tags("train", stage if is_mmen_stage(stage) else "end_to_end",
-                                 run_network_id(stage, cfg), tag, seed, fp)
+        tags = tracking.run_tags(run_kind(stage), run_stage_id(stage), run_network_id(stage, cfg), tag, seed, fp)
         run_id = resume_run_id(c, work)
         if run_id is None:
             run_id = c.create_run(exp_id, run_name=f"{stage}-seed{seed}", tags=tags).info.run_id
@@ -406,7 +425,7 @@ def run_stage(stage: str, profile_name: str, seed: int, data_dir: Path | None = 
         trainer = L.Trainer(max_epochs=epochs, logger=logger, callbacks=callbacks,
                             deterministic=True, num_sanity_val_steps=0, enable_model_summary=False,
                             enable_progress_bar=sys.stderr.isatty(), default_root_dir=work, log_every_n_steps=5,
-                            **trainer_kwargs(profile))
+                            **trainer_kwargs(profile, cfg))
         last = work / "checkpoints" / "last.ckpt"
         trainer.fit(module, datamodule=dm, ckpt_path=str(last) if last.is_file() else None)
         if trainer.global_rank != 0:
@@ -440,14 +459,27 @@ def run_stage(stage: str, profile_name: str, seed: int, data_dir: Path | None = 
     return final
 
 
-def is_mmen_stage(stage: str) -> bool:
-    """s11 .. s3 are MMEN's stages; every other network trains end to end."""
-    return stage[:1] == "s" and stage[1:2].isdigit()
+def is_matrix_stage(stage: str) -> bool:
+    return stage in list_stages("matrix")
+
+
+def run_kind(stage: str) -> str:
+    """The ``mmx.kind`` tag: ``train`` for the main matrix (what Tables I-III read), ``ablation`` else."""
+    return "train" if is_matrix_stage(stage) else "ablation"
+
+
+def run_stage_id(stage: str) -> str:
+    """The ``mmx.stage`` tag: s11 .. s3 for MMEN's stages, ``end_to_end`` for the other networks of
+    the matrix, the stage itself for an ablation or check."""
+    if not is_matrix_stage(stage):
+        return stage
+    return stage if stage[:1] == "s" and stage[1:2].isdigit() else "end_to_end"
 
 
 def run_network_id(stage: str, cfg: StageConfig) -> str:
-    """The ``mmx.network`` tag: the network id, or the stage for the s11 / s21 networks."""
-    return stage if stage.startswith(("s11", "s21")) else cfg.network
+    """The ``mmx.network`` tag: the network id; the stage for the s11 / s21 networks and for
+    ablations and checks (so that they never stand in for the matrix's networks)."""
+    return stage if stage.startswith(("s11", "s21")) or not is_matrix_stage(stage) else cfg.network
 
 
 def _param(k: str, v: object):

@@ -1,0 +1,286 @@
+"""Section IV-D's ablations (Fig. 8) from MLflow: ``ablations.{csv,md}`` and ``figures/fig8_*.png``.
+
+Each ablated stage is compared with the regular stage on the same data and seeds:
+
+- step 1.1 with both gate losses (``s11``), without the sparsity loss (``s11_nosparsity``),
+  without the negative-entropy loss (``s11_noentropy``) and without either (``s11_noreg``);
+- step 2.1 with and without the sparsity loss (``s21_caseN`` / ``s21_noreg_caseN``);
+- MMEN trained in steps (``mmen``, its main gate from ``s22``) and end to end (``mmen_e2e``).
+
+Gate statistics come from the per-sample gate outputs every run logged
+(``predictions_test.csv``), through the evaluation's own :func:`mmx_bench.evaluate.gate_stats`,
+so runs made before those metrics existed are read the same way as new ones.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+import pandas as pd
+
+from mmx_bench import evaluate
+from mmx_bench.io import atomic_write_text, markdown_table
+from mmx_bench.report.figures import N_FRAMES, SENSOR_COLORS, predictions, save_figure
+from mmx_bench.report.tables import IncompleteTable, RunIndex, Stat, _csv, _provenance, stat
+from mmx_bench.sensors import FAILURE_CASES, SENSOR_NAMES, WINDOW_NAMES
+
+S11_VARIANTS = {"s11": "both losses", "s11_nosparsity": "no sparsity loss", "s11_noentropy": "no neg.-entropy loss",
+                "s11_noreg": "neither loss"}
+S21_PAIRS = [(f"s21_case{c}", f"s21_noreg_case{c}") for c in FAILURE_CASES]
+MMEN_VARIANTS = {"mmen": "multi-step (s11 .. s3)", "mmen_e2e": "end to end"}
+USED = 0.05  # an expert counts as used when it holds the largest gate value on >= 5% of the test frames
+WINDOW_COLORS = ("tab:blue", "tab:cyan", "tab:green", "tab:orange", "tab:red")
+
+
+def needed() -> list[str]:
+    """Every network id the ablation table and figures read (``main_gate`` scores the regular MMEN)."""
+    return [*S11_VARIANTS, *(n for pair in S21_PAIRS for n in pair), *MMEN_VARIANTS, "main_gate"]
+
+
+def columns_2d(df: pd.DataFrame, key: str) -> np.ndarray | None:
+    """The ``key_0, key_1, ...`` columns of a predictions table as one ``[N, k]`` array."""
+    cols = [c for c in df.columns if c.startswith(f"{key}_") and c[len(key) + 1:].isdigit()]
+    return df[sorted(cols, key=lambda c: int(c[len(key) + 1:]))].to_numpy(np.float64) if cols else None
+
+
+def gate_values(df: pd.DataFrame) -> np.ndarray:
+    """Per-frame gate values: a soft gate's outputs, else the softmax of the gate logits."""
+    arrays = {k: a for k in ("gate", "gate_logits") if (a := columns_2d(df, k)) is not None}
+    g = evaluate.gate_probabilities(arrays)
+    if g is None:
+        raise IncompleteTable("a run's predictions_test.csv has no gate_* or gate_logits_* columns")
+    return g
+
+
+def case_frames(df: pd.DataFrame, case: int) -> pd.DataFrame:
+    return df[df["case"] == case].sort_values("index")
+
+
+@dataclass
+class Cell:
+    """One (network, case) of the table: each metric's value per seed."""
+
+    per_seed: dict[str, dict[int, float]]
+
+    def get(self, metric: str) -> Stat:
+        return stat(list(self.per_seed.get(metric, {}).values()))
+
+
+def cell(idx: RunIndex, network: str, case: int, extra: dict[str, str] | None = None) -> Cell:
+    """Gate statistics of ``network`` on test ``case`` and its test MSE, per seed.
+
+    ``extra`` maps a metric name of the table to a logged run metric (of ``network``) to read as well.
+    """
+    per_seed: dict[str, dict[int, float]] = {}
+    for seed in idx.seeds(network):
+        run = idx.runs[(network, seed)]
+        df = case_frames(predictions(run), case)
+        if df.empty:
+            continue
+        values = evaluate.gate_stats(gate_values(df))
+        values["experts_used"] = float(sum(v >= USED for k, v in values.items() if k.startswith("usage_")))
+        for name, metric in {"test_mse": f"test_mse_case{case}", **(extra or {})}.items():
+            if metric in run.data.metrics:
+                values[name] = float(run.data.metrics[metric])
+        for k, v in values.items():
+            per_seed.setdefault(k, {})[seed] = v
+    return Cell(per_seed)
+
+
+def _f(s: Stat, digits: int = 3) -> str:
+    return s.cell(digits)
+
+
+def ablation_tables(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str) -> list[Path]:
+    missing = [n for n in needed() if not idx.seeds(n)]
+    rows: list[list[object]] = []
+
+    def record(part: str, network: str, case: int, c: Cell) -> None:
+        for metric in sorted(c.per_seed):
+            s = c.get(metric)
+            rows.append([part, network, case, metric, s.mean, s.std, s.n])
+
+    # Step 1.1 on clean inputs.
+    s11_cells = {n: cell(idx, n, 0) for n in S11_VARIANTS}
+    md = ["# Ablations of section IV-D (`make table-ablations`)\n\n", _provenance(idx, profile_tag, fingerprint)]
+    if missing:
+        md.append(f"\n**Incomplete:** no finished run for {', '.join(missing)}.\n")
+    md.append("\n## Step 1.1: the LiDAR window gate with and without its losses (clean test inputs)\n\n"
+              "Mean max gate: 1 = one-hot, 0.2 = uniform. Entropy in nats (0 .. 1.61). Usage: share of test "
+              f"frames on which that window has the largest gate value; used = windows with >= {USED:.0%}.\n\n")
+    s11_rows = []
+    for n, label in S11_VARIANTS.items():
+        c = s11_cells[n]
+        record("s11", n, 0, c)
+        alpha, beta = _param(idx, n, "cfg.alpha"), _param(idx, n, "cfg.beta")
+        s11_rows.append((n, label, alpha, beta, _f(c.get("test_mse")), _f(c.get("gate_max")),
+                         _f(c.get("gate_entropy")), *(_pct(c.get(f"usage_{w}")) for w in WINDOW_NAMES),
+                         _f(c.get("experts_used"), 1)))
+    md.append(markdown_table(("stage", "losses", "alpha", "beta", "test MSE", "mean max gate", "entropy",
+                              *WINDOW_NAMES, "used"), s11_rows, "llrrrrr" + "r" * len(WINDOW_NAMES) + "r"))
+
+    # Step 2.1, each case's network with and without the sparsity loss.
+    md.append("\n## Step 2.1: the sensor gate with and without the sparsity loss (Fig. 8b), each on its own case\n\n"
+              "Mean max gate: 1 = one-hot, 0.25 = uniform; entropy 0 .. 1.39 nats.\n\n")
+    s21_rows, s21_cells = [], {}
+    for c_id, (reg, noreg) in zip(FAILURE_CASES, S21_PAIRS, strict=True):
+        for n in (reg, noreg):
+            c = s21_cells[n] = cell(idx, n, c_id)
+            record("s21", n, c_id, c)
+            s21_rows.append((f"({c_id})", n, _f(c.get("test_mse")), _f(c.get("gate_max")), _f(c.get("gate_entropy")),
+                             *(_pct(c.get(f"usage_{s}")) for s in SENSOR_NAMES)))
+    md.append(markdown_table(("case", "stage", "test MSE", "mean max gate", "entropy", *SENSOR_NAMES), s21_rows,
+                             "llrrrrrrr"))
+
+    # MMEN in steps against end to end; the regular main gate's accuracy is the s22 run's.
+    md.append("\n## MMEN trained in steps or end to end (Fig. 8a)\n\n"
+              "Gate accuracy as in Table I: share of test frames on which the main gate picks the sensor that "
+              "case's step-2.1 network weights most. Routed: share of frames sent to each sensor's expert.\n\n")
+    mmen_rows = []
+    for c_id in FAILURE_CASES:
+        for n, label in MMEN_VARIANTS.items():
+            acc_src = "main_gate" if n == "mmen" else n
+            c = cell(idx, n, c_id)
+            c.per_seed["gate_acc"] = {s: idx.runs[(acc_src, s)].data.metrics[f"gate_acc_case{c_id}"]
+                                      for s in idx.seeds(acc_src)}
+            acc = c.get("gate_acc")
+            record("mmen", n, c_id, c)
+            mmen_rows.append((f"({c_id})", n, label, _f(c.get("test_mse")), _f(acc, 1), _f(c.get("gate_max")),
+                              *(_pct(c.get(f"usage_{s}")) for s in SENSOR_NAMES)))
+    for n in MMEN_VARIANTS:
+        s = stat(idx.values(n, "test_mse_avg"))
+        rows.append(["mmen", n, "avg", "test_mse", s.mean, s.std, s.n])
+        mmen_rows.append(("Avg.", n, MMEN_VARIANTS[n], _f(s), "", "", "", "", "", ""))
+    md.append(markdown_table(("case", "stage", "training", "test MSE", "gate acc. (%)", "mean max gate",
+                              *(f"routed {s}" for s in SENSOR_NAMES)), mmen_rows, "lllrrrrrrr"))
+
+    md.append("\n## The paper's claims, checked on these runs\n\n" + claims(idx, s11_cells, s21_cells)
+              + "\nWith several seeds a claim holds when the 95% interval of its paired difference excludes 0 on the "
+                "claimed side; with one seed only the direction is reported (`SEEDS=\"0 1 2\"` for intervals).\n")
+    paths = [out / "ablations.csv", out / "ablations.md"]
+    atomic_write_text(paths[0], _csv(["part", "stage", "case", "metric", "mean", "std", "n_seeds"], rows))
+    atomic_write_text(paths[1], "".join(md))
+    if missing:
+        raise IncompleteTable(f"no finished run for {', '.join(missing)} (written as 'missing' in "
+                              f"{', '.join(map(str, paths))})")
+    return paths
+
+
+def _param(idx: RunIndex, network: str, name: str) -> str:
+    seeds = idx.seeds(network)
+    return idx.runs[(network, seeds[0])].data.params.get(name, "?") if seeds else "missing"
+
+
+def _pct(s: Stat) -> str:
+    return "missing" if s.n == 0 else f"{100 * s.mean:.0f}%"
+
+
+def claims(idx: RunIndex, s11: dict[str, Cell], s21: dict[str, Cell]) -> str:
+    """One line per claim: the numbers it rests on and what they say.
+
+    A claim compares a regular stage with its ablation seed by seed. With two or more seeds
+    it *holds* when the 95% interval of the paired difference excludes 0 on the claimed side,
+    is *contradicted* when it excludes 0 on the other, and is *not resolved* otherwise; with
+    one seed only the direction of the difference is reported.
+    """
+    def judge(label: str, a: dict[int, float], b: dict[int, float], claimed_sign: int, unit: str = "") -> str:
+        seeds = sorted(set(a) & set(b))
+        if not seeds:
+            return f"- {label}: n/a (missing runs)"
+        d = stat([a[s] - b[s] for s in seeds])
+        nums = f"{stat([a[s] for s in seeds]).cell()} vs {stat([b[s] for s in seeds]).cell()}{unit}"
+        if d.n < 2:
+            agrees = np.sign(d.mean) == claimed_sign
+            return (f"- {label}: {nums}; one seed, difference {d.mean:+.3f}: the direction "
+                    f"{'agrees' if agrees else 'does not agree'} with the claim (no interval with one seed)")
+        if d.lo > 0 or d.hi < 0:
+            word = "**holds**" if np.sign(d.mean) == claimed_sign else "**contradicted**"
+        else:
+            word = "**not resolved** (the interval contains 0)"
+        return f"- {label}: {nums}; paired difference {d.mean:+.3f}, 95% interval [{d.lo:+.3f}, {d.hi:+.3f}]: {word}"
+
+    def metric(c: Cell, m: str) -> dict[int, float]:
+        return c.per_seed.get(m, {})
+
+    def s21_mean(stages: list[str]) -> dict[int, float]:
+        seeds = set.intersection(*(set(metric(s21[n], "gate_max")) for n in stages))
+        return {s: float(np.mean([s21[n].per_seed["gate_max"][s] for n in stages])) for s in seeds}
+
+    e2e = {s: idx.runs[("mmen_e2e", s)].data.metrics["test_mse_avg"] for s in idx.seeds("mmen_e2e")}
+    steps = {s: idx.runs[("mmen", s)].data.metrics["test_mse_avg"] for s in idx.seeds("mmen")}
+    lines = [
+        judge("End-to-end training does not work well (Fig. 8a): test MSE over cases 1-5, end to end vs multi-step",
+              e2e, steps, +1),
+        judge("Without the sparsity loss the step-1.1 gate is less confident: mean max gate with vs without it",
+              metric(s11["s11"], "gate_max"), metric(s11["s11_nosparsity"], "gate_max"), +1),
+        judge("Without the sparsity loss the step-2.1 gates are less confident (Fig. 8b): mean max gate over the "
+              "five cases, with vs without it", s21_mean([r for r, _ in S21_PAIRS]),
+              s21_mean([n for _, n in S21_PAIRS]), +1),
+        judge("Without the negative-entropy loss the step-1.1 selection collapses onto fewer windows (the paper: "
+              "left, center and rightmost; the leftmost ignored): windows used with vs without it",
+              metric(s11["s11"], "experts_used"), metric(s11["s11_noentropy"], "experts_used"), +1,
+              f" (leftmost chosen on {_pct(s11['s11_noentropy'].get('usage_leftmost'))} of frames without it)"),
+    ]
+    return "\n".join(lines) + "\n"
+
+
+# --- Fig. 8 --------------------------------------------------------------------------------
+def _gate_plot(ax, df: pd.DataFrame, names: tuple[str, ...], colors) -> None:
+    g = gate_values(df)
+    x = df["index"].to_numpy()
+    for j, name in enumerate(names):
+        ax.plot(x, g[:, j], lw=0.9, color=colors[j], label=name)
+    ax.set_ylim(-0.02, 1.02)
+
+
+def fig8(idx: RunIndex, out: Path) -> list[Path]:
+    seed = idx.common_seed([n for n in needed() if n != "main_gate"])
+    if seed is None:
+        raise IncompleteTable("the Fig. 8 panels need one seed with runs of every ablation and its regular stage")
+    out = out / "figures"
+    run = lambda n: idx.runs[(n, seed)]  # noqa: E731
+    paths = []
+
+    # Step 1.1's window gate, regular and ablated (the paper's Fig. 5b).
+    fig, axes = plt.subplots(len(S11_VARIANTS), 1, figsize=(10, 8), sharex=True)
+    for ax, (n, label) in zip(axes, S11_VARIANTS.items(), strict=True):
+        _gate_plot(ax, case_frames(predictions(run(n)), 0).head(N_FRAMES), WINDOW_NAMES, WINDOW_COLORS)
+        ax.set_ylabel(f"{n}\n({label})", fontsize=8)
+    axes[0].legend(ncol=5, fontsize=8, loc="upper right")
+    axes[0].set_title(f"Fig. 8 (step 1.1): LiDAR window gate over test frames, seed {seed}")
+    axes[-1].set_xlabel("test frame")
+    paths.append(save_figure(fig, out / "fig8_s11_gates.png", run("s11_noreg")))
+
+    # Step 2.1's sensor gate with and without the sparsity loss (Fig. 8b).
+    colors = [SENSOR_COLORS[s] for s in SENSOR_NAMES]
+    fig, axes = plt.subplots(len(FAILURE_CASES), 2, figsize=(13, 10), sharex=True, sharey=True)
+    for row, (c, (reg, noreg)) in zip(axes, zip(FAILURE_CASES, S21_PAIRS, strict=True), strict=True):
+        for ax, n in zip(row, (reg, noreg), strict=True):
+            _gate_plot(ax, case_frames(predictions(run(n)), c).head(N_FRAMES), SENSOR_NAMES, colors)
+        row[0].set_ylabel(f"case ({c})")
+    axes[0][0].set_title("step 2.1 with the sparsity loss (s21)")
+    axes[0][1].set_title("without it (s21_noreg): Fig. 8(b)")
+    axes[0][1].legend(ncol=4, fontsize=8, loc="upper right")
+    for ax in axes[-1]:
+        ax.set_xlabel("test frame")
+    paths.append(save_figure(fig, out / "fig8_s21_gates.png", run("s21_noreg_case5")))
+
+    # The main gate of MMEN trained in steps against end to end (Fig. 8a).
+    fig, axes = plt.subplots(len(FAILURE_CASES), 2, figsize=(13, 10), sharex=True, sharey=True)
+    for row, c in zip(axes, FAILURE_CASES, strict=True):
+        for ax, n in zip(row, MMEN_VARIANTS, strict=True):
+            _gate_plot(ax, case_frames(predictions(run(n)), c).head(N_FRAMES), SENSOR_NAMES, colors)
+        row[0].set_ylabel(f"case ({c})")
+    axes[0][0].set_title("main gate, multi-step training (s22, used by mmen)")
+    axes[0][1].set_title("main gate trained end to end (mmen_e2e): Fig. 8(a)")
+    axes[0][1].legend(ncol=4, fontsize=8, loc="upper right")
+    for ax in axes[-1]:
+        ax.set_xlabel("test frame")
+    paths.append(save_figure(fig, out / "fig8_e2e_main_gate.png", run("mmen_e2e")))
+    return paths

@@ -1,0 +1,57 @@
+"""Is the profile's fast precision safe? ``baseline`` (profile precision) against ``baseline_fp32``.
+
+The same network, data and seeds, trained and evaluated once in the profile's precision and
+layout (the cpu profile: bf16 autocast + channels_last) and once in fp32 with the contiguous
+layout. The fast setting is kept when the paired difference of test MSE lies within the
+seed-to-seed spread of fp32 itself. ``make table-precision`` writes ``precision.{csv,md}``.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+from mmx_bench.io import atomic_write_text, markdown_table
+from mmx_bench.report.tables import IncompleteTable, RunIndex, _csv, _provenance, stat
+from mmx_bench.sensors import FAILURE_CASES
+
+FAST, REFERENCE = "baseline", "baseline_fp32"
+
+
+def precision_table(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str) -> list[Path]:
+    seeds = sorted(set(idx.seeds(FAST)) & set(idx.seeds(REFERENCE)))
+    if not seeds:
+        raise IncompleteTable(f"table-precision needs runs of {FAST} and {REFERENCE} with a seed in common")
+    fast_prec = idx.runs[(FAST, seeds[0])].data.params.get("train.precision", "?")
+    keys = [*(f"test_mse_case{c}" for c in FAILURE_CASES), "test_mse_avg", "wall_time_s"]
+    rows, md_rows = [], []
+    for key in keys:
+        a = [idx.runs[(FAST, s)].data.metrics[key] for s in seeds]
+        b = [idx.runs[(REFERENCE, s)].data.metrics[key] for s in seeds]
+        sa, sb, d = stat(a), stat(b), stat([x - y for x, y in zip(a, b, strict=True)])
+        rows.append([key, sa.mean, sa.std, sb.mean, sb.std, d.mean, d.lo, d.hi, len(seeds)])
+        interval = "" if math.isnan(d.lo) else f"[{d.lo:+.4f}, {d.hi:+.4f}]"
+        md_rows.append((key, sa.cell(4), sb.cell(4), f"{d.mean:+.4f}", interval))
+    avg = next(r for r in rows if r[0] == "test_mse_avg")
+    wall = next(r for r in rows if r[0] == "wall_time_s")
+    diff, ref_std, lo, hi = avg[5], avg[4], avg[6], avg[7]
+    if len(seeds) < 2:
+        verdict = "one seed: no seed noise to compare with; run with SEEDS=\"0 1 2\""
+    else:
+        within = abs(diff) <= ref_std and lo <= 0 <= hi
+        verdict = (f"paired difference {diff:+.4f} (95% interval [{lo:+.4f}, {hi:+.4f}]) against fp32's seed "
+                   f"std {ref_std:.4f}: **{'within' if within else 'outside'} seed noise**")
+    md = ("# Precision check: the profile's precision against fp32 (`make table-precision`)\n\n"
+          + _provenance(idx, profile_tag, fingerprint)
+          + f"\n`{FAST}` trains and evaluates in `{fast_prec}` (the profile's setting), `{REFERENCE}` in "
+            f"`32-true` with the contiguous layout; same data, seeds {', '.join(map(str, seeds))}. "
+            f"Differences are paired by seed (fast minus fp32).\n\n"
+          + markdown_table(("metric", f"{FAST} ({fast_prec})", f"{REFERENCE}", "mean diff.", "95% interval"),
+                           md_rows, "lrrrr")
+          + f"\nAverage test MSE: {verdict}. Stage wall time (training + evaluation) {wall[1]:.0f} s vs "
+            f"{wall[3]:.0f} s: {wall[3] / wall[1]:.2f}x faster.\n")
+    paths = [out / "precision.csv", out / "precision.md"]
+    atomic_write_text(paths[0], _csv(["metric", "fast_mean", "fast_std", "fp32_mean", "fp32_std", "diff_mean",
+                                      "diff_ci95_low", "diff_ci95_high", "n_seeds"], rows))
+    atomic_write_text(paths[1], md)
+    return paths
