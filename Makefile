@@ -41,7 +41,7 @@ export MMX_THREADS
 
 .DEFAULT_GOAL := help
 .PHONY: help setup test test-fast check lint flops bench data matrix table1 table2 table3 figures smoke ui matrix-rules \
-	ablations table-ablations table-precision
+	ablations table-ablations table-precision walltime
 .DELETE_ON_ERROR:
 # Finished stages and the dataset are never remade as intermediates.
 .SECONDARY:
@@ -112,8 +112,11 @@ table-ablations: $(call stages_for,$(ABLATIONS_STAGES) s11 s21_case1 s21_case2 s
 table-precision: $(call stages_for,baseline $(CHECKS_STAGES)) ## bf16 vs fp32 test MSE over SEEDS -> results/PROFILE/precision.*
 	$(call TABLE_CMD,table-precision)
 
+walltime: $(STAMP) ## per-stage wall time of every finished run, from MLflow -> results/PROFILE/walltime.*
+	$(call TABLE_CMD,walltime)
+
 smoke: ## the whole matrix, the ablations and every table and figure on PROFILE=tiny
-	$(MAKE) PROFILE=tiny SEEDS=0 table1 table2 table3 figures table-ablations table-precision
+	$(MAKE) PROFILE=tiny SEEDS=0 table1 table2 table3 figures table-ablations table-precision walltime
 
 ui: $(STAMP) ## the MLflow UI on 127.0.0.1:PORT over the same store, with links to the runs tables
 	$(PY) -m mmx_bench ui --port $(PORT)

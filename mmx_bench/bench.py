@@ -17,6 +17,7 @@ against ``baseline`` at the same batch and variant; FLOP ratios come from
 from __future__ import annotations
 
 import argparse
+import logging
 import statistics
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -40,10 +41,11 @@ VARIANTS: dict[str, InferenceOptions | None] = {
     "eager": None,
     "optimized": InferenceOptions(),
     # The ablation (--ablation): each rewrite added in turn, and the ones the default leaves off.
-    "fold_bn": InferenceOptions(presample=False, group_cameras=False),
-    "fold_bn+presample": InferenceOptions(group_cameras=False),
+    "fold_bn": InferenceOptions(presample=False, group_cameras=False, onednn=False),
+    "fold_bn+presample": InferenceOptions(group_cameras=False, onednn=False),
+    "fold_bn+presample+group": InferenceOptions(onednn=False),
     "optimized+channels_last": InferenceOptions(channels_last=True),
-    "optimized+compile": InferenceOptions(compile=True),
+    "fold_bn+presample+group+compile": InferenceOptions(onednn=False, compile=True),
 }
 ABLATION_ROWS = ("baseline", "mmen_lidar", "mmen_camera")
 CAMERA_ROUTE = 1  # the center camera, as flops.py counts mmen_camera
@@ -234,7 +236,7 @@ def result_rows(cases: list[Case], baseline_mflops: float, threads: int) -> list
 
 # --- outputs -----------------------------------------------------------------------------------
 def write_bench(rows: list[dict[str, object]], out_dir: Path, mixed_source: str, threads: int,
-                load: str) -> tuple[Path, Path]:
+                load: str, training_md: str = "") -> tuple[Path, Path]:
     cols = COLUMNS + EXTRA_COLUMNS
     csv_path, md_path = out_dir / "bench.csv", out_dir / "bench.md"
     atomic_write_text(csv_path, "\n".join([",".join(cols)] + [",".join(str(r[c]) for c in cols) for r in rows]) + "\n")
@@ -246,7 +248,9 @@ def write_bench(rows: list[dict[str, object]], out_dir: Path, mixed_source: str,
         "baseline MFLOPs / this row's MFLOPs (paper convention, counted on the eager model; `mixed`: "
         "weighted by the routes taken); `% of FLOP ratio` = speedup / FLOP ratio.\n"
         f"`eager`: the networks as written; `optimized`: `optimize_for_inference` (BatchNorm folded, strided "
-        f"1x1 convs sampled before conversion, per-camera extractors as grouped convs), applied to every network.\n"
+        f"1x1 convs sampled before conversion, per-camera extractors as grouped convs, conv + ReLU as one oneDNN "
+        f"call with prepacked weights), applied to every network. Other sections (`--ablation`, batch 1): "
+        f"each rewrite added in turn, and the ones the default leaves off.\n"
         f"Mixed batch: {mixed_source}.\nLoad while measuring (1-min load average, before / after): {load}.\n"
     ]
     for variant in dict.fromkeys(r["variant"] for r in rows):
@@ -258,7 +262,7 @@ def write_bench(rows: list[dict[str, object]], out_dir: Path, mixed_source: str,
               f"{r['throughput_sps']:.1f}", f"{r['speedup_vs_baseline']:.2f}x", f"{r['flop_ratio_vs_baseline']:.2f}x",
               f"{r['pct_of_flop_ratio']:.0f}%") for r in sel],
             "llrrrrrrr"))
-    atomic_write_text(md_path, "".join(parts))
+    atomic_write_text(md_path, "".join(parts) + training_md)
     return csv_path, md_path
 
 
@@ -285,6 +289,20 @@ def log_bench(rows: list[dict[str, object]], stages: dict[str, str], params: dic
     return ids
 
 
+def log_training(rows: list[dict[str, object]], params: dict[str, object], artifacts: tuple[Path, ...],
+                 uri: str | None = None) -> str:
+    """One MLflow run for the training half: samples/s and data-path cost per (stage, precision, source)."""
+    metrics = {}
+    for r in rows:
+        key = f"{r['stage']}_{'bf16' if 'bf16' in str(r['precision']) else 'fp32'}_{r['source']}"
+        for k in ("samples_per_s", "data_path_overhead_pct", "train_gflops", "matmul_peak_gflops"):
+            if k in r and not (k == "data_path_overhead_pct" and r["source"] == "memory"):
+                metrics[f"{key}_{k}"] = float(r[k])  # type: ignore[arg-type]
+    return tracking.log_finished_run(tracking.BENCH_EXPERIMENT, "bench-training",
+                                     tracking.run_tags("bench", "end_to_end", "baseline"), params=params,
+                                     metrics=metrics, artifacts=artifacts, uri=uri)
+
+
 def _load() -> str:
     try:
         return Path("/proc/loadavg").read_text().split()[0]
@@ -295,7 +313,7 @@ def _load() -> str:
 def run_bench(out_dir: Path, *, batches: tuple[int, ...] = (1, 256), threads: int = 2, rounds: int = 5,
               min_run_time: float = 0.5, warmup: int = 10, ablation: bool = False, profile: str | None = None,
               log: bool = True, uri: str | None = None, mflops: dict[str, float] | None = None,
-              ) -> list[dict[str, object]]:
+              training: bool = True) -> list[dict[str, object]]:
     """Measure, write ``bench.csv`` / ``bench.md`` under ``out_dir``, log to MLflow; returns the rows.
 
     ``mflops`` (per Table III row, paper convention) defaults to counting with fvcore on the eager
@@ -306,6 +324,7 @@ def run_bench(out_dir: Path, *, batches: tuple[int, ...] = (1, 256), threads: in
     if log:
         tracking.check_tracking_uri(uri)
     torch.set_num_threads(threads)
+    torch._logging.set_logs(dynamo=logging.ERROR)  # the compiled variant's expected graph breaks at MMEN's routing
     if mflops is None:
         mflops = {str(r["network"]): float(r["mflops"]) for r in flops.flops_rows()}  # type: ignore[arg-type]
     stages = {row.id: spec.stage for row, spec in flop_rows()} | {"mmen": "s3"}
@@ -317,13 +336,26 @@ def run_bench(out_dir: Path, *, batches: tuple[int, ...] = (1, 256), threads: in
     print(f"bench: {len(cases)} cases, {rounds} rounds, {threads} threads (load {load_before})", flush=True)
     measure(cases, threads, rounds, min_run_time, warmup)
     rows = result_rows(cases, mflops["baseline"], threads)
-    csv_path, md_path = write_bench(rows, out_dir, mixed.source, threads, f"{load_before} / {_load()}")
+    train_rows, training_md, artifacts = [], "", []
+    if training:
+        from mmx_bench import bench_train
+
+        train_rows, training_md = bench_train.run_training_bench(threads, baseline_mflops=mflops["baseline"],
+                                                                 quick=min_run_time < 0.1)
+        cols = list(dict.fromkeys(k for r in train_rows for k in r))
+        train_csv = out_dir / "bench_train.csv"
+        atomic_write_text(train_csv, "\n".join([",".join(cols)] + [",".join(str(r.get(c, "")) for c in cols)
+                                                                  for r in train_rows]) + "\n")
+        artifacts.append(train_csv)
+    csv_path, md_path = write_bench(rows, out_dir, mixed.source, threads, f"{load_before} / {_load()}", training_md)
     print(md_path.read_text())
     if log:
         params = {"threads": threads, "rounds": rounds, "min_run_time_s": min_run_time, "warmup": warmup,
                   "batches": " ".join(map(str, batches)), "torch": torch.__version__, "dtype": "float32",
                   "mixed_batch": mixed.source[:250]}
-        log_bench(rows, stages, params, (csv_path, md_path), uri)
+        log_bench(rows, stages, params, (csv_path, md_path, *artifacts), uri)
+        if train_rows:
+            log_training(train_rows, params, (md_path, *artifacts), uri)
         print(f"logged to experiment {tracking.BENCH_EXPERIMENT} at {uri or tracking.tracking_uri()}")
     print(f"wrote {csv_path} and {md_path}")
     return rows
@@ -342,4 +374,4 @@ def main(args: argparse.Namespace | None = None) -> list[dict[str, object]]:
         batches, rounds, min_run_time, warmup = (1, 8), 1, 0.01, 1
     return run_bench(Path(args.out) if args.out else results_root(), batches=batches, threads=args.threads,
                      rounds=rounds, min_run_time=min_run_time, warmup=warmup, ablation=args.ablation,
-                     profile=args.profile, log=not args.no_mlflow)
+                     profile=args.profile, log=not args.no_mlflow, training=not args.no_training)

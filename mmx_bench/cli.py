@@ -69,7 +69,8 @@ def _cmd_table(args: argparse.Namespace) -> None:
         else:
             paths = ablations.ablation_tables(idx, out, tag, fp) + ablations.fig8(idx, out)
     else:
-        idx = tables.load_runs(args.profile, tag, fp, seeds)
+        kinds = ("train", "ablation") if args.which == "walltime" else ("train",)
+        idx = tables.load_runs(args.profile, tag, fp, seeds, kinds=kinds)
         make = figures.figures if args.which == "figures" else tables.TABLES[args.which]
         paths = make(idx, out) if args.which == "figures" else make(idx, out, tag, fp)
     for p in paths:
@@ -112,6 +113,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--ablation", action="store_true", help="also time each rewrite alone (batch 1, 3 rows)")
     s.add_argument("--profile", default=None, help="take the mixed batch from runs/<profile> (default: any)")
     s.add_argument("--quick", action="store_true", help="few repetitions, batches 1 and 8 (tests)")
+    s.add_argument("--no-training", action="store_true", help="skip the training half (samples/s, data path)")
     s.add_argument("--no-mlflow", action="store_true", help="do not record runs in MLflow")
     s.set_defaults(func=_cmd_bench)
 
@@ -123,7 +125,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--matrix-seeds", default="", help="the matrix's seeds, for the progress line")
     s.set_defaults(func=_cmd_train)
 
-    for which in ("table1", "table2", "table3", "figures", "table-ablations", "table-precision"):
+    for which in ("table1", "table2", "table3", "figures", "table-ablations", "table-precision", "walltime"):
         s = sub.add_parser(which, help=f"build {which} from MLflow into results/<profile>/")
         s.add_argument("--profile", default="cpu")
         s.add_argument("--data")

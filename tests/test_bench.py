@@ -22,7 +22,8 @@ def quick_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[list[dict[str, 
     uri = f"sqlite:///{out}/mlflow.db"
     mp = pytest.MonkeyPatch()
     mp.setenv("MMX_RUNS_DIR", str(out / "no-runs"))  # no checkpoint: the forced mix
-    rows = bench.run_bench(out, batches=(1, 4), rounds=2, min_run_time=1e-4, warmup=1, uri=uri, mflops=MFLOPS)
+    rows = bench.run_bench(out, batches=(1, 4), rounds=2, min_run_time=1e-4, warmup=1, uri=uri, mflops=MFLOPS,
+                          training=False)
     mp.undo()
     return rows, out, uri
 

@@ -41,3 +41,46 @@ def test_bad_profiles_name_the_file_and_key(tmp_path, monkeypatch, text: str, ms
     write(tmp_path, monkeypatch, text)
     with pytest.raises(ConfigError, match=msg):
         load_profile("bad")
+
+
+def test_ablation_stages_extend_the_regular_ones_and_change_only_their_keys() -> None:
+    s11, noreg = config.load_stage("s11"), config.load_stage("s11_noreg")
+    assert (noreg.alpha, noreg.beta) == (0.0, 0.0) and (noreg.network, noreg.lr) == (s11.network, s11.lr)
+    assert config.load_stage("s11_nosparsity").beta == s11.beta
+    assert config.load_stage("s11_noentropy").alpha == s11.alpha
+    s21 = config.load_stage("s21_noreg_case4")
+    assert (s21.network, s21.cases, s21.alpha, s21.lr) == ("s21", [4], 0.0, config.load_stage("s21_case4").lr)
+    e2e = config.load_stage("mmen_e2e")
+    assert e2e.network == "mmen" and e2e.gate_relaxation == "soft" and not e2e.frozen and not e2e.init
+    fp32 = config.load_stage("baseline_fp32")
+    assert (fp32.precision, fp32.channels_last, fp32.cases) == ("32-true", False, config.load_stage("baseline").cases)
+
+
+def test_stage_groups_are_disjoint_and_per_case_files_expand() -> None:
+    groups = {w: config.list_stages(w) for w in config.STAGE_DIRS}
+    assert [f"s21_case{c}" for c in range(1, 6)] == [s for s in groups["matrix"] if s.startswith("s21")]
+    assert {f"s21_noreg_case{c}" for c in range(1, 6)} | {"mmen_e2e", "s11_noreg", "s11_nosparsity",
+                                                          "s11_noentropy"} == set(groups["ablations"])
+    assert groups["checks"] == ["baseline_fp32"]
+    with pytest.raises(ConfigError, match="unknown stage 's21_noreg'"):
+        config.load_stage("s21_noreg")  # a per-case file names no stage by itself
+
+
+def _stage_dirs(tmp_path, monkeypatch, files: dict[str, str]) -> None:
+    for name, text in files.items():
+        (tmp_path / name).write_text(text)
+    monkeypatch.setattr(config, "STAGE_DIRS", {"matrix": tmp_path})
+
+
+def test_extends_must_name_another_stage_file(tmp_path, monkeypatch) -> None:
+    _stage_dirs(tmp_path, monkeypatch, {"a.yaml": "extends: nope\nnetwork: s11\n", "b.yaml": "extends: b\n"})
+    with pytest.raises(ConfigError, match=r"a.yaml.extends: 'nope' is not another stage file"):
+        config.load_stage("a")
+    with pytest.raises(ConfigError, match=r"b.yaml.extends: 'b'"):
+        config.load_stage("b")
+
+
+def test_a_soft_gate_relaxation_is_only_for_mmen(tmp_path, monkeypatch) -> None:
+    _stage_dirs(tmp_path, monkeypatch, {"x.yaml": "network: baseline\ngate_relaxation: soft\n"})
+    with pytest.raises(ConfigError, match=r"x.yaml.gate_relaxation: 'soft' \(expected 'none', or 'soft' for network"):
+        config.load_stage("x")

@@ -39,7 +39,7 @@ def assert_same_outputs(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) 
 
 
 OPTIONS = [InferenceOptions(), InferenceOptions(presample=False, group_cameras=False),
-           InferenceOptions(channels_last=True)]
+           InferenceOptions(channels_last=True), InferenceOptions(onednn=False)]
 
 
 # Every network with the default rewrite; the other option sets on one network of each pattern.
@@ -123,3 +123,26 @@ def test_optimized_mmen_runs_the_main_gate_on_every_sample_and_experts_on_their_
         fast.forward_aux(cams, lidar, route=torch.tensor([3, 0, 3, 2, 2, 3]))
     assert calls == {"main_gate": [6], "lidar_gate": [3], "lidar_expert": [3], "cam_experts.0": [1],
                      "cam_experts.1": [], "cam_experts.2": [2]}
+
+
+def test_the_onednn_option_runs_fused_conv_relu_calls_and_no_separate_relu() -> None:
+    from torch.profiler import ProfilerActivity, profile
+
+    net = optimize_for_inference(trained_like("lidar_only"), InferenceOptions(onednn=True))
+    with torch.inference_mode(), profile(activities=[ProfilerActivity.CPU]) as prof:
+        net(*batch(1))
+    ops = {e.key: e.count for e in prof.key_averages()}
+    assert ops.get("mkldnn::_convolution_pointwise") == 5  # the LiDAR_full expert's five conv layers
+    assert ops.get("aten::relu_") == 1 and "aten::_slow_conv2d_forward" not in ops  # the head's ReLU only
+
+
+@pytest.mark.slow
+def test_the_compiled_copy_matches_eager_on_both_mmen_routes() -> None:
+    net = trained_like("mmen")
+    fast = optimize_for_inference(net, InferenceOptions(onednn=False, compile=True))
+    cams, lidar = batch(1)
+    for route in (1, LIDAR):
+        r = torch.full((1,), route)
+        with torch.inference_mode():
+            want, got = net.forward_aux(cams, lidar, route=r), fast.forward_aux(cams, lidar, route=r)
+        torch.testing.assert_close(got["steer"], want["steer"], rtol=1e-4, atol=1e-5)

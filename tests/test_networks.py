@@ -157,3 +157,25 @@ def test_bf16_autocast_forward_works_on_a_mixed_batch(nid: str) -> None:
     with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
         out = net.forward_aux(cams, lidar, **kwargs)
     assert out["steer"].shape == (6,) and torch.isfinite(out["steer"].float()).all()
+
+
+@pytest.mark.parametrize("route", [0, LIDAR])
+def test_mmen_soft_relaxation_equals_the_routed_forward_when_the_gate_is_one_hot(route: int) -> None:
+    """mmen_e2e trains through forward_soft; at a one-hot gate it must be the network it is tested as."""
+    net = create_network("mmen").eval()
+    with torch.no_grad():
+        net.main_gate.fc.bias.copy_(torch.nn.functional.one_hot(torch.tensor(route), 4).float() * 1e4)
+        soft = net.forward_soft(*batch(3))
+        hard = net.forward_aux(*batch(3))
+    assert hard["route"].tolist() == [route] * 3
+    torch.testing.assert_close(soft["gate"], torch.nn.functional.one_hot(hard["route"], 4).float())
+    torch.testing.assert_close(soft["steer"], hard["steer"], rtol=1e-5, atol=1e-6)
+
+
+def test_mmen_soft_relaxation_runs_every_expert_and_reaches_the_main_gate() -> None:
+    net = create_network("mmen").train()
+    calls = count_calls(net, MMEN_PARTS)
+    out = net.forward_soft(*batch(4))
+    assert all(v == [4] for v in calls.values()), calls
+    out["steer"].sum().backward()
+    assert net.main_gate.fc.weight.grad is not None and net.main_gate.fc.weight.grad.abs().sum() > 0

@@ -93,6 +93,38 @@ def test_mlflow_holds_every_stage_with_the_design_tags(smoke) -> None:
     assert {"predictions_test.csv", "weights.pt", "figures"} <= arts
 
 
+def test_ablations_and_the_precision_check_are_tabled_from_their_own_runs(smoke) -> None:
+    from mmx_bench import tracking
+    from mmx_bench.config import list_stages
+
+    out = smoke["root"] / "results/tiny"
+    rows = read_csv(out / "ablations.csv")
+    assert list(rows[0]) == ["part", "stage", "case", "metric", "mean", "std", "n_seeds"]
+    assert {r["part"] for r in rows} == {"s11", "s21", "mmen"}
+    assert set(list_stages("ablations")) | {"s11", "mmen"} | {f"s21_case{c}" for c in FAILURE_CASES} \
+        == {r["stage"] for r in rows}
+    got = {(r["stage"], r["case"], r["metric"]) for r in rows}
+    assert {("s11_noentropy", "0", "gate_max"), ("s11_noentropy", "0", "usage_leftmost"),
+            ("s21_noreg_case3", "3", "gate_entropy"), ("mmen_e2e", "2", "gate_acc"), ("mmen_e2e", "avg", "test_mse"),
+            ("mmen", "2", "gate_acc")} <= got
+    md = (out / "ablations.md").read_text()
+    assert md.count("\n- ") == 4 and "missing" not in md  # one line per claim, every cell filled
+    for name in ("fig8_s11_gates.png", "fig8_s21_gates.png", "fig8_e2e_main_gate.png"):
+        assert (out / "figures" / name).read_bytes()[:4] == b"\x89PNG"
+    assert [r["metric"] for r in read_csv(out / "precision.csv")][-2:] == ["test_mse_avg", "wall_time_s"]
+    c = tracking.client(smoke["env"]["MLFLOW_TRACKING_URI"])
+    runs = tracking.find_runs(c, "mmx-tiny", "tags.`mmx.kind` = 'ablation'")
+    by = {r.data.tags["mmx.network"]: r for r in runs}
+    assert set(by) == set(list_stages("ablations")) | set(list_stages("checks")) and len(runs) == len(by)
+    assert all(r.data.tags["mmx.stage"] == n for n, r in by.items())
+    assert {"gate_max_case0", "gate_entropy_case0", "usage_case0_leftmost"} <= set(by["s11_noreg"].data.metrics)
+    e2e = by["mmen_e2e"].data.metrics
+    assert {f"gate_acc_case{c}" for c in FAILURE_CASES} | {"test_mse_avg", "select_case2_lidar"} <= set(e2e)
+    assert by["baseline_fp32"].data.params["cfg.precision"] == "32-true"
+    wall = read_csv(out / "walltime.csv")  # every stage run, matrix and ablations, with its wall time
+    assert len(wall) == 16 + len(by) and all(float(r["wall_time_s"]) > 0 for r in wall)
+
+
 def test_a_finished_matrix_is_not_rerun(smoke) -> None:
     proc = subprocess.run(["make", "-n", "matrix", "PROFILE=tiny"], cwd=REPO_ROOT, env=smoke["env"],
                           capture_output=True, text=True, timeout=60)

@@ -13,8 +13,13 @@ returns a copy that computes the same function with fewer, cheaper calls:
   (MMEN's main gate, the fusion networks' camera experts, Three Cameras) run as one grouped
   conv per layer on the 9 stacked camera channels.
 - ``channels_last``: NHWC activations and weights.
-- ``compile``: ``torch.compile`` of each extractor (FLOPs are still counted on the eager
-  model, never on a compiled one).
+- ``onednn``: each conv + ReLU as one oneDNN call with the weight reordered once into
+  oneDNN's layout. At batch 1 PyTorch sends small convs to its im2col path, which is slower
+  for most of these layers.
+- ``compile``: ``torch.compile`` of the whole ``forward_aux`` with Inductor's freezing
+  (weights as constants, conv + ReLU fused, weights prepacked); graph breaks at MMEN's
+  routing are expected. It replaces ``onednn`` (Inductor packs the weights itself). FLOPs
+  are still counted on the eager model, never on a compiled one.
 
 The original network is left untouched; ``__init__``, parameter names and checkpoints are
 not involved. Every rewrite applies to every network that has the pattern, so benchmark
@@ -43,6 +48,7 @@ class InferenceOptions:
     presample: bool = True
     group_cameras: bool = True
     channels_last: bool = False
+    onednn: bool = True
     compile: bool = False
 
     def label(self) -> str:
@@ -73,7 +79,8 @@ class FusedLayer(nn.Module):
     """conv (+ folded BN) -> ReLU (-> max-pool), with an optional pad-and-slice for a strided 1x1 conv."""
 
     def __init__(self, conv: nn.Conv2d, bn: nn.BatchNorm2d | None, pool: nn.MaxPool2d | None, presample: bool,
-                 groups: int = 1, weight: torch.Tensor | None = None, bias: torch.Tensor | None = None) -> None:
+                 groups: int = 1, weight: torch.Tensor | None = None, bias: torch.Tensor | None = None,
+                 onednn: bool = False) -> None:
         super().__init__()
         w, b = (weight, bias) if weight is not None else fold_conv_bn(conv, bn)
         self.weight = nn.Parameter(w, requires_grad=False)
@@ -83,19 +90,41 @@ class FusedLayer(nn.Module):
         # A 1x1 conv with stride s is "pad, keep every s-th row and column, 1x1 conv": the slice
         # can then run on the raw input (see presample_raw), before any conversion.
         self.presampled = presample and tuple(conv.kernel_size) == (1, 1) and self.stride != (1, 1)
+        # oneDNN's conv with the ReLU fused in: one call instead of two, and oneDNN for every
+        # shape (at batch 1 PyTorch sends small convs to its slower im2col path).
+        self.onednn = onednn and _has_onednn_conv()
+        self._packed: dict[tuple[int, ...], torch.Tensor] = {}
+
+    def _packed_weight(self, shape: torch.Size, padding: tuple[int, int], stride: tuple[int, int]) -> torch.Tensor:
+        """The weight reordered once into oneDNN's preferred layout for this input shape (else every call would)."""
+        key = tuple(shape)
+        if key not in self._packed:
+            self._packed[key] = torch.ops.mkldnn._reorder_convolution_weight(
+                self.weight.detach(), list(padding), list(stride), [1, 1], self.groups, list(shape))
+        return self._packed[key]
 
     def presample_raw(self, x: torch.Tensor) -> torch.Tensor:
         ph, pw = self.padding
         return F.pad(x, (pw, pw, ph, ph))[..., :: self.stride[0], :: self.stride[1]]
 
     def forward(self, x: torch.Tensor, already_sampled: bool = False) -> torch.Tensor:
+        stride, padding = self.stride, self.padding
         if self.presampled:
             x = x if already_sampled else self.presample_raw(x)
-            x = F.conv2d(x, self.weight, self.bias, groups=self.groups)
+            stride, padding = (1, 1), (0, 0)
+        if self.onednn and x.device.type == "cpu" and x.dtype == self.weight.dtype:
+            w = self._packed_weight(x.shape, padding, stride)
+            x = torch.ops.mkldnn._convolution_pointwise(x, w, self.bias, list(padding), list(stride), [1, 1],
+                                                        self.groups, "relu", [], "")
         else:
-            x = F.conv2d(x, self.weight, self.bias, self.stride, self.padding, groups=self.groups)
-        x = F.relu_(x)
+            x = F.relu_(F.conv2d(x, self.weight, self.bias, stride, padding, groups=self.groups))
         return self.pool(x) if self.pool is not None else x
+
+
+def _has_onednn_conv() -> bool:
+    ops = torch.ops.mkldnn
+    return torch.backends.mkldnn.is_available() and all(
+        hasattr(ops, op) for op in ("_convolution_pointwise", "_reorder_convolution_weight"))
 
 
 class FusedExtractor(nn.Module):
@@ -119,7 +148,8 @@ class FusedExtractor(nn.Module):
             if opts.fold_bn:
                 folded = [fold_conv_bn(body[i][0], body[i][1]) for body in bodies]
                 w, b = torch.cat([f[0] for f in folded]), torch.cat([f[1] for f in folded])
-                layers.append(FusedLayer(conv, None, pool, opts.presample, groups=k, weight=w, bias=b))
+                layers.append(FusedLayer(conv, None, pool, opts.presample, groups=k, weight=w, bias=b,
+                                         onednn=opts.onednn))
             else:
                 if k > 1:
                     raise ValueError("group_cameras needs fold_bn")
@@ -216,9 +246,9 @@ def optimize_for_inference(net: nn.Module, opts: InferenceOptions | None = None)
                     setattr(mod, attr, GroupedCameras(list(getattr(mod, attr)), opts))
     _replace_extractors(out, opts)
     if opts.compile:
-        for mod in list(out.modules()):
-            if isinstance(mod, FusedExtractor | GroupedCameras):
-                mod.forward = torch.compile(mod.forward, dynamic=False)  # type: ignore[method-assign]
+        # Freezing needs inference mode at call time, which is how these copies are used.
+        out.forward_aux = torch.compile(out.forward_aux, dynamic=False,  # type: ignore[method-assign]
+                                        options={"freezing": True})
     return out
 
 

@@ -205,12 +205,14 @@ def claims(idx: RunIndex, s11: dict[str, Cell], s21: dict[str, Cell]) -> str:
             word = "**not resolved** (the interval contains 0)"
         return f"- {label}: {nums}; paired difference {d.mean:+.3f}, 95% interval [{d.lo:+.3f}, {d.hi:+.3f}]: {word}"
 
-    def metric(c: Cell, m: str) -> dict[int, float]:
-        return c.per_seed.get(m, {})
+    def metric(c: Cell | None, m: str) -> dict[int, float]:
+        return c.per_seed.get(m, {}) if c is not None else {}
 
     def s21_mean(stages: list[str]) -> dict[int, float]:
-        seeds = set.intersection(*(set(metric(s21[n], "gate_max")) for n in stages))
-        return {s: float(np.mean([s21[n].per_seed["gate_max"][s] for n in stages])) for s in seeds}
+        """Per seed, the mean over the five cases (seeds that have all five)."""
+        per = [metric(s21[n], "gate_max") if n in s21 else {} for n in stages]
+        seeds = set.intersection(*(set(p) for p in per))
+        return {s: float(np.mean([p[s] for p in per])) for s in seeds}
 
     e2e = {s: idx.runs[("mmen_e2e", s)].data.metrics["test_mse_avg"] for s in idx.seeds("mmen_e2e")}
     steps = {s: idx.runs[("mmen", s)].data.metrics["test_mse_avg"] for s in idx.seeds("mmen")}

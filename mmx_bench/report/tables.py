@@ -213,4 +213,31 @@ def table3(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str) -> list
     return _finish(missing, paths)
 
 
-TABLES = {"table1": table1, "table2": table2, "table3": table3}
+# --- wall time per stage ---------------------------------------------------------------------
+def walltime(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str) -> list[Path]:
+    """Each finished stage's recorded ``wall_time_s`` (training, evaluation, logging), per seed."""
+    rows = []
+    for (net, seed), run in sorted(idx.runs.items()):
+        t = run.data.metrics.get("wall_time_s")
+        if t is not None:
+            rows.append([run.data.tags.get("mmx.kind", "?"), run.data.tags.get("mmx.stage", "?"), net, seed, float(t)])
+    if not rows:
+        raise IncompleteTable("no finished stage runs with a wall_time_s metric")
+    rows.sort(key=lambda r: -r[4])
+    total = {k: sum(r[4] for r in rows if r[0] == k) for k in dict.fromkeys(r[0] for r in rows)}
+    md_rows = [(net, stage, kind, seed, f"{t / 60:.1f}", f"{100 * t / total[kind]:.0f}%")
+               for kind, stage, net, seed, t in rows]
+    paths = [out / "walltime.csv", out / "walltime.md"]
+    atomic_write_text(paths[0], _csv(["kind", "stage", "network", "seed", "wall_time_s"], rows))
+    totals = ", ".join(f"{k} {v / 60:.1f} min" for k, v in total.items())
+    atomic_write_text(paths[1], "# Wall time per stage (`make walltime`)\n\n"
+                      + _provenance(idx, profile_tag, fingerprint)
+                      + "\nAs recorded by each stage run (`wall_time_s`: training, evaluation, FLOP counting and "
+                        f"logging; not the dataset). Totals: {totals} of stage time; `make -j2` runs two stages at "
+                        "a time.\n\n"
+                      + markdown_table(("network", "stage", "kind", "seed", "minutes", "share of its kind"), md_rows,
+                                       "lllrrr"))
+    return paths
+
+
+TABLES = {"table1": table1, "table2": table2, "table3": table3, "walltime": walltime}

@@ -50,7 +50,7 @@ def progress(paths_for_seed: dict[int, StagePaths], current: str, seed: int) -> 
             f = paths.final(s)
             if f.is_file():
                 n_done += 1
-                meta = torch.load(f, map_location="cpu", weights_only=True)["meta"]
+                meta = torch.load(f, map_location="cpu", weights_only=True, mmap=True)["meta"]  # no weights read
                 done_s += float(meta.get("metrics", {}).get("wall_time_s", 0.0))
                 done_cost += cost
             else:

@@ -9,6 +9,7 @@ another dataset or another version of the network.
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import io
 import json
@@ -198,8 +199,11 @@ def stage_channels_last(profile: Profile, cfg: StageConfig | None) -> bool:
 
 
 def network_outputs(net: nn.Module, rt: Runtime = Runtime()):
-    """``fn(cams, lidar) -> outputs`` for the evaluation loop, in the profile's precision and layout."""
-    net = net.to(rt.device).eval()
+    """``fn(cams, lidar) -> outputs`` for the evaluation loop, in the profile's precision and layout.
+
+    It runs a copy of ``net`` on the runtime's device and layout; ``net`` itself is left as it was.
+    """
+    net = copy.deepcopy(net).to(rt.device).eval()
     if rt.channels_last:
         net = net.to(memory_format=torch.channels_last)
     base = (lambda cams, lidar: gate_outputs(net, cams, lidar)) if isinstance(net, LidarGate | MainGate) \
@@ -344,7 +348,8 @@ def quiet_lightning() -> None:
                  "lightning.fabric.utilities.seed", "mlflow.store.db.utils", "alembic.runtime.migration"):
         logging.getLogger(name).setLevel(logging.WARNING)
     for msg in (".*LeafSpec.*", ".*does not have many workers.*", ".*exists and is not empty.*",
-                ".*smaller than the logging interval.*", ".*litlogger.*", ".*TPU available.*"):
+                ".*smaller than the logging interval.*", ".*litlogger.*", ".*TPU available.*",
+                ".*module\\(s\\) in eval mode.*", ".*but have no `val_dataloader`.*"):
         warnings.filterwarnings("ignore", message=msg)
 
 
@@ -434,7 +439,6 @@ def run_stage(stage: str, profile_name: str, seed: int, data_dir: Path | None = 
         net.load_state_dict({k.removeprefix("net."): v for k, v in best.items() if k.startswith("net.")})
         net = net.float().cpu().to(memory_format=torch.contiguous_format)
         metrics, artifacts = evaluate_stage(stage, cfg, net, dm, paths, fp, work, rt)
-        net = net.cpu().to(memory_format=torch.contiguous_format)
         metrics |= flop_metrics(cfg, net, metrics)
         metrics["val_mse" if cfg.objective == "regress" else "val_loss"] = float(ckpt_cb.best_model_score)
         metrics["wall_time_s"] = time.time() - t0

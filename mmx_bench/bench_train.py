@@ -1,0 +1,181 @@
+"""``make bench``'s training half: training speed, what the data path costs, and the machine's peaks.
+
+- Simulator frames/s: a small dataset simulated into a temporary folder (the data it then trains on).
+- Matmul peak: ``torch.mm`` of 2048 x 2048 in fp32 and bf16 with the benchmark's threads.
+- Training samples/s of ``baseline`` and of stage ``s3`` through the same Lightning ``fit`` as a real
+  stage, once fed by the real DataModule (memory-mapped reads, balanced sampler, collation, the
+  training draws; the profile's workers) and once fed one batch held in memory. The difference
+  is the data path's cost; the masking itself runs inside the training step in both, and is
+  timed on its own as well.
+- Achieved training GFLOP/s of the baseline: 3 x its forward FLOPs (forward + backward, the usual
+  estimate) x samples/s, beside the matmul peak of the same dtype.
+
+Runs interleave the variants in rounds and report medians, like the inference half.
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import lightning as L
+import torch
+from torch.utils import benchmark
+from torch.utils.data import DataLoader
+
+from mmx_bench.config import DataConfig, load_stage
+from mmx_bench.io import markdown_table
+
+TRAIN_STAGES = ("baseline", "s3")
+
+
+@dataclass
+class TrainCase:
+    stage: str
+    precision: str  # a Lightning precision: 32-true | bf16-mixed
+    channels_last: bool
+    source: str  # loader (the real data path) | memory (one batch held in memory)
+    rates: list[float] = field(default_factory=list)  # samples/s per round
+
+    @property
+    def label(self) -> str:
+        return f"{self.precision}{' + channels_last' if self.channels_last else ''}"
+
+
+def simulate_bench_data(folder: Path, train_frames: int, workers: int = 2) -> tuple[Path, float]:
+    """A small simulated dataset for the training runs, and the simulator's frames/s writing it."""
+    from mmx_bench.sim.generate import simulate_dataset
+
+    cfg = DataConfig(train=train_frames, val=64, test=64, seed=123, maps_train=2, maps_val=1, maps_test=1)
+    t0 = time.perf_counter()
+    path = simulate_dataset(folder / "bench-data", cfg, workers=workers, progress=False)
+    return path, (cfg.train + cfg.val + cfg.test) / (time.perf_counter() - t0)
+
+
+def matmul_gflops(dtype: torch.dtype, threads: int, n: int = 2048, min_run_time: float = 1.0) -> float:
+    a, b = torch.randn(n, n).to(dtype), torch.randn(n, n).to(dtype)
+    t = benchmark.Timer("torch.mm(a, b)", globals={"torch": torch, "a": a, "b": b}, num_threads=threads)
+    return 2 * n**3 / t.blocked_autorange(min_run_time=min_run_time).median / 1e9
+
+
+class StepThroughput(L.Callback):
+    """Samples/s over the training batches after ``skip`` warm-up batches (fetch + step)."""
+
+    def __init__(self, skip: int) -> None:
+        self.skip, self.t0, self.t1, self.n = skip, math.nan, math.nan, 0
+
+    def on_train_batch_end(self, trainer: L.Trainer, module: L.LightningModule, outputs: object,
+                           batch: dict[str, torch.Tensor], batch_idx: int) -> None:
+        now = time.perf_counter()
+        if batch_idx == self.skip - 1:
+            self.t0 = now
+        elif batch_idx >= self.skip:
+            self.t1, self.n = now, self.n + int(batch["steer"].shape[0])
+
+    @property
+    def rate(self) -> float:
+        return self.n / (self.t1 - self.t0)
+
+
+def train_rate(case: TrainCase, data: Path, batch: int, steps: int, skip: int, num_workers: int) -> float:
+    """Training samples/s of ``case.stage`` (random weights; its frozen parts frozen) for ``steps`` batches."""
+    from mmx_bench.data.module import DriveDataModule
+    from mmx_bench.train.modules import StageModule
+    from mmx_bench.train.stages import build_net, quiet_lightning, resolve_precision
+
+    quiet_lightning()
+    cfg = load_stage(case.stage)
+    torch.manual_seed(0)
+    net = build_net(cfg)
+    dm = DriveDataModule(data, batch_size=batch, samples_per_bin=math.ceil(steps * batch / 7) + 1, seed=0,
+                         num_workers=num_workers)
+    module = StageModule(net, cfg, 0, dm.fingerprint, None, channels_last=case.channels_last)
+    loader = dm.train_dataloader()
+    if case.source == "memory":
+        one = next(iter(DataLoader(dm.data("train"), batch_size=batch, sampler=dm.train_sampler())))
+        loader = DataLoader([one] * steps, batch_size=None)  # the same collated batch, no reads
+    timer = StepThroughput(skip)
+    trainer = L.Trainer(max_steps=steps, limit_val_batches=0, num_sanity_val_steps=0, logger=False,
+                        enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False,
+                        accelerator="cpu", devices=1, precision=resolve_precision(case.precision, "cpu"),
+                        callbacks=[timer])
+    trainer.fit(module, train_dataloaders=loader)
+    return timer.rate
+
+
+def masking_ms(data: Path, batch: int, cases: list[int], threads: int) -> float:
+    """Milliseconds per batch of the training draws and the failure masks (part of every step)."""
+    from mmx_bench.data.module import DriveDataModule
+    from mmx_bench.sensors import apply_failure, train_draws
+
+    dm = DriveDataModule(data, batch_size=batch, samples_per_bin=batch, seed=0)
+    b = next(iter(dm.train_dataloader()))
+
+    def run() -> None:
+        case, cam = train_draws(0, 0, b["index"], cases)
+        apply_failure(b["cams"], b["lidar"], case, cam)
+
+    t = benchmark.Timer("run()", globals={"run": run}, num_threads=threads)
+    return 1e3 * t.blocked_autorange(min_run_time=0.5).median
+
+
+def run_training_bench(threads: int = 2, rounds: int = 3, batch: int = 64, steps: int = 24, skip: int = 4,
+                       num_workers: int = 0, train_frames: int = 1024, baseline_mflops: float | None = None,
+                       quick: bool = False) -> tuple[list[dict[str, object]], str]:
+    """Rows for ``bench_train.csv`` and the markdown section for ``bench.md``."""
+    torch.set_num_threads(threads)
+    if quick:
+        rounds, steps, skip, train_frames, batch = 1, 4, 1, 96, 8
+    cases = [TrainCase("baseline", "32-true", False, "memory"), TrainCase("baseline", "bf16-mixed", True, "memory"),
+             TrainCase("baseline", "bf16-mixed", True, "loader"), TrainCase("s3", "bf16-mixed", True, "memory"),
+             TrainCase("s3", "bf16-mixed", True, "loader")]
+    with tempfile.TemporaryDirectory(prefix="mmx-bench-") as tmp:
+        print(f"bench: simulating {train_frames} frames for the training runs", flush=True)
+        data, fps = simulate_bench_data(Path(tmp), train_frames, workers=min(threads, 2))
+        peaks = {"32-true": matmul_gflops(torch.float32, threads), "bf16-mixed": matmul_gflops(torch.bfloat16, threads)}
+        mask_ms = {s: masking_ms(data, batch, load_stage(s).cases, threads) for s in TRAIN_STAGES}
+        for r in range(rounds):
+            for c in cases[r % len(cases):] + cases[: r % len(cases)]:  # rotated each round, like the inference half
+                c.rates.append(train_rate(c, data, batch, steps, skip, num_workers))
+            print(f"bench: training round {r + 1}/{rounds} done", flush=True)
+    rate = {(c.stage, c.precision, c.source): statistics.median(c.rates) for c in cases}
+    rows = []
+    for c in cases:
+        sps = rate[(c.stage, c.precision, c.source)]
+        mem = rate.get((c.stage, c.precision, "memory"), math.nan)
+        row = {"stage": c.stage, "precision": c.label, "source": c.source, "batch": batch,
+               "samples_per_s": round(sps, 2), "data_path_overhead_pct": round(100 * (mem / sps - 1), 1),
+               "masking_ms_per_batch": round(mask_ms[c.stage], 3), "rounds": len(c.rates), "threads": threads,
+               "workers": num_workers}
+        if c.stage == "baseline" and baseline_mflops:
+            gflops = 3 * baseline_mflops * 1e6 * sps / 1e9
+            row |= {"train_gflops": round(gflops, 1), "matmul_peak_gflops": round(peaks[c.precision], 1)}
+        rows.append(row)
+    return rows, training_markdown(rows, fps, peaks, batch, threads, num_workers, mask_ms, rate)
+
+
+def training_markdown(rows: list[dict[str, object]], fps: float, peaks: dict[str, float], batch: int, threads: int,
+                      workers: int, mask_ms: dict[str, float], rate: dict[tuple[str, str, str], float]) -> str:
+    table = markdown_table(
+        ("stage", "precision", "data", "samples/s", "data path cost", "GFLOP/s (3 x fwd)", "matmul peak"),
+        [(r["stage"], r["precision"], "real DataModule" if r["source"] == "loader" else "one batch in memory",
+          f"{r['samples_per_s']:.1f}", f"{r['data_path_overhead_pct']:+.1f}%" if r["source"] == "loader" else "",
+          f"{r['train_gflops']:.0f}" if "train_gflops" in r else "",
+          f"{r['matmul_peak_gflops']:.0f}" if "matmul_peak_gflops" in r else "") for r in rows],
+        "lllrrrr")
+    fp32 = rate[("baseline", "32-true", "memory")]
+    bf16 = rate[("baseline", "bf16-mixed", "memory")]
+    return (f"\n## Training (batch {batch}, {threads} threads, Adam, Lightning fit)\n\n"
+            f"Simulator: {fps:.0f} frames/s (2 workers, writing included), simulating the data the runs below "
+            f"train on.\n"
+            f"Matmul peak (2048 x 2048, {threads} threads): fp32 {peaks['32-true']:.0f} GFLOP/s, bf16 "
+            f"{peaks['bf16-mixed']:.0f} GFLOP/s.\n"
+            f"bf16 autocast + channels_last trains the baseline {bf16 / fp32:.2f}x as fast as fp32 "
+            f"({bf16:.0f} vs {fp32:.0f} samples/s).\n"
+            f"Data path cost = samples/s with one batch in memory / samples/s with the real DataModule - 1 "
+            f"(DataLoader workers: {workers}); the training draws and masks, inside every step, take "
+            + ", ".join(f"{ms:.1f} ms per batch for {s}" for s, ms in mask_ms.items()) + ".\n\n" + table)
