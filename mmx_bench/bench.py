@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import statistics
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -186,6 +187,44 @@ def build_cases(batches: tuple[int, ...], variants: tuple[str, ...], mixed: Mixe
     return cases
 
 
+def mmen_part_cases() -> list[Case]:
+    """MMEN's parts at batch 1, optimized: where the time of each route goes.
+
+    The main gate runs on every sample whatever the route, so its time is a floor under both
+    routes' latency; the LiDAR route adds G^L, the crop and the LiDAR expert, the camera route
+    one camera expert.
+    """
+    from mmx_bench.nets.experts import lidar_branch
+    from mmx_bench.sensors import crop_lidar
+
+    net = optimize_for_inference(create_network("mmen"))
+    cams, lidar = random_batch(1)
+    g_l = torch.zeros(1)
+    crop = crop_lidar(lidar, g_l)
+    head_in = torch.zeros(1, net.head.net[0].in_features)
+    parts = {
+        "main gate (every sample)": lambda: net.main_gate(cams, lidar),
+        "G^L": lambda: net.lidar_gate(lidar),
+        "crop at g_L": lambda: crop_lidar(lidar, g_l),
+        "LiDAR expert (on the crop)": lambda: net.lidar_expert(crop),
+        "G^L + crop + LiDAR expert": lambda: lidar_branch(net.lidar_gate, net.lidar_expert, lidar),
+        "camera expert (center)": lambda: net.cam_experts[CAMERA_ROUTE](cams[:, CAMERA_ROUTE].float().div_(255.0)),
+        "head": lambda: net.head(head_in),
+    }
+    return [Case(name, "-", 1, "optimized", "s3", fn, math.nan) for name, fn in parts.items()]
+
+
+def parts_markdown(cases: list[Case], rows: list[dict[str, object]]) -> str:
+    whole = {(r["network"]): float(r["median_ms"]) for r in rows  # type: ignore[arg-type]
+             if r["variant"] == "optimized" and r["batch"] == 1}
+    out = [(c.network, f"{1e3 * statistics.median(c.times):.3f}") for c in cases]
+    out += [(f"whole route: {n}", f"{whole[n]:.3f}") for n in ("mmen_lidar", "mmen_camera", "baseline") if n in whole]
+    return ("\n## Where MMEN's batch-1 time goes (optimized)\n\nEach part timed alone, interleaved with the cases "
+            "above. The main gate runs on every sample, so its time is a floor under both routes: with the "
+            "baseline's latency B and a FLOP ratio R, a route reaches 80% of R only if it takes at most "
+            "B / (0.8 R).\n\n" + markdown_table(("part", "median ms"), out, "lr"))
+
+
 def _routes(net: torch.nn.Module, mixed: MixedBatch) -> torch.Tensor:
     with torch.inference_mode():
         return net.forward_aux(mixed.cams, mixed.lidar)["route"]
@@ -262,8 +301,34 @@ def write_bench(rows: list[dict[str, object]], out_dir: Path, mixed_source: str,
               f"{r['throughput_sps']:.1f}", f"{r['speedup_vs_baseline']:.2f}x", f"{r['flop_ratio_vs_baseline']:.2f}x",
               f"{r['pct_of_flop_ratio']:.0f}%") for r in sel],
             "llrrrrrrr"))
+    parts.append(best_of_variants(rows))
     atomic_write_text(md_path, "".join(parts) + training_md)
     return csv_path, md_path
+
+
+def best_of_variants(rows: list[dict[str, object]]) -> str:
+    """Each row at its fastest variant against the fastest baseline, per batch: what a robot would deploy."""
+    best: dict[tuple[object, object, object], dict[str, object]] = {}
+    for r in rows:
+        key = (r["network"], r["route"], r["batch"])
+        if key not in best or float(r["median_ms"]) < float(best[key]["median_ms"]):  # type: ignore[arg-type]
+            best[key] = r
+    if len({r["variant"] for r in rows}) < 2:
+        return ""
+    out = []
+    for (net, route, b), r in best.items():
+        base = best.get(("baseline", "-", b))
+        if base is None:
+            continue
+        speedup = float(base["median_ms"]) / float(r["median_ms"])  # type: ignore[arg-type]
+        ratio = float(r["flop_ratio_vs_baseline"])  # type: ignore[arg-type]
+        out.append((net, route, b, r["variant"], f"{float(r['median_ms']):.3f}", f"{speedup:.2f}x", f"{ratio:.2f}x",
+                    f"{100 * speedup / ratio:.0f}%"))
+    return ("\n## Each network at its fastest variant\n\nThe fastest variant of every row (the sections above), "
+            "against the fastest baseline at the same batch; batch 1 has every variant, batch 256 eager and "
+            "optimized only.\n\n" + markdown_table(
+                ("network", "route", "batch", "fastest variant", "median ms", "speed-up", "FLOP ratio",
+                 "% of FLOP ratio"), out, "llrlrrrr"))
 
 
 def log_bench(rows: list[dict[str, object]], stages: dict[str, str], params: dict[str, object],
@@ -332,10 +397,12 @@ def run_bench(out_dir: Path, *, batches: tuple[int, ...] = (1, 256), threads: in
     variants = ("eager", "optimized") + (tuple(v for v in VARIANTS if v not in ("eager", "optimized"))
                                           if ablation else ())
     cases = build_cases(batches, variants, mixed, mixed_net, mflops)
+    parts = mmen_part_cases() if 1 in batches else []
+    cases += parts
     load_before = _load()
     print(f"bench: {len(cases)} cases, {rounds} rounds, {threads} threads (load {load_before})", flush=True)
     measure(cases, threads, rounds, min_run_time, warmup)
-    rows = result_rows(cases, mflops["baseline"], threads)
+    rows = result_rows(cases[: len(cases) - len(parts)], mflops["baseline"], threads)
     train_rows, training_md, artifacts = [], "", []
     if training:
         from mmx_bench import bench_train
@@ -347,7 +414,8 @@ def run_bench(out_dir: Path, *, batches: tuple[int, ...] = (1, 256), threads: in
         atomic_write_text(train_csv, "\n".join([",".join(cols)] + [",".join(str(r.get(c, "")) for c in cols)
                                                                   for r in train_rows]) + "\n")
         artifacts.append(train_csv)
-    csv_path, md_path = write_bench(rows, out_dir, mixed.source, threads, f"{load_before} / {_load()}", training_md)
+    csv_path, md_path = write_bench(rows, out_dir, mixed.source, threads, f"{load_before} / {_load()}",
+                                    (parts_markdown(parts, rows) if parts else "") + training_md)
     print(md_path.read_text())
     if log:
         params = {"threads": threads, "rounds": rounds, "min_run_time_s": min_run_time, "warmup": warmup,

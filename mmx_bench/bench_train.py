@@ -83,7 +83,7 @@ class StepThroughput(L.Callback):
 
 def train_rate(case: TrainCase, data: Path, batch: int, steps: int, skip: int, num_workers: int) -> float:
     """Training samples/s of ``case.stage`` (random weights; its frozen parts frozen) for ``steps`` batches."""
-    from mmx_bench.data.module import DriveDataModule
+    from mmx_bench.data.module import DriveDataModule, batch_loader
     from mmx_bench.train.modules import StageModule
     from mmx_bench.train.stages import build_net, quiet_lightning, resolve_precision
 
@@ -96,7 +96,7 @@ def train_rate(case: TrainCase, data: Path, batch: int, steps: int, skip: int, n
     module = StageModule(net, cfg, 0, dm.fingerprint, None, channels_last=case.channels_last)
     loader = dm.train_dataloader()
     if case.source == "memory":
-        one = next(iter(DataLoader(dm.data("train"), batch_size=batch, sampler=dm.train_sampler())))
+        one = next(iter(batch_loader(dm.data("train"), batch, dm.train_sampler())))
         loader = DataLoader([one] * steps, batch_size=None)  # the same collated batch, no reads
     timer = StepThroughput(skip)
     trainer = L.Trainer(max_steps=steps, limit_val_batches=0, num_sanity_val_steps=0, logger=False,

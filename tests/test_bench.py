@@ -64,6 +64,10 @@ def test_tables_have_the_design_columns_first_and_say_where_the_mix_came_from(qu
     md = (out / "bench.md").read_text()
     assert "## eager" in md and "## optimized" in md
     assert "no trained MMEN: random inputs, routes forced to the paper's mix" in md
+    parts = md[md.index("## Where MMEN's batch-1 time goes"):]
+    for part in ("| main gate (every sample) |", "| G^L |", "| LiDAR expert (on the crop) |", "| camera expert",
+                 "| whole route: mmen_lidar |", "| whole route: baseline |"):
+        assert part in parts
 
 
 def test_runs_are_logged_to_the_bench_experiment_with_the_design_tags(quick_run) -> None:

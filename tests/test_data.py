@@ -232,7 +232,9 @@ def test_sampler_splits_the_draw_across_ranks() -> None:
 def test_batched_read_keeps_order_and_types(tiny_dataset: Path) -> None:
     data = DriveDataset(tiny_dataset, "train")
     idx = [9, 3, 3, 0, 50]
-    items = data.__getitems__(idx)
+    b = data.__getitems__(idx)
+    assert b["cams"].shape == (len(idx), *sensors.CAMS_SHAPE) and b["index"].tolist() == idx
+    items = [{k: v[j] for k, v in b.items()} for j in range(len(idx))]
     sp = open_dataset(tiny_dataset).split("train")
     for i, it in zip(idx, items, strict=True):
         assert it["cams"].dtype == torch.uint8 and it["cams"].shape == sensors.CAMS_SHAPE

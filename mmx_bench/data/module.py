@@ -18,7 +18,7 @@ import lightning as L
 import numpy as np
 import torch
 import torch.distributed as dist
-from torch.utils.data import DataLoader, DistributedSampler
+from torch.utils.data import DataLoader, DistributedSampler, default_collate
 
 from mmx_bench.data.format import Dataset, Split, open_dataset
 
@@ -126,9 +126,10 @@ class DriveDataset(torch.utils.data.Dataset):
         return self.n
 
     def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
-        return self.__getitems__([i])[0]
+        return {k: v[0] for k, v in self.__getitems__([i]).items()}
 
-    def __getitems__(self, indices: list[int]) -> list[dict[str, torch.Tensor]]:
+    def __getitems__(self, indices: list[int]) -> dict[str, torch.Tensor]:
+        """The batch of ``indices``, already collated (``batch_loader`` passes it through as is)."""
         idx = np.asarray(indices, dtype=np.int64)
         if len(idx) and (idx.min() < 0 or idx.max() >= self.n):
             raise IndexError(f"{self.path}/{self.split_name}: index out of range 0..{self.n - 1}")
@@ -136,11 +137,23 @@ class DriveDataset(torch.utils.data.Dataset):
         inv = np.empty_like(order)
         inv[order] = np.arange(len(order))
         s, sidx = self.arrays, idx[order]
-        cams = torch.from_numpy(s.cams[sidx][inv])
-        lidar = torch.from_numpy(s.lidar[sidx][inv].astype(np.float32))
-        steer = torch.from_numpy(s.steer[sidx][inv].astype(np.float32))
-        index = torch.from_numpy(idx)
-        return [{"cams": cams[j], "lidar": lidar[j], "steer": steer[j], "index": index[j]} for j in range(len(idx))]
+        return {"cams": torch.from_numpy(s.cams[sidx][inv]),
+                "lidar": torch.from_numpy(s.lidar[sidx][inv].astype(np.float32)),
+                "steer": torch.from_numpy(s.steer[sidx][inv].astype(np.float32)),
+                "index": torch.from_numpy(idx)}
+
+
+def collate_batch(batch: dict[str, torch.Tensor] | list) -> dict[str, torch.Tensor]:
+    """A batch from :meth:`DriveDataset.__getitems__` is collated already: no second copy."""
+    return batch if isinstance(batch, dict) else default_collate(batch)
+
+
+def batch_loader(data: DriveDataset, batch_size: int, sampler: torch.utils.data.Sampler | None = None,
+                 num_workers: int = 0) -> DataLoader:
+    """The DataLoader every reader of a split uses: one batched read per batch, no re-collation."""
+    return DataLoader(data, batch_size=batch_size, sampler=sampler, shuffle=False, collate_fn=collate_batch,
+                      num_workers=num_workers, persistent_workers=num_workers > 0,
+                      pin_memory=torch.cuda.is_available())
 
 
 class DriveDataModule(L.LightningDataModule):
@@ -165,9 +178,7 @@ class DriveDataModule(L.LightningDataModule):
         return self._sets[split]
 
     def _loader(self, split: str, batch_size: int, sampler: torch.utils.data.Sampler | None) -> DataLoader:
-        return DataLoader(self.data(split), batch_size=batch_size, sampler=sampler, shuffle=False,
-                          num_workers=self.num_workers, persistent_workers=self.num_workers > 0,
-                          pin_memory=torch.cuda.is_available())
+        return batch_loader(self.data(split), batch_size, sampler, self.num_workers)
 
     def train_sampler(self) -> BalancedSampler:
         return BalancedSampler(self.dataset.split("train").steer, self.samples_per_bin, self.seed)

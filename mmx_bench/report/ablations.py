@@ -14,6 +14,7 @@ so runs made before those metrics existed are read the same way as new ones.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -72,11 +73,8 @@ class Cell:
         return stat(list(self.per_seed.get(metric, {}).values()))
 
 
-def cell(idx: RunIndex, network: str, case: int, extra: dict[str, str] | None = None) -> Cell:
-    """Gate statistics of ``network`` on test ``case`` and its test MSE, per seed.
-
-    ``extra`` maps a metric name of the table to a logged run metric (of ``network``) to read as well.
-    """
+def cell(idx: RunIndex, network: str, case: int) -> Cell:
+    """Gate statistics of ``network`` on test ``case`` and its test MSE, per seed."""
     per_seed: dict[str, dict[int, float]] = {}
     for seed in idx.seeds(network):
         run = idx.runs[(network, seed)]
@@ -85,9 +83,8 @@ def cell(idx: RunIndex, network: str, case: int, extra: dict[str, str] | None = 
             continue
         values = evaluate.gate_stats(gate_values(df))
         values["experts_used"] = float(sum(v >= USED for k, v in values.items() if k.startswith("usage_")))
-        for name, metric in {"test_mse": f"test_mse_case{case}", **(extra or {})}.items():
-            if metric in run.data.metrics:
-                values[name] = float(run.data.metrics[metric])
+        if f"test_mse_case{case}" in run.data.metrics:
+            values["test_mse"] = float(run.data.metrics[f"test_mse_case{case}"])
         for k, v in values.items():
             per_seed.setdefault(k, {})[seed] = v
     return Cell(per_seed)
@@ -241,6 +238,23 @@ def _gate_plot(ax, df: pd.DataFrame, names: tuple[str, ...], colors) -> None:
     ax.set_ylim(-0.02, 1.02)
 
 
+def _per_case_panels(run: Callable[[str], object], columns: list[tuple[str, Callable[[int], str]]], path: Path,
+                     log_to: object) -> Path:
+    """One row per failure case, one column per (title, the stage shown for case c): sensor gate values."""
+    colors = [SENSOR_COLORS[s] for s in SENSOR_NAMES]
+    fig, axes = plt.subplots(len(FAILURE_CASES), len(columns), figsize=(13, 10), sharex=True, sharey=True)
+    for row, c in zip(axes, FAILURE_CASES, strict=True):
+        for ax, (_, stage_of) in zip(row, columns, strict=True):
+            _gate_plot(ax, case_frames(predictions(run(stage_of(c))), c).head(N_FRAMES), SENSOR_NAMES, colors)
+        row[0].set_ylabel(f"case ({c})")
+    for ax, (title, _) in zip(axes[0], columns, strict=True):
+        ax.set_title(title)
+    axes[0][-1].legend(ncol=4, fontsize=8, loc="upper right")
+    for ax in axes[-1]:
+        ax.set_xlabel("test frame")
+    return save_figure(fig, path, log_to)
+
+
 def fig8(idx: RunIndex, out: Path) -> list[Path]:
     seed = idx.common_seed([n for n in needed() if n != "main_gate"])
     if seed is None:
@@ -260,29 +274,11 @@ def fig8(idx: RunIndex, out: Path) -> list[Path]:
     paths.append(save_figure(fig, out / "fig8_s11_gates.png", run("s11_noreg")))
 
     # Step 2.1's sensor gate with and without the sparsity loss (Fig. 8b).
-    colors = [SENSOR_COLORS[s] for s in SENSOR_NAMES]
-    fig, axes = plt.subplots(len(FAILURE_CASES), 2, figsize=(13, 10), sharex=True, sharey=True)
-    for row, (c, (reg, noreg)) in zip(axes, zip(FAILURE_CASES, S21_PAIRS, strict=True), strict=True):
-        for ax, n in zip(row, (reg, noreg), strict=True):
-            _gate_plot(ax, case_frames(predictions(run(n)), c).head(N_FRAMES), SENSOR_NAMES, colors)
-        row[0].set_ylabel(f"case ({c})")
-    axes[0][0].set_title("step 2.1 with the sparsity loss (s21)")
-    axes[0][1].set_title("without it (s21_noreg): Fig. 8(b)")
-    axes[0][1].legend(ncol=4, fontsize=8, loc="upper right")
-    for ax in axes[-1]:
-        ax.set_xlabel("test frame")
-    paths.append(save_figure(fig, out / "fig8_s21_gates.png", run("s21_noreg_case5")))
-
+    paths.append(_per_case_panels(run, [("step 2.1 with the sparsity loss (s21)", lambda c: f"s21_case{c}"),
+                                        ("without it (s21_noreg): Fig. 8(b)", lambda c: f"s21_noreg_case{c}")],
+                                  out / "fig8_s21_gates.png", run("s21_noreg_case5")))
     # The main gate of MMEN trained in steps against end to end (Fig. 8a).
-    fig, axes = plt.subplots(len(FAILURE_CASES), 2, figsize=(13, 10), sharex=True, sharey=True)
-    for row, c in zip(axes, FAILURE_CASES, strict=True):
-        for ax, n in zip(row, MMEN_VARIANTS, strict=True):
-            _gate_plot(ax, case_frames(predictions(run(n)), c).head(N_FRAMES), SENSOR_NAMES, colors)
-        row[0].set_ylabel(f"case ({c})")
-    axes[0][0].set_title("main gate, multi-step training (s22, used by mmen)")
-    axes[0][1].set_title("main gate trained end to end (mmen_e2e): Fig. 8(a)")
-    axes[0][1].legend(ncol=4, fontsize=8, loc="upper right")
-    for ax in axes[-1]:
-        ax.set_xlabel("test frame")
-    paths.append(save_figure(fig, out / "fig8_e2e_main_gate.png", run("mmen_e2e")))
+    paths.append(_per_case_panels(run, [("main gate, multi-step training (s22, used by mmen)", lambda c: "mmen"),
+                                        ("main gate trained end to end (mmen_e2e): Fig. 8(a)", lambda c: "mmen_e2e")],
+                                  out / "fig8_e2e_main_gate.png", run("mmen_e2e")))
     return paths

@@ -23,10 +23,10 @@ import numpy as np
 import torch
 from lightning.pytorch.loggers import MLFlowLogger
 from torch import nn
-from torch.utils.data import DataLoader
 
 from mmx_bench import evaluate, tracking
 from mmx_bench.config import Profile, StageConfig, data_root, list_stages, load_profile, load_stage, runs_root
+from mmx_bench.data.module import batch_loader
 from mmx_bench.io import atomic_write_bytes, atomic_write_text
 from mmx_bench.nets import create_network, network_spec
 from mmx_bench.nets.gates import LidarGate, MainGate, window_gate_value
@@ -124,8 +124,16 @@ def init_from(net: nn.Module, cfg: StageConfig, paths: StagePaths, fingerprint: 
 
 
 # --- teacher caches (computed once per dataset and teacher) ------------------------------
+def scored_by_s21(cfg: StageConfig) -> bool:
+    """The five s21 networks score this stage's main gate (Table I's gate_acc): s22's and mmen_e2e's."""
+    return all(f"s21_case{c}" in cfg.needs for c in FAILURE_CASES)
+
+
 def load_teachers(cfg: StageConfig, paths: StagePaths, fingerprint: str, rt: Runtime) -> dict:
-    """The output functions of the stages ``cfg.needs`` names (the distillation teachers)."""
+    """The output functions of the stages ``cfg.needs`` names that this stage runs: the distillation
+    teachers, or the s21 networks that score a main gate; none for a plain regression stage."""
+    if cfg.objective == "regress" and not scored_by_s21(cfg):
+        return {}
     out = {}
     for n in cfg.needs:
         t = build_net(load_stage(n))
@@ -134,7 +142,8 @@ def load_teachers(cfg: StageConfig, paths: StagePaths, fingerprint: str, rt: Run
     return out
 
 
-def teacher_cache(cfg: StageConfig, paths: StagePaths, dm, fingerprint: str, split: str, rt: Runtime) -> torch.Tensor:
+def teacher_cache(cfg: StageConfig, paths: StagePaths, dm, fingerprint: str, split: str, rt: Runtime,
+                  teachers: dict) -> torch.Tensor:
     """Teacher logits for every sample of ``split``: ``[N, slots, k]``.
 
     s12: the s11 gate on clean inputs (1 slot). s22: each case's s21 teacher on that case's
@@ -146,7 +155,6 @@ def teacher_cache(cfg: StageConfig, paths: StagePaths, dm, fingerprint: str, spl
     path = paths.cache(f"{'+'.join(names) if len(names) == 1 else 's21'}-{split}-{key}")
     if path.is_file():
         return torch.load(path, weights_only=True)
-    teachers = load_teachers(cfg, paths, fingerprint, rt)
     if cfg.objective == "distill_lidar_gate":
         slots = [(0, -1, teachers[names[0]])]
     else:
@@ -156,7 +164,7 @@ def teacher_cache(cfg: StageConfig, paths: StagePaths, dm, fingerprint: str, spl
     n = len(dm.dataset.split(split))
     out = None
     with torch.inference_mode():
-        for batch in DataLoader(dm.data(split), batch_size=dm.eval_batch_size):
+        for batch in batch_loader(dm.data(split), dm.eval_batch_size):
             idx = batch["index"]
             for j, (case, cam, t) in enumerate(slots):
                 cams, lidar = apply_failure(batch["cams"].to(rt.device), batch["lidar"].to(rt.device),
@@ -220,8 +228,7 @@ def network_outputs(net: nn.Module, rt: Runtime = Runtime()):
 
 
 def evaluate_stage(
-    stage: str, cfg: StageConfig, net: nn.Module, dm, paths: StagePaths, fingerprint: str, out_dir: Path,
-    rt: Runtime,
+    stage: str, cfg: StageConfig, net: nn.Module, dm, fingerprint: str, out_dir: Path, rt: Runtime, teachers: dict,
 ) -> tuple[dict[str, float], list[Path]]:
     """Test metrics of DESIGN.md section 6 and the per-sample predictions artifact."""
     fn = network_outputs(net, rt)
@@ -235,15 +242,12 @@ def evaluate_stage(
         eval_cases = list(cfg.cases)
     else:
         eval_cases = [0, *FAILURE_CASES] if network_spec(cfg.network).multimodal else [0]
-    # The five s21 networks score a main gate's choices (Table I's gate_acc): s22's and mmen_e2e's.
-    scored_by_s21 = all(f"s21_case{c}" in cfg.needs for c in FAILURE_CASES)
-    teachers = load_teachers(cfg, paths, fingerprint, rt) if cfg.objective != "regress" or scored_by_s21 else {}
     loader = dm.test_dataloader()
     for case in eval_cases:
         pred = evaluate.predict(fn, loader, case, fingerprint, "test", rt.device)
         if "pred" in pred:
             metrics[f"test_mse_case{case}"] = evaluate.mse(pred)
-        if scored_by_s21 and case in FAILURE_CASES:
+        if scored_by_s21(cfg) and case in FAILURE_CASES:
             t = evaluate.predict(teachers[f"s21_case{case}"], loader, case, fingerprint, "test", rt.device)
             pred.setdefault("route", pred["gate_logits"].argmax(1))
             pred["teacher_route"] = t["gate_logits"].argmax(1)
@@ -391,9 +395,10 @@ def run_stage(stage: str, profile_name: str, seed: int, data_dir: Path | None = 
     k = cfg.samples_per_bin or tp.samples_per_bin
     dm = DriveDataModule(data_path, batch_size=tp.batch_size, samples_per_bin=k, seed=seed,
                          num_workers=tp.num_workers, eval_batch_size=tp.eval_batch_size)
+    teachers = load_teachers(cfg, paths, fp, rt)  # once, for the caches and the evaluation
     teacher = None
     if cfg.objective != "regress":
-        teacher = {s: teacher_cache(cfg, paths, dm, fp, s, rt) for s in ("train", "val")}
+        teacher = {s: teacher_cache(cfg, paths, dm, fp, s, rt, teachers) for s in ("train", "val")}
     module = StageModule(net, cfg, seed, fp, teacher, channels_last=rt.channels_last)
 
     work = paths.workdir(stage)
@@ -438,7 +443,7 @@ def run_stage(stage: str, profile_name: str, seed: int, data_dir: Path | None = 
         best = torch.load(ckpt_cb.best_model_path, map_location="cpu", weights_only=False)["state_dict"]
         net.load_state_dict({k.removeprefix("net."): v for k, v in best.items() if k.startswith("net.")})
         net = net.float().cpu().to(memory_format=torch.contiguous_format)
-        metrics, artifacts = evaluate_stage(stage, cfg, net, dm, paths, fp, work, rt)
+        metrics, artifacts = evaluate_stage(stage, cfg, net, dm, fp, work, rt, teachers)
         metrics |= flop_metrics(cfg, net, metrics)
         metrics["val_mse" if cfg.objective == "regress" else "val_loss"] = float(ckpt_cb.best_model_score)
         metrics["wall_time_s"] = time.time() - t0
