@@ -112,11 +112,12 @@ table-ablations: $(call stages_for,$(ABLATIONS_STAGES) s11 s21_case1 s21_case2 s
 table-precision: $(call stages_for,baseline $(CHECKS_STAGES)) ## bf16 vs fp32 test MSE over SEEDS -> results/PROFILE/precision.*
 	$(call TABLE_CMD,table-precision)
 
-walltime: $(STAMP) ## per-stage wall time of every finished run, from MLflow -> results/PROFILE/walltime.*
+walltime: $(DATASET) | $(STAMP) ## per-stage wall time of every finished stage run, from MLflow -> results/PROFILE/walltime.*
 	$(call TABLE_CMD,walltime)
 
 smoke: ## the whole matrix, the ablations and every table and figure on PROFILE=tiny
-	$(MAKE) PROFILE=tiny SEEDS=0 table1 table2 table3 figures table-ablations table-precision walltime
+	$(MAKE) PROFILE=tiny SEEDS=0 table1 table2 table3 figures table-ablations table-precision
+	$(MAKE) PROFILE=tiny SEEDS=0 walltime
 
 ui: $(STAMP) ## the MLflow UI on 127.0.0.1:PORT over the same store, with links to the runs tables
 	$(PY) -m mmx_bench ui --port $(PORT)
