@@ -168,7 +168,9 @@ def test_ui_serves_the_runs_metrics_and_artifacts(smoke) -> None:
 
         exp = api("experiments/get-by-name?experiment_name=mmx-tiny")["experiment"]
         runs = api("runs/search", {"experiment_ids": [exp["experiment_id"]], "max_results": 100})["runs"]
-        assert len(runs) == 16
+        from mmx_bench.config import STAGE_DIRS, list_stages
+
+        assert len(runs) == sum(len(list_stages(w)) for w in STAGE_DIRS)  # the matrix, ablations and checks
         mmen = next(r for r in runs if {"key": "mmx.network", "value": "mmen"} in r["data"]["tags"])
         assert any(m["key"] == "test_mse_avg" for m in mmen["data"]["metrics"])
         files = api(f"artifacts/list?run_id={mmen['info']['run_id']}")["files"]
