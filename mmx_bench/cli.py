@@ -51,7 +51,7 @@ def _cmd_matrix_rules(args: argparse.Namespace) -> None:
 
 def _cmd_table(args: argparse.Namespace) -> None:
     from mmx_bench.data.format import open_dataset
-    from mmx_bench.report import figures, tables
+    from mmx_bench.report import ablations, figures, precision, tables
     from mmx_bench.train import stages
 
     tracking_check()
@@ -60,19 +60,17 @@ def _cmd_table(args: argparse.Namespace) -> None:
     fp = open_dataset(data).fingerprint
     seeds = [int(s) for s in args.seeds.split()] if args.seeds else None
     out = results_root() / tag
-    if args.which in ("table-ablations", "table-precision"):
-        from mmx_bench.report import ablations, precision
-
-        idx = tables.load_runs(args.profile, tag, fp, seeds, kinds=("train", "ablation"))
-        if args.which == "table-precision":
-            paths = precision.precision_table(idx, out, tag, fp)
-        else:
-            paths = ablations.ablation_tables(idx, out, tag, fp) + ablations.fig8(idx, out)
+    # The ablation and check runs are read only by the reports about them.
+    with_ablations = args.which in ("table-ablations", "table-precision", "walltime")
+    idx = tables.load_runs(args.profile, tag, fp, seeds, kinds=("train", "ablation") if with_ablations else ("train",))
+    if args.which == "figures":
+        paths = figures.figures(idx, out)
+    elif args.which == "table-ablations":
+        paths = ablations.ablation_tables(idx, out, tag, fp) + ablations.fig8(idx, out)
+    elif args.which == "table-precision":
+        paths = precision.precision_table(idx, out, tag, fp)
     else:
-        kinds = ("train", "ablation") if args.which == "walltime" else ("train",)
-        idx = tables.load_runs(args.profile, tag, fp, seeds, kinds=kinds)
-        make = figures.figures if args.which == "figures" else tables.TABLES[args.which]
-        paths = make(idx, out) if args.which == "figures" else make(idx, out, tag, fp)
+        paths = tables.TABLES[args.which](idx, out, tag, fp)
     for p in paths:
         if p.suffix == ".md":
             print(p.read_text())

@@ -183,27 +183,25 @@ def teacher_cache(cfg: StageConfig, paths: StagePaths, dm, fingerprint: str, spl
 # --- evaluation after training ---------------------------------------------------------
 @dataclass(frozen=True)
 class Runtime:
-    """How inference runs after training: the device and the profile's precision and memory format."""
+    """How a stage trains and evaluates: the device, its precision (resolved once) and memory format."""
 
     device: str = "cpu"
-    bf16: bool = False
+    precision: str = "32-true"  # a Lightning precision, after the bf16 fallback
     channels_last: bool = False
+
+    @property
+    def bf16(self) -> bool:
+        return self.precision.startswith("bf16")
 
     @classmethod
     def of(cls, profile: Profile, cfg: StageConfig | None = None) -> Runtime:
+        """The profile's settings, where the stage (a precision check) sets none of its own."""
         t = profile.train
-        precision = resolve_precision(stage_precision(profile, cfg), t.accelerator)
+        own_precision = cfg.precision if cfg is not None else None
+        own_layout = cfg.channels_last if cfg is not None else None
         device = "cuda" if t.accelerator in ("gpu", "cuda", "auto") and torch.cuda.is_available() else "cpu"
-        return cls(device, precision.startswith("bf16"), stage_channels_last(profile, cfg))
-
-
-def stage_precision(profile: Profile, cfg: StageConfig | None) -> str:
-    """The stage's precision: its own where a check sets one, else the profile's."""
-    return cfg.precision if cfg is not None and cfg.precision is not None else profile.train.precision
-
-
-def stage_channels_last(profile: Profile, cfg: StageConfig | None) -> bool:
-    return cfg.channels_last if cfg is not None and cfg.channels_last is not None else profile.train.channels_last
+        return cls(device, resolve_precision(own_precision or t.precision, t.accelerator),
+                   t.channels_last if own_layout is None else own_layout)
 
 
 def network_outputs(net: nn.Module, rt: Runtime = Runtime()):
@@ -337,10 +335,10 @@ def resolve_precision(precision: str, accelerator: str) -> str:
     return precision
 
 
-def trainer_kwargs(profile: Profile, cfg: StageConfig | None = None) -> dict:
+def trainer_kwargs(profile: Profile, rt: Runtime) -> dict:
     t = profile.train
     return {"accelerator": t.accelerator, "devices": t.devices, "num_nodes": t.num_nodes, "strategy": t.strategy,
-            "precision": resolve_precision(stage_precision(profile, cfg), t.accelerator)}
+            "precision": rt.precision}
 
 
 def quiet_lightning() -> None:
@@ -435,7 +433,7 @@ def run_stage(stage: str, profile_name: str, seed: int, data_dir: Path | None = 
         trainer = L.Trainer(max_epochs=epochs, logger=logger, callbacks=callbacks,
                             deterministic=True, num_sanity_val_steps=0, enable_model_summary=False,
                             enable_progress_bar=sys.stderr.isatty(), default_root_dir=work, log_every_n_steps=5,
-                            **trainer_kwargs(profile, cfg))
+                            **trainer_kwargs(profile, rt))
         last = work / "checkpoints" / "last.ckpt"
         trainer.fit(module, datamodule=dm, ckpt_path=str(last) if last.is_file() else None)
         if trainer.global_rank != 0:
