@@ -21,7 +21,8 @@ import logging
 import math
 import statistics
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from functools import partial
 from pathlib import Path
 
 import torch
@@ -47,7 +48,10 @@ VARIANTS: dict[str, InferenceOptions | None] = {
     "fold_bn+presample+group": InferenceOptions(onednn=False),
     "optimized+channels_last": InferenceOptions(channels_last=True),
     "fold_bn+presample+group+compile": InferenceOptions(onednn=False, compile=True),
+    "fold_bn+presample+group+compile+cpp_wrapper": InferenceOptions(onednn=False, compile=True, cpp_wrapper=True),
 }
+# The variants MMEN's batch-1 time is split into parts for: the default, and (--ablation) the fastest.
+PART_VARIANTS = ("optimized", "fold_bn+presample+group+compile+cpp_wrapper")
 ABLATION_ROWS = ("baseline", "mmen_lidar", "mmen_camera")
 CAMERA_ROUTE = 1  # the center camera, as flops.py counts mmen_camera
 
@@ -187,42 +191,61 @@ def build_cases(batches: tuple[int, ...], variants: tuple[str, ...], mixed: Mixe
     return cases
 
 
-def mmen_part_cases() -> list[Case]:
-    """MMEN's parts at batch 1, optimized: where the time of each route goes.
+def mmen_part_cases(variant: str = "optimized") -> list[Case]:
+    """MMEN's parts at batch 1 under one variant: where the time of each route goes.
 
     The main gate runs on every sample whatever the route, so its time is a floor under both
     routes' latency; the LiDAR route adds G^L, the crop and the LiDAR expert, the camera route
-    one camera expert.
+    one camera expert. Under a compiled variant each part is compiled on its own.
     """
     from mmx_bench.nets.experts import lidar_branch
+    from mmx_bench.nets.inference import Compiled
     from mmx_bench.sensors import crop_lidar
 
-    net = optimize_for_inference(create_network("mmen"))
+    opts = VARIANTS[variant]
+    if opts is None:
+        raise ValueError(f"bench parts: {variant!r} is not a rewrite variant")
+    net = optimize_for_inference(create_network("mmen"), replace(opts, compile=False, cpp_wrapper=False))
+    wrap = (lambda f: Compiled(f, cpp_wrapper=opts.cpp_wrapper)) if opts.compile else (lambda f: f)
     cams, lidar = random_batch(1)
     g_l = torch.zeros(1)
     crop = crop_lidar(lidar, g_l)
+    center = cams[:, CAMERA_ROUTE].float().div_(255.0)
     head_in = torch.zeros(1, net.head.net[0].in_features)
     parts = {
-        "main gate (every sample)": lambda: net.main_gate(cams, lidar),
-        "G^L": lambda: net.lidar_gate(lidar),
-        "crop at g_L": lambda: crop_lidar(lidar, g_l),
-        "LiDAR expert (on the crop)": lambda: net.lidar_expert(crop),
-        "G^L + crop + LiDAR expert": lambda: lidar_branch(net.lidar_gate, net.lidar_expert, lidar),
-        "camera expert (center)": lambda: net.cam_experts[CAMERA_ROUTE](cams[:, CAMERA_ROUTE].float().div_(255.0)),
-        "head": lambda: net.head(head_in),
+        "main gate (every sample)": (wrap(net.main_gate), (cams, lidar)),
+        "G^L": (wrap(net.lidar_gate), (lidar,)),
+        "crop at g_L": (wrap(crop_lidar), (lidar, g_l)),
+        "LiDAR expert (on the crop)": (wrap(net.lidar_expert), (crop,)),
+        "G^L + crop + LiDAR expert": (wrap(partial(lidar_branch, net.lidar_gate, net.lidar_expert)), (lidar,)),
+        "camera expert (center)": (wrap(net.cam_experts[CAMERA_ROUTE]), (center,)),
+        "head": (wrap(net.head), (head_in,)),
     }
-    return [Case(name, "-", 1, "optimized", "s3", fn, math.nan) for name, fn in parts.items()]
+    return [Case(name, "-", 1, variant, "s3", partial(fn, *args), math.nan) for name, (fn, args) in parts.items()]
 
 
 def parts_markdown(cases: list[Case], rows: list[dict[str, object]]) -> str:
-    whole = {(r["network"]): float(r["median_ms"]) for r in rows  # type: ignore[arg-type]
-             if r["variant"] == "optimized" and r["batch"] == 1}
-    out = [(c.network, f"{1e3 * statistics.median(c.times):.3f}") for c in cases]
-    out += [(f"whole route: {n}", f"{whole[n]:.3f}") for n in ("mmen_lidar", "mmen_camera", "baseline") if n in whole]
-    return ("\n## Where MMEN's batch-1 time goes (optimized)\n\nEach part timed alone, interleaved with the cases "
-            "above. The main gate runs on every sample, so its time is a floor under both routes: with the "
-            "baseline's latency B and a FLOP ratio R, a route reaches 80% of R only if it takes at most "
-            "B / (0.8 R).\n\n" + markdown_table(("part", "median ms"), out, "lr"))
+    variants = list(dict.fromkeys(c.variant for c in cases))
+    ms = {(c.network, c.variant): 1e3 * statistics.median(c.times) for c in cases}
+    whole = {(r["network"], r["variant"]): float(r["median_ms"]) for r in rows  # type: ignore[arg-type]
+             if r["batch"] == 1}
+    ratio = {r["network"]: float(r["flop_ratio_vs_baseline"]) for r in rows}  # type: ignore[arg-type]
+
+    def cell(x: float | None) -> str:
+        return f"{x:.3f}" if x is not None else ""
+
+    out = [(name, *(cell(ms.get((name, v))) for v in variants)) for name in dict.fromkeys(c.network for c in cases)]
+    for n in ("mmen_lidar", "mmen_camera", "baseline"):
+        out.append((f"whole route: {n}", *(cell(whole.get((n, v))) for v in variants)))
+    for n in ("mmen_lidar", "mmen_camera"):
+        budget = [whole[("baseline", v)] / (0.8 * ratio[n]) if ("baseline", v) in whole and n in ratio else None
+                  for v in variants]
+        out.append((f"80% target: {n} at most", *map(cell, budget)))
+    return ("\n## Where MMEN's batch-1 time goes\n\nEach part timed alone (compiled alone under a compiled "
+            "variant), interleaved with the cases above; median ms. The main gate runs on every sample, so its "
+            "time is a floor under both routes: with the baseline's latency B and a FLOP ratio R, a route reaches "
+            "80% of R only if it takes at most B / (0.8 R) (the last rows).\n\n"
+            + markdown_table(("part", *variants), out, "l" + "r" * len(variants)))
 
 
 def _routes(net: torch.nn.Module, mixed: MixedBatch) -> torch.Tensor:
@@ -397,7 +420,7 @@ def run_bench(out_dir: Path, *, batches: tuple[int, ...] = (1, 256), threads: in
     variants = ("eager", "optimized") + (tuple(v for v in VARIANTS if v not in ("eager", "optimized"))
                                           if ablation else ())
     cases = build_cases(batches, variants, mixed, mixed_net, mflops)
-    parts = mmen_part_cases() if 1 in batches else []
+    parts = [c for v in PART_VARIANTS if v in variants for c in mmen_part_cases(v)] if 1 in batches else []
     cases += parts
     load_before = _load()
     print(f"bench: {len(cases)} cases, {rounds} rounds, {threads} threads (load {load_before})", flush=True)

@@ -139,10 +139,35 @@ def test_the_onednn_option_runs_fused_conv_relu_calls_and_no_separate_relu() -> 
 @pytest.mark.slow
 def test_the_compiled_copy_matches_eager_on_both_mmen_routes() -> None:
     net = trained_like("mmen")
-    fast = optimize_for_inference(net, InferenceOptions(onednn=False, compile=True))
+    fast = optimize_for_inference(net, InferenceOptions(onednn=False, compile=True, cpp_wrapper=True))
     cams, lidar = batch(1)
     for route in (1, LIDAR):
         r = torch.full((1,), route)
         with torch.inference_mode():
             want, got = net.forward_aux(cams, lidar, route=r), fast.forward_aux(cams, lidar, route=r)
         torch.testing.assert_close(got["steer"], want["steer"], rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.slow
+def test_the_compiled_copy_really_freezes_its_weights() -> None:
+    """Frozen, Inductor runs the convs as prepacked oneDNN calls; unfrozen it would call aten convolution."""
+    import torch._inductor.config as inductor_config
+    from torch.profiler import ProfilerActivity, profile
+
+    net = trained_like("lidar_only")
+    fast = optimize_for_inference(net, InferenceOptions(onednn=False, compile=True))
+    cams, lidar = batch(1)
+    with torch.inference_mode():
+        want = net(cams, lidar)
+        fast(cams, lidar)  # compiles
+        with profile(activities=[ProfilerActivity.CPU]) as prof:
+            got = fast(cams, lidar)
+    ops = {e.key for e in prof.key_averages()}
+    assert "mkldnn::_convolution_pointwise" in ops and "aten::convolution" not in ops, sorted(ops)
+    assert inductor_config.freezing is False  # set only while the copy compiles
+    torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-5)
+
+
+def test_cpp_wrapper_needs_compile() -> None:
+    with pytest.raises(ValueError, match="cpp_wrapper needs compile"):
+        optimize_for_inference(trained_like("lidar_only"), InferenceOptions(cpp_wrapper=True))

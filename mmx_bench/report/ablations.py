@@ -28,7 +28,7 @@ import pandas as pd
 from mmx_bench import evaluate
 from mmx_bench.io import atomic_write_text, markdown_table
 from mmx_bench.report.figures import N_FRAMES, SENSOR_COLORS, predictions, save_figure
-from mmx_bench.report.tables import IncompleteTable, RunIndex, Stat, _csv, _provenance, stat
+from mmx_bench.report.tables import IncompleteTable, RunIndex, Stat, csv_text, provenance, stat
 from mmx_bench.sensors import FAILURE_CASES, SENSOR_NAMES, WINDOW_NAMES
 
 S11_VARIANTS = {"s11": "both losses", "s11_nosparsity": "no sparsity loss", "s11_noentropy": "no neg.-entropy loss",
@@ -105,7 +105,7 @@ def ablation_tables(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str
 
     # Step 1.1 on clean inputs.
     s11_cells = {n: cell(idx, n, 0) for n in S11_VARIANTS}
-    md = ["# Ablations of section IV-D (`make table-ablations`)\n\n", _provenance(idx, profile_tag, fingerprint)]
+    md = ["# Ablations of section IV-D (`make table-ablations`)\n\n", provenance(idx, profile_tag, fingerprint)]
     if missing:
         md.append(f"\n**Incomplete:** no finished run for {', '.join(missing)}.\n")
     md.append("\n## Step 1.1: the LiDAR window gate with and without its losses (clean test inputs)\n\n"
@@ -161,7 +161,7 @@ def ablation_tables(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str
               + "\nWith several seeds a claim holds when the 95% interval of its paired difference excludes 0 on the "
                 "claimed side; with one seed only the direction is reported (`SEEDS=\"0 1 2\"` for intervals).\n")
     paths = [out / "ablations.csv", out / "ablations.md"]
-    atomic_write_text(paths[0], _csv(["part", "stage", "case", "metric", "mean", "std", "n_seeds"], rows))
+    atomic_write_text(paths[0], csv_text(["part", "stage", "case", "metric", "mean", "std", "n_seeds"], rows))
     atomic_write_text(paths[1], "".join(md))
     if missing:
         raise IncompleteTable(f"no finished run for {', '.join(missing)} (written as 'missing' in "

@@ -12,7 +12,7 @@ import math
 from pathlib import Path
 
 from mmx_bench.io import atomic_write_text, markdown_table
-from mmx_bench.report.tables import IncompleteTable, RunIndex, _csv, _provenance, stat
+from mmx_bench.report.tables import IncompleteTable, RunIndex, csv_text, provenance, stat
 from mmx_bench.sensors import FAILURE_CASES
 
 FAST, REFERENCE = "baseline", "baseline_fp32"
@@ -42,7 +42,7 @@ def precision_table(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str
         verdict = (f"paired difference {diff:+.4f} (95% interval [{lo:+.4f}, {hi:+.4f}]) against fp32's seed "
                    f"std {ref_std:.4f}: **{'within' if within else 'outside'} seed noise**")
     md = ("# Precision check: the profile's precision against fp32 (`make table-precision`)\n\n"
-          + _provenance(idx, profile_tag, fingerprint)
+          + provenance(idx, profile_tag, fingerprint)
           + f"\n`{FAST}` trains and evaluates in `{fast_prec}` (the profile's setting), `{REFERENCE}` in "
             f"`32-true` with the contiguous layout; same data, seeds {', '.join(map(str, seeds))}. "
             f"Differences are paired by seed (fast minus fp32).\n\n"
@@ -51,7 +51,7 @@ def precision_table(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str
           + f"\nAverage test MSE: {verdict}. Stage wall time (training + evaluation) {wall[1]:.0f} s vs "
             f"{wall[3]:.0f} s: {wall[3] / wall[1]:.2f}x faster.\n")
     paths = [out / "precision.csv", out / "precision.md"]
-    atomic_write_text(paths[0], _csv(["metric", "fast_mean", "fast_std", "fp32_mean", "fp32_std", "diff_mean",
+    atomic_write_text(paths[0], csv_text(["metric", "fast_mean", "fast_std", "fp32_mean", "fp32_std", "diff_mean",
                                       "diff_ci95_low", "diff_ci95_high", "n_seeds"], rows))
     atomic_write_text(paths[1], md)
     return paths

@@ -99,7 +99,8 @@ def _num(x: float) -> str:
     return "" if math.isnan(x) else f"{x:.6g}"
 
 
-def _csv(header: list[str], rows: list[list[object]]) -> str:
+def csv_text(header: list[str], rows: list[list[object]]) -> str:
+    """CSV text of a header and rows; floats with :func:`_num`'s significant digits (the report modules share it)."""
     return "\n".join([",".join(header)] + [",".join(_num(v) if isinstance(v, float) else str(v) for v in r)
                                            for r in rows]) + "\n"
 
@@ -115,7 +116,8 @@ def _banner(missing: list[str]) -> str:
     return f"\n**Incomplete:** no finished run for {', '.join(missing)}.\n" if missing else ""
 
 
-def _provenance(idx: RunIndex, profile_tag: str, fingerprint: str) -> str:
+def provenance(idx: RunIndex, profile_tag: str, fingerprint: str) -> str:
+    """The line under each table's title: which profile, dataset and commits its runs came from."""
     commits = sorted({r.data.tags.get("mlflow.source.git.commit", "?")[:12] for r in idx.runs.values()})
     return (f"Profile `{profile_tag}`, dataset `{fingerprint}`, from MLflow runs of commit(s) {', '.join(commits)}; "
             "regenerate with the make target named in the title.\n")
@@ -131,9 +133,9 @@ def table1(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str) -> list
         rows.append([c, s.mean, s.std, s.n])
         md_rows.append((f"({c})", s.cell(2)))
     paths = [out / "table1.csv", out / "table1.md"]
-    atomic_write_text(paths[0], _csv(["case", "gate_acc_mean", "gate_acc_std", "n_seeds"], rows))
+    atomic_write_text(paths[0], csv_text(["case", "gate_acc_mean", "gate_acc_std", "n_seeds"], rows))
     atomic_write_text(paths[1], "# Table I: accuracy of the Main Gating Network (`make table1`)\n\n"
-                      + _provenance(idx, profile_tag, fingerprint) + _banner(missing) + "\n"
+                      + provenance(idx, profile_tag, fingerprint) + _banner(missing) + "\n"
                       + markdown_table(("Case", "Accuracy (%)"), md_rows, "cr"))
     return _finish(missing, paths)
 
@@ -151,13 +153,13 @@ def table2(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str) -> list
                 missing.append(f"{net}/case{k}")
             rows.append([k, net, s.mean, s.std, s.lo, s.hi, s.n])
     paths = [out / "table2.csv", out / "table2.md", out / "table2.tex"]
-    atomic_write_text(paths[0], _csv(["case", "network", "mse_mean", "mse_std", "ci95_low", "ci95_high", "n_seeds"],
+    atomic_write_text(paths[0], csv_text(["case", "network", "mse_mean", "mse_std", "ci95_low", "ci95_high", "n_seeds"],
                                      rows))
     label = {k: f"({k})" if k != "avg" else "Avg." for k in keys}
     md_rows = [(label[k], " / ".join(cells[(k, n)].cell() for n in TABLE2_NETWORKS)) for k in keys]
     n_seeds = max((s.n for s in cells.values()), default=0)
     md = ("# Table II: test MSE with different inputs disabled (`make table2`)\n\n"
-          + _provenance(idx, profile_tag, fingerprint) + _banner(missing)
+          + provenance(idx, profile_tag, fingerprint) + _banner(missing)
           + (f"\nMean ± sample std over {n_seeds} seeds; 95% intervals in table2.csv.\n" if n_seeds > 1 else "")
           + "\n" + markdown_table(("Case", "Test MSE (" + "/".join(TABLE2_LABELS) + ")"), md_rows, "cc"))
     md += paired_comparison(idx, metric)
@@ -204,9 +206,9 @@ def table3(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str) -> list
         md_rows.append((row.paper_row, row.id, s.cell(), "missing" if math.isnan(mflops) else f"{mflops:.2f}M",
                         f"{row.paper_mflops:.2f}M"))
     paths = [out / "table3.csv", out / "table3.md"]
-    atomic_write_text(paths[0], _csv(["network", "mse_mean", "mse_std", "mflops", "paper_mflops"], rows))
+    atomic_write_text(paths[0], csv_text(["network", "mse_mean", "mse_std", "mflops", "paper_mflops"], rows))
     atomic_write_text(paths[1], "# Table III: test MSE and FLOPs (`make table3`)\n\n"
-                      + _provenance(idx, profile_tag, fingerprint) + _banner(missing)
+                      + provenance(idx, profile_tag, fingerprint) + _banner(missing)
                       + "\nReferences and LiDAR with gating: clean inputs (case 0); multi-modal networks: the mean "
                         "over cases 1-5. FLOPs in the paper's convention (2 x MACs), batch 1.\n\n"
                       + markdown_table(("Network", "id", "Test MSE", "FLOPs", "paper FLOPs"), md_rows, "llrrr"))
@@ -228,10 +230,10 @@ def walltime(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str) -> li
     md_rows = [(net, stage, kind, seed, f"{t / 60:.1f}", f"{100 * t / total[kind]:.0f}%")
                for kind, stage, net, seed, t in rows]
     paths = [out / "walltime.csv", out / "walltime.md"]
-    atomic_write_text(paths[0], _csv(["kind", "stage", "network", "seed", "wall_time_s"], rows))
+    atomic_write_text(paths[0], csv_text(["kind", "stage", "network", "seed", "wall_time_s"], rows))
     totals = ", ".join(f"{k} {v / 60:.1f} min" for k, v in total.items())
     atomic_write_text(paths[1], "# Wall time per stage (`make walltime`)\n\n"
-                      + _provenance(idx, profile_tag, fingerprint)
+                      + provenance(idx, profile_tag, fingerprint)
                       + "\nAs recorded by each stage run (`wall_time_s`: training, evaluation, FLOP counting and "
                         f"logging; not the dataset). Totals: {totals} of stage time; `make -j2` runs two stages at "
                         "a time.\n\n"
