@@ -22,7 +22,7 @@ import math
 import statistics
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
-from functools import partial
+from functools import cache, partial
 from pathlib import Path
 
 import torch
@@ -191,6 +191,37 @@ def build_cases(batches: tuple[int, ...], variants: tuple[str, ...], mixed: Mixe
     return cases
 
 
+def mmen_parts(net: torch.nn.Module, wrap: Callable[[Callable[..., object]], Callable[..., object]] = lambda f: f,
+               ) -> dict[str, tuple[Callable[..., object], tuple[torch.Tensor, ...]]]:
+    """MMEN's parts at batch 1, each as (callable, inputs): what each route is made of."""
+    from mmx_bench.nets.experts import lidar_branch
+    from mmx_bench.sensors import crop_lidar
+
+    cams, lidar = random_batch(1)
+    g_l = torch.zeros(1)
+    return {
+        "main gate (every sample)": (wrap(net.main_gate), (cams, lidar)),
+        "G^L": (wrap(net.lidar_gate), (lidar,)),
+        "crop at g_L": (wrap(crop_lidar), (lidar, g_l)),
+        "LiDAR expert (on the crop)": (wrap(net.lidar_expert), (crop_lidar(lidar, g_l),)),
+        "G^L + crop + LiDAR expert": (wrap(partial(lidar_branch, net.lidar_gate, net.lidar_expert)), (lidar,)),
+        "camera expert (center)": (wrap(net.cam_experts[CAMERA_ROUTE]),
+                                   (cams[:, CAMERA_ROUTE].float().div_(255.0),)),
+        "head": (wrap(net.head), (torch.zeros(1, net.head.net[0].in_features),)),
+    }
+
+
+@cache
+def part_mflops() -> dict[str, float]:
+    """Each part's MFLOPs (paper convention), counted with fvcore on the eager network."""
+    from mmx_bench.flops import count_flops
+
+    out = {}
+    for name, (fn, args) in mmen_parts(create_network("mmen").eval()).items():
+        out[name] = count_flops(fn, args).paper / 1e6 if isinstance(fn, torch.nn.Module) else math.nan
+    return out
+
+
 def mmen_part_cases(variant: str = "optimized") -> list[Case]:
     """MMEN's parts at batch 1 under one variant: where the time of each route goes.
 
@@ -198,54 +229,50 @@ def mmen_part_cases(variant: str = "optimized") -> list[Case]:
     routes' latency; the LiDAR route adds G^L, the crop and the LiDAR expert, the camera route
     one camera expert. Under a compiled variant each part is compiled on its own.
     """
-    from mmx_bench.nets.experts import lidar_branch
     from mmx_bench.nets.inference import Compiled
-    from mmx_bench.sensors import crop_lidar
 
     opts = VARIANTS[variant]
     if opts is None:
         raise ValueError(f"bench parts: {variant!r} is not a rewrite variant")
     net = optimize_for_inference(create_network("mmen"), replace(opts, compile=False, cpp_wrapper=False))
     wrap = (lambda f: Compiled(f, cpp_wrapper=opts.cpp_wrapper)) if opts.compile else (lambda f: f)
-    cams, lidar = random_batch(1)
-    g_l = torch.zeros(1)
-    crop = crop_lidar(lidar, g_l)
-    center = cams[:, CAMERA_ROUTE].float().div_(255.0)
-    head_in = torch.zeros(1, net.head.net[0].in_features)
-    parts = {
-        "main gate (every sample)": (wrap(net.main_gate), (cams, lidar)),
-        "G^L": (wrap(net.lidar_gate), (lidar,)),
-        "crop at g_L": (wrap(crop_lidar), (lidar, g_l)),
-        "LiDAR expert (on the crop)": (wrap(net.lidar_expert), (crop,)),
-        "G^L + crop + LiDAR expert": (wrap(partial(lidar_branch, net.lidar_gate, net.lidar_expert)), (lidar,)),
-        "camera expert (center)": (wrap(net.cam_experts[CAMERA_ROUTE]), (center,)),
-        "head": (wrap(net.head), (head_in,)),
-    }
-    return [Case(name, "-", 1, variant, "s3", partial(fn, *args), math.nan) for name, (fn, args) in parts.items()]
+    mflops = part_mflops()
+    return [Case(name, "-", 1, variant, "s3", partial(fn, *args), mflops.get(name, math.nan))
+            for name, (fn, args) in mmen_parts(net, wrap).items()]
 
 
 def parts_markdown(cases: list[Case], rows: list[dict[str, object]]) -> str:
     variants = list(dict.fromkeys(c.variant for c in cases))
     ms = {(c.network, c.variant): 1e3 * statistics.median(c.times) for c in cases}
-    whole = {(r["network"], r["variant"]): float(r["median_ms"]) for r in rows  # type: ignore[arg-type]
-             if r["batch"] == 1}
-    ratio = {r["network"]: float(r["flop_ratio_vs_baseline"]) for r in rows}  # type: ignore[arg-type]
+    # The whole routes at batch 1, from the result rows: latency per (row, variant), MFLOPs and FLOP ratio per row.
+    b1 = [r for r in rows if r["batch"] == 1]
+    ms |= {(str(r["network"]), str(r["variant"])): float(r["median_ms"]) for r in b1}  # type: ignore[arg-type]
+    mflops = {c.network: c.mflops for c in cases} | {str(r["network"]): float(r["mflops"]) for r in b1}  # type: ignore[arg-type]
+    ratio = {str(r["network"]): float(r["flop_ratio_vs_baseline"]) for r in b1}  # type: ignore[arg-type]
 
-    def cell(x: float | None) -> str:
-        return f"{x:.3f}" if x is not None else ""
+    def cell(x: float | None, digits: int = 3) -> str:
+        return "" if x is None or math.isnan(x) else f"{x:.{digits}f}"
 
-    out = [(name, *(cell(ms.get((name, v))) for v in variants)) for name in dict.fromkeys(c.network for c in cases)]
-    for n in ("mmen_lidar", "mmen_camera", "baseline"):
-        out.append((f"whole route: {n}", *(cell(whole.get((n, v))) for v in variants)))
+    def line(label: str, name: str) -> tuple[str, ...]:
+        out = [label, cell(mflops[name], 2)]
+        for v in variants:
+            t = ms.get((name, v))
+            out += [cell(t), cell(mflops[name] / t if t else None, 0)]  # MFLOP per ms = GFLOP/s
+        return tuple(out)
+
+    out = [line(c.network, c.network) for c in cases if c.variant == variants[0]]
+    out += [line(f"whole route: {n}", n) for n in ("mmen_lidar", "mmen_camera", "baseline") if n in mflops]
     for n in ("mmen_lidar", "mmen_camera"):
-        budget = [whole[("baseline", v)] / (0.8 * ratio[n]) if ("baseline", v) in whole and n in ratio else None
+        budget = [ms[("baseline", v)] / (0.8 * ratio[n]) if ("baseline", v) in ms and n in ratio else None
                   for v in variants]
-        out.append((f"80% target: {n} at most", *map(cell, budget)))
+        out.append((f"80% target: {n} at most", "", *(x for t in budget for x in (cell(t), ""))))
+    header = ("part", "MFLOPs", *(x for v in variants for x in (f"{v} ms", "GFLOP/s")))
     return ("\n## Where MMEN's batch-1 time goes\n\nEach part timed alone (compiled alone under a compiled "
-            "variant), interleaved with the cases above; median ms. The main gate runs on every sample, so its "
-            "time is a floor under both routes: with the baseline's latency B and a FLOP ratio R, a route reaches "
-            "80% of R only if it takes at most B / (0.8 R) (the last rows).\n\n"
-            + markdown_table(("part", *variants), out, "l" + "r" * len(variants)))
+            "variant), interleaved with the cases above; median ms, and GFLOP/s = MFLOPs (paper convention, "
+            "counted on the eager model) / time. The main gate runs on every sample, so its time is a floor under "
+            "both routes. With the baseline's latency B and a FLOP ratio R, a route reaches 80% of R only if it "
+            "takes at most B / (0.8 R) (the last rows): only if it runs at 80% of the baseline's GFLOP/s.\n\n"
+            + markdown_table(header, out, "lr" + "r" * 2 * len(variants)))
 
 
 def _routes(net: torch.nn.Module, mixed: MixedBatch) -> torch.Tensor:
@@ -291,7 +318,7 @@ def result_rows(cases: list[Case], baseline_mflops: float, threads: int) -> list
             "throughput_sps": round(c.batch / med, 2), "speedup_vs_baseline": round(speedup, 4),
             "flop_ratio_vs_baseline": round(flop_ratio, 4), "variant": c.variant,
             "pct_of_flop_ratio": round(100 * speedup / flop_ratio, 1), "iqr_ms": round(1e3 * (q[2] - q[0]), 4),
-            "rounds": len(c.times), "threads": threads,
+            "rounds": len(c.times), "threads": threads, "mflops": c.mflops,
         })
     return rows
 

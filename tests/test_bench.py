@@ -115,18 +115,19 @@ def test_mixed_batch_uses_a_trained_gate_when_it_mixes_and_forces_the_mix_when_i
     assert mixed.route is None and mixed.source.startswith("trained MMEN") and "lidar 80%" in mixed.source
 
 
-def test_the_parts_table_gives_each_route_its_80_percent_budget_per_variant() -> None:
-    """Budget = baseline latency / (0.8 x FLOP ratio), per variant, from the whole-route rows."""
-    parts = [bench.Case("main gate (every sample)", "-", 1, v, "s3", lambda: None, float("nan"), [t])
+def test_the_parts_table_gives_each_route_its_80_percent_budget_and_gflops_per_variant() -> None:
+    """Budget = baseline latency / (0.8 x FLOP ratio), per variant; GFLOP/s = MFLOPs / ms."""
+    parts = [bench.Case("main gate (every sample)", "-", 1, v, "s3", lambda: None, 8.0, [t])
              for v, t in (("optimized", 1e-3), ("fast", 4e-4))]
-    rows = [{"network": n, "variant": v, "batch": 1, "median_ms": ms, "flop_ratio_vs_baseline": r}
-            for n, r, per in (("baseline", 1.0, {"optimized": 4.0, "fast": 2.0}),
-                              ("mmen_lidar", 5.0, {"optimized": 2.0, "fast": 1.0}),
-                              ("mmen_camera", 2.5, {"optimized": 1.5, "fast": 0.8}))
+    rows = [{"network": n, "variant": v, "batch": 1, "median_ms": ms, "flop_ratio_vs_baseline": 200.0 / m,
+             "mflops": m}
+            for n, m, per in (("baseline", 200.0, {"optimized": 4.0, "fast": 2.0}),
+                              ("mmen_lidar", 40.0, {"optimized": 2.0, "fast": 1.0}),
+                              ("mmen_camera", 80.0, {"optimized": 1.5, "fast": 0.8}))
             for v, ms in per.items()]
     md = bench.parts_markdown(parts, rows)
-    assert "| part | optimized | fast |" in md
-    assert "| main gate (every sample) | 1.000 | 0.400 |" in md
-    assert "| 80% target: mmen_lidar at most | 1.000 | 0.500 |" in md  # 4 / (0.8 x 5), 2 / (0.8 x 5)
-    assert "| 80% target: mmen_camera at most | 2.000 | 1.000 |" in md
-    assert "| whole route: mmen_camera | 1.500 | 0.800 |" in md
+    assert "| part | MFLOPs | optimized ms | GFLOP/s | fast ms | GFLOP/s |" in md
+    assert "| main gate (every sample) | 8.00 | 1.000 | 8 | 0.400 | 20 |" in md
+    assert "| whole route: baseline | 200.00 | 4.000 | 50 | 2.000 | 100 |" in md
+    assert "| 80% target: mmen_lidar at most |  | 1.000 |  | 0.500 |  |" in md  # 4 / (0.8 x 5), 2 / (0.8 x 5)
+    assert "| 80% target: mmen_camera at most |  | 2.000 |  | 1.000 |  |" in md
