@@ -324,11 +324,16 @@ def result_rows(cases: list[Case], baseline_mflops: float, threads: int) -> list
 
 
 # --- outputs -----------------------------------------------------------------------------------
+def rows_csv(cols: tuple[str, ...] | list[str], rows: list[dict[str, object]]) -> str:
+    """CSV text of dict rows in column order, values as they are (a missing key is an empty cell)."""
+    return "\n".join([",".join(cols)] + [",".join(str(r.get(c, "")) for c in cols) for r in rows]) + "\n"
+
+
 def write_bench(rows: list[dict[str, object]], out_dir: Path, mixed_source: str, threads: int,
                 load: str, training_md: str = "") -> tuple[Path, Path]:
     cols = COLUMNS + EXTRA_COLUMNS
     csv_path, md_path = out_dir / "bench.csv", out_dir / "bench.md"
-    atomic_write_text(csv_path, "\n".join([",".join(cols)] + [",".join(str(r[c]) for c in cols) for r in rows]) + "\n")
+    atomic_write_text(csv_path, rows_csv(cols, rows))
     parts = [
         "# Inference benchmark (fp32, CPU)\n\n"
         f"torch {torch.__version__}, {threads} threads, inference mode; median of per-round medians "
@@ -461,8 +466,7 @@ def run_bench(out_dir: Path, *, batches: tuple[int, ...] = (1, 256), threads: in
                                                                  quick=min_run_time < 0.1)
         cols = list(dict.fromkeys(k for r in train_rows for k in r))
         train_csv = out_dir / "bench_train.csv"
-        atomic_write_text(train_csv, "\n".join([",".join(cols)] + [",".join(str(r.get(c, "")) for c in cols)
-                                                                  for r in train_rows]) + "\n")
+        atomic_write_text(train_csv, rows_csv(cols, train_rows))
         artifacts.append(train_csv)
     csv_path, md_path = write_bench(rows, out_dir, mixed.source, threads, f"{load_before} / {_load()}",
                                     (parts_markdown(parts, rows) if parts else "") + training_md)

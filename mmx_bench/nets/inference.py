@@ -56,6 +56,10 @@ class InferenceOptions:
     compile: bool = False
     cpp_wrapper: bool = False
 
+    def __post_init__(self) -> None:
+        if self.cpp_wrapper and not self.compile:
+            raise ValueError("InferenceOptions: cpp_wrapper needs compile=True")
+
     def label(self) -> str:
         on = [k for k, v in vars(self).items() if v]
         return "+".join(on) if on else "none"
@@ -250,8 +254,6 @@ def optimize_for_inference(net: nn.Module, opts: InferenceOptions | None = None)
                 if isinstance(mod, cls) and isinstance(getattr(mod, attr), nn.ModuleList):
                     setattr(mod, attr, GroupedCameras(list(getattr(mod, attr)), opts))
     _replace_extractors(out, opts)
-    if opts.cpp_wrapper and not opts.compile:
-        raise ValueError("InferenceOptions: cpp_wrapper needs compile=True")
     if opts.compile:
         out.forward_aux = Compiled(out.forward_aux, cpp_wrapper=opts.cpp_wrapper)  # type: ignore[method-assign]
     return out
