@@ -41,7 +41,7 @@ export MMX_THREADS
 
 .DEFAULT_GOAL := help
 .PHONY: help setup test test-fast check lint flops bench data matrix table1 table2 table3 figures smoke ui matrix-rules \
-	ablations table-ablations table-precision walltime
+	ablations table-ablations table-precision walltime fitness diagnose claims
 .DELETE_ON_ERROR:
 # Finished stages and the dataset are never remade as intermediates.
 .SECONDARY:
@@ -109,14 +109,27 @@ ablations: $(call stages_for,$(ABLATIONS_STAGES)) ## the paper's ablations (sect
 table-ablations: $(call stages_for,$(ABLATIONS_STAGES) s11 s21_case1 s21_case2 s21_case3 s21_case4 s21_case5 s22 s3) ## -> results/PROFILE/ablations.* and figures/fig8_*
 	$(call TABLE_CMD,table-ablations)
 
-table-precision: $(call stages_for,baseline $(CHECKS_STAGES)) ## bf16 vs fp32 test MSE over SEEDS -> results/PROFILE/precision.*
+table-precision: $(call stages_for,baseline baseline_fp32) ## bf16 vs fp32 test MSE over SEEDS -> results/PROFILE/precision.*
 	$(call TABLE_CMD,table-precision)
+
+# The schedule-sufficiency checks (*_2x) run on the first seed unless SCHEDULE_SEEDS says otherwise.
+SCHEDULE_SEEDS ?= $(firstword $(SEEDS))
+FITNESS_STAGES := lidar_only single_camera three_cameras windows baseline_clean
+SCHEDULE_STAGES := lidar_only_2x single_camera_2x three_cameras_2x windows_2x
+fitness: $(call stages_for,$(FITNESS_STAGES)) $(foreach s,$(SCHEDULE_SEEDS),$(foreach st,$(SCHEDULE_STAGES),$(RUNS)/seed$(s)/$(st).pt)) ## is the data fit for the comparison? reference networks only -> results/PROFILE/fitness.*
+	$(call TABLE_CMD,fitness)
+
+diagnose: $(call stages_for,$(DIAGNOSIS_STAGES) lidar_only s12 s13) ## fixed windows, teacher crop, MMEN with forced routes -> results/PROFILE/diagnosis.*
+	$(call TABLE_CMD,diagnose)
+
+claims: $(call stages_for,$(MATRIX_STAGES) $(ABLATIONS_STAGES)) ## each of the paper's claims, judged over SEEDS -> results/PROFILE/claims.*
+	$(call TABLE_CMD,claims)
 
 walltime: $(DATASET) | $(STAMP) ## per-stage wall time of every finished stage run, from MLflow -> results/PROFILE/walltime.*
 	$(call TABLE_CMD,walltime)
 
 smoke: ## the whole matrix, the ablations and every table and figure on PROFILE=tiny
-	$(MAKE) PROFILE=tiny SEEDS=0 table1 table2 table3 figures table-ablations table-precision
+	$(MAKE) PROFILE=tiny SEEDS=0 table1 table2 table3 figures table-ablations table-precision fitness diagnose claims
 	$(MAKE) PROFILE=tiny SEEDS=0 walltime
 
 ui: $(STAMP) ## the MLflow UI on 127.0.0.1:PORT over the same store, with links to the runs tables

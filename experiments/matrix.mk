@@ -2,8 +2,9 @@
 # $(RUNS), $(DATASET), $(STAMP) and STAGE_CMD come from the Makefile; % is the seed.
 
 MATRIX_STAGES := baseline lidar_only netgated s11 s12 s13 s21_case1 s21_case2 s21_case3 s21_case4 s21_case5 s22 s3 sensor_dropout single_camera three_cameras
-ABLATIONS_STAGES := mmen_e2e s11_noentropy s11_noreg s11_nosparsity s21_noreg_case1 s21_noreg_case2 s21_noreg_case3 s21_noreg_case4 s21_noreg_case5
-CHECKS_STAGES := baseline_fp32
+ABLATIONS_STAGES := mmen_e2e s11_concat s11_noentropy s11_noreg s11_nosparsity s21_concat_case1 s21_concat_case2 s21_concat_case3 s21_concat_case4 s21_concat_case5 s21_noreg_case1 s21_noreg_case2 s21_noreg_case3 s21_noreg_case4 s21_noreg_case5
+CHECKS_STAGES := baseline_clean baseline_fp32 lidar_only_2x single_camera_2x three_cameras_2x windows_2x
+DIAGNOSIS_STAGES := mmen_routes teacher_crop windows
 
 $(RUNS)/seed%/baseline.pt: $(DATASET) | $(STAMP)
 	$(call STAGE_CMD,baseline)
@@ -56,6 +57,9 @@ $(RUNS)/seed%/three_cameras.pt: $(DATASET) | $(STAMP)
 $(RUNS)/seed%/mmen_e2e.pt: $(RUNS)/seed%/s21_case1.pt $(RUNS)/seed%/s21_case2.pt $(RUNS)/seed%/s21_case3.pt $(RUNS)/seed%/s21_case4.pt $(RUNS)/seed%/s21_case5.pt $(DATASET) | $(STAMP)
 	$(call STAGE_CMD,mmen_e2e)
 
+$(RUNS)/seed%/s11_concat.pt: $(DATASET) | $(STAMP)
+	$(call STAGE_CMD,s11_concat)
+
 $(RUNS)/seed%/s11_noentropy.pt: $(DATASET) | $(STAMP)
 	$(call STAGE_CMD,s11_noentropy)
 
@@ -64,6 +68,21 @@ $(RUNS)/seed%/s11_noreg.pt: $(DATASET) | $(STAMP)
 
 $(RUNS)/seed%/s11_nosparsity.pt: $(DATASET) | $(STAMP)
 	$(call STAGE_CMD,s11_nosparsity)
+
+$(RUNS)/seed%/s21_concat_case1.pt: $(DATASET) | $(STAMP)
+	$(call STAGE_CMD,s21_concat_case1)
+
+$(RUNS)/seed%/s21_concat_case2.pt: $(DATASET) | $(STAMP)
+	$(call STAGE_CMD,s21_concat_case2)
+
+$(RUNS)/seed%/s21_concat_case3.pt: $(DATASET) | $(STAMP)
+	$(call STAGE_CMD,s21_concat_case3)
+
+$(RUNS)/seed%/s21_concat_case4.pt: $(DATASET) | $(STAMP)
+	$(call STAGE_CMD,s21_concat_case4)
+
+$(RUNS)/seed%/s21_concat_case5.pt: $(DATASET) | $(STAMP)
+	$(call STAGE_CMD,s21_concat_case5)
 
 $(RUNS)/seed%/s21_noreg_case1.pt: $(DATASET) | $(STAMP)
 	$(call STAGE_CMD,s21_noreg_case1)
@@ -80,5 +99,29 @@ $(RUNS)/seed%/s21_noreg_case4.pt: $(DATASET) | $(STAMP)
 $(RUNS)/seed%/s21_noreg_case5.pt: $(DATASET) | $(STAMP)
 	$(call STAGE_CMD,s21_noreg_case5)
 
+$(RUNS)/seed%/baseline_clean.pt: $(DATASET) | $(STAMP)
+	$(call STAGE_CMD,baseline_clean)
+
 $(RUNS)/seed%/baseline_fp32.pt: $(DATASET) | $(STAMP)
 	$(call STAGE_CMD,baseline_fp32)
+
+$(RUNS)/seed%/lidar_only_2x.pt: $(DATASET) | $(STAMP)
+	$(call STAGE_CMD,lidar_only_2x)
+
+$(RUNS)/seed%/single_camera_2x.pt: $(DATASET) | $(STAMP)
+	$(call STAGE_CMD,single_camera_2x)
+
+$(RUNS)/seed%/three_cameras_2x.pt: $(DATASET) | $(STAMP)
+	$(call STAGE_CMD,three_cameras_2x)
+
+$(RUNS)/seed%/windows_2x.pt: $(DATASET) | $(STAMP)
+	$(call STAGE_CMD,windows_2x)
+
+$(RUNS)/seed%/mmen_routes.pt: $(RUNS)/seed%/s3.pt $(DATASET) | $(STAMP)
+	$(call STAGE_CMD,mmen_routes)
+
+$(RUNS)/seed%/teacher_crop.pt: $(RUNS)/seed%/s11.pt $(RUNS)/seed%/s13.pt $(DATASET) | $(STAMP)
+	$(call STAGE_CMD,teacher_crop)
+
+$(RUNS)/seed%/windows.pt: $(DATASET) | $(STAMP)
+	$(call STAGE_CMD,windows)

@@ -51,22 +51,31 @@ def _cmd_matrix_rules(args: argparse.Namespace) -> None:
 
 def _cmd_table(args: argparse.Namespace) -> None:
     from mmx_bench.data.format import open_dataset
-    from mmx_bench.report import ablations, figures, precision, tables
+    from mmx_bench.report import ablations, claims, diagnosis, figures, fitness, precision, tables
     from mmx_bench.train import stages
 
     tracking_check()
     data = Path(args.data) if args.data else stages.default_data_dir(args.profile)
     tag = stages.profile_tag(args.profile, Path(args.data) if args.data else None)
-    fp = open_dataset(data).fingerprint
+    ds = open_dataset(data)
+    fp = ds.fingerprint
     seeds = [int(s) for s in args.seeds.split()] if args.seeds else None
     out = results_root() / tag
     # The ablation and check runs are read only by the reports about them.
-    with_ablations = args.which in ("table-ablations", "table-precision", "walltime")
-    idx = tables.load_runs(args.profile, tag, fp, seeds, kinds=("train", "ablation") if with_ablations else ("train",))
+    kinds = {"table-ablations": ("train", "ablation"), "table-precision": ("train", "ablation"),
+             "walltime": ("train", "ablation", "diagnosis"), "fitness": ("train", "ablation", "diagnosis"),
+             "diagnose": ("train", "diagnosis"), "claims": ("train", "ablation")}
+    idx = tables.load_runs(args.profile, tag, fp, seeds, kinds=kinds.get(args.which, ("train",)))
     if args.which == "figures":
         paths = figures.figures(idx, out)
     elif args.which == "table-ablations":
         paths = ablations.ablation_tables(idx, out, tag, fp) + ablations.fig8(idx, out)
+    elif args.which == "fitness":
+        paths = fitness.fitness_table(idx, ds, out, tag)
+    elif args.which == "diagnose":
+        paths = diagnosis.diagnosis_table(idx, out, tag, fp)
+    elif args.which == "claims":
+        paths = claims.claims_table(idx, out, tag, fp)
     elif args.which == "table-precision":
         paths = precision.precision_table(idx, out, tag, fp)
     else:
@@ -123,7 +132,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--matrix-seeds", default="", help="the matrix's seeds, for the progress line")
     s.set_defaults(func=_cmd_train)
 
-    for which in ("table1", "table2", "table3", "figures", "table-ablations", "table-precision", "walltime"):
+    for which in ("table1", "table2", "table3", "figures", "table-ablations", "table-precision", "walltime",
+                  "fitness", "diagnose", "claims"):
         s = sub.add_parser(which, help=f"build {which} from MLflow into results/<profile>/")
         s.add_argument("--profile", default="cpu")
         s.add_argument("--data")

@@ -39,6 +39,26 @@ class ConfigError(ValueError):
 
 
 @dataclass
+class SimConfig:
+    """The simulated world's corridors and the expert driver's habits (``mmx_bench/sim/``).
+
+    The defaults are the calibrated ones (docs/calibration.md); a probe of the calibration
+    overrides them with ``mmx-bench data simulate --sim KEY=VALUE``.
+    """
+
+    look_ahead_scale: float = 1.0  # pure-pursuit look-ahead, times the speed-dependent 0.9-1.4 m
+    swerve_every_s: float = 7.0  # mean time between recovery swerves; 0 = none
+    offset_tolerance_m: float = 0.0  # offsets up to this are left alone (aim at the centre line shifted by them)
+    lag_s: float = 0.3  # first-order reaction time of the hand
+    saturate_above: float = 0.9  # a demand beyond this pushes the stick to its stop (a game pad's habit)
+    steer_trim: float = 0.0  # the truck's steering pulls by this much (+ = right) when the stick is released
+    width_lo: float = 1.5  # corridor widths (m)
+    width_hi: float = 3.0
+    leg_lo: float = 5.0  # corridor legs between turns (m)
+    leg_hi: float = 16.0
+
+
+@dataclass
 class DataConfig:
     """What the simulator writes for this profile (frames per split)."""
 
@@ -49,6 +69,7 @@ class DataConfig:
     maps_train: int = 4
     maps_val: int = 2
     maps_test: int = 2
+    sim: SimConfig = field(default_factory=SimConfig)
 
 
 @dataclass
@@ -78,7 +99,8 @@ class StageConfig:
     """
 
     network: str = ""  # a registry id, or "lidar_gate" / "main_gate" for the distillation stages
-    objective: str = "regress"  # regress | distill_lidar_gate | distill_main_gate
+    objective: str = "regress"  # regress | distill_lidar_gate | distill_main_gate | diagnose (evaluation only)
+    diagnosis: str = ""  # objective diagnose: which one (mmx_bench/train/diagnosis.py)
     cases: list[int] = field(default_factory=lambda: [0])  # failure cases trained on, mixed per sample
     needs: list[str] = field(default_factory=list)  # stages whose checkpoints it needs (distillation: the teachers)
     init: dict[str, str] = field(default_factory=dict)
@@ -90,6 +112,7 @@ class StageConfig:
     kd_weight: float = 0.9
     sd_lambda: float = 0.0  # Sensor Dropout's auxiliary loss weight
     epochs: int | None = None  # None: the profile's
+    schedule_factor: int = 1  # train this many times the epochs (the sufficiency check of DESIGN.md section 8)
     samples_per_bin: int | None = None  # None: the profile's
     precision: str | None = None  # None: the profile's (a precision ablation sets it)
     channels_last: bool | None = None  # None: the profile's
@@ -145,8 +168,9 @@ def from_dict(cls: type, raw: object, where: str) -> object:
 STAGES_DIR = EXPERIMENTS / "stages"  # the main matrix
 ABLATIONS_DIR = EXPERIMENTS / "ablations"  # the paper's ablations, beside the matrix (``make ablations``)
 CHECKS_DIR = EXPERIMENTS / "checks"  # the suite's own checks, e.g. bf16 against fp32 (``make table-precision``)
-STAGE_DIRS = {"matrix": STAGES_DIR, "ablations": ABLATIONS_DIR, "checks": CHECKS_DIR}
-OBJECTIVES = ("regress", "distill_lidar_gate", "distill_main_gate")
+DIAGNOSIS_DIR = EXPERIMENTS / "diagnosis"  # what explains the results (``make diagnose``)
+STAGE_DIRS = {"matrix": STAGES_DIR, "ablations": ABLATIONS_DIR, "checks": CHECKS_DIR, "diagnosis": DIAGNOSIS_DIR}
+OBJECTIVES = ("regress", "distill_lidar_gate", "distill_main_gate", "diagnose")
 RELAXATIONS = ("none", "soft")
 
 
@@ -220,6 +244,8 @@ def load_stage(stage: str) -> StageConfig:
         cfg.cases = [case]
     if cfg.objective not in OBJECTIVES:
         raise ConfigError(f"{path}.objective: {cfg.objective!r} is not one of {', '.join(OBJECTIVES)}")
+    if cfg.schedule_factor < 1:
+        raise ConfigError(f"{path}.schedule_factor: {cfg.schedule_factor} (expected an integer >= 1)")
     if cfg.gate_relaxation not in RELAXATIONS or (cfg.gate_relaxation != "none" and cfg.network != "mmen"):
         raise ConfigError(f"{path}.gate_relaxation: {cfg.gate_relaxation!r} (expected 'none', or 'soft' for "
                           "network mmen)")

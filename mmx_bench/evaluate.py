@@ -58,6 +58,28 @@ def mse(pred: dict[str, np.ndarray]) -> float:
     return float(np.mean((pred["pred"].astype(np.float64) - pred["steer"]) ** 2))
 
 
+def window_metrics(pred: dict[str, np.ndarray]) -> dict[str, float]:
+    """The fixed-window diagnosis from ``window_steer [N, 5]``: each window's test MSE, overall and per
+    steering bin, the best window, the mean of the five, and the rule that crops toward the turn
+    (the rightmost window when the true steer > 0.33, the leftmost when < -0.33, else the centre;
+    it reads the label, so it bounds what a crop choice could give, it is not a method)."""
+    from mmx_bench.data.bins import steer_bin
+
+    ws, y = pred["window_steer"].astype(np.float64), pred["steer"].astype(np.float64)
+    err = (ws - y[:, None]) ** 2
+    per = err.mean(0)
+    out = {f"test_mse_window_{name}": float(per[j]) for j, name in enumerate(WINDOW_NAMES)}
+    out["test_mse_window_best"] = float(per.min())
+    out["test_mse_window_mean5"] = float(np.mean((ws.mean(1) - y) ** 2))
+    rule = np.where(y > 0.33, len(WINDOW_NAMES) - 1, np.where(y < -0.33, 0, len(WINDOW_NAMES) // 2))
+    out["test_mse_window_rule"] = float(err[np.arange(len(y)), rule].mean())
+    b = steer_bin(y)
+    for k in np.unique(b):
+        for j, name in enumerate(WINDOW_NAMES):
+            out[f"test_mse_window_{name}_bin{k}"] = float(err[b == k, j].mean())
+    return out
+
+
 def selection_fractions(route: np.ndarray) -> dict[str, float]:
     """Fraction of samples routed to each sensor, keyed left/center/right/lidar."""
     n = max(len(route), 1)

@@ -48,6 +48,11 @@ NO_CAMERA = -1  # case 1's draw that disables no camera
 _LIDAR_OFF_COLS = {2: (0, LIDAR_COLS), 3: (0, 150), 4: (150, 300), 5: (300, 450)}
 
 
+def lidar_off_columns(case: int) -> tuple[int, int]:
+    """The LiDAR columns ``[lo, hi)`` that ``case`` disables (``(0, 0)``: none)."""
+    return _LIDAR_OFF_COLS.get(check_case(case), (0, 0))
+
+
 def check_case(case: int) -> int:
     if case not in CASES:
         raise ValueError(f"failure case {case!r}: expected one of {sorted(CASES)}")

@@ -52,6 +52,10 @@ def test_ablation_stages_extend_the_regular_ones_and_change_only_their_keys() ->
     assert (s21.network, s21.cases, s21.alpha, s21.lr) == ("s21", [4], 0.0, config.load_stage("s21_case4").lr)
     e2e = config.load_stage("mmen_e2e")
     assert e2e.network == "mmen" and e2e.gate_relaxation == "soft" and not e2e.frozen and not e2e.init
+    concat = config.load_stage("s21_concat_case3")
+    assert (concat.network, concat.cases, concat.alpha) == ("s21_concat", [3], config.load_stage("s21_case3").alpha)
+    clean = config.load_stage("baseline_clean")
+    assert (clean.network, clean.cases) == ("baseline", [0])
     fp32 = config.load_stage("baseline_fp32")
     assert (fp32.precision, fp32.channels_last, fp32.cases) == ("32-true", False, config.load_stage("baseline").cases)
 
@@ -59,9 +63,10 @@ def test_ablation_stages_extend_the_regular_ones_and_change_only_their_keys() ->
 def test_stage_groups_are_disjoint_and_per_case_files_expand() -> None:
     groups = {w: config.list_stages(w) for w in config.STAGE_DIRS}
     assert [f"s21_case{c}" for c in range(1, 6)] == [s for s in groups["matrix"] if s.startswith("s21")]
-    assert {f"s21_noreg_case{c}" for c in range(1, 6)} | {"mmen_e2e", "s11_noreg", "s11_nosparsity",
-                                                          "s11_noentropy"} == set(groups["ablations"])
-    assert groups["checks"] == ["baseline_fp32"]
+    assert {f"s21_{v}_case{c}" for c in range(1, 6) for v in ("noreg", "concat")} | {
+        "mmen_e2e", "s11_noreg", "s11_nosparsity", "s11_noentropy", "s11_concat"} == set(groups["ablations"])
+    assert set(groups["checks"]) >= {"baseline_fp32", "baseline_clean"}
+    assert "windows" in groups["diagnosis"]
     with pytest.raises(ConfigError, match="unknown stage 's21_noreg'"):
         config.load_stage("s21_noreg")  # a per-case file names no stage by itself
 

@@ -11,7 +11,7 @@ import pytest
 from conftest_data import TINY
 
 from mmx_bench import sensors
-from mmx_bench.data.module import bin_counts
+from mmx_bench.data.bins import bin_counts
 from mmx_bench.sim import render, world
 from mmx_bench.sim.driver import drive
 from mmx_bench.sim.generate import plan, simulate_dataset

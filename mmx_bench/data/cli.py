@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import math
 import sys
 from pathlib import Path
 
-from mmx_bench.config import DataConfig, data_root, load_profile
+from mmx_bench.config import ConfigError, DataConfig, SimConfig, data_root, load_profile
 
 
 def _simulate(args: argparse.Namespace) -> int:
@@ -16,15 +18,49 @@ def _simulate(args: argparse.Namespace) -> int:
     for key in ("train", "val", "test", "seed", "maps_train", "maps_val", "maps_test"):
         if getattr(args, key) is not None:
             setattr(cfg, key, getattr(args, key))
+    for item in args.sim or []:
+        cfg.sim = sim_override(cfg.sim, item)
     out = Path(args.out) if args.out else data_root() / (args.profile or "custom")
     path = simulate_dataset(out, cfg, workers=args.workers, progress=not args.quiet, overwrite=args.overwrite)
     print(path)
     return 0
 
 
+def sim_override(sim: SimConfig, item: str) -> SimConfig:
+    """``sim`` with one ``KEY=VALUE`` of :class:`SimConfig` replaced, refusing an unknown key or a bad value."""
+    key, sep, value = item.partition("=")
+    fields = {f.name: f for f in dataclasses.fields(SimConfig)}
+    if not sep or key not in fields:
+        raise ConfigError(f"--sim {item!r}: expected KEY=VALUE with KEY one of {sorted(fields)}")
+    try:
+        number = float(value)
+    except ValueError:
+        raise ConfigError(f"--sim {item!r}: {value!r} is not a number") from None
+    if not math.isfinite(number) or (number < 0 and key != "steer_trim"):
+        raise ConfigError(f"--sim {item!r}: expected a finite number" + ("" if key == "steer_trim" else " >= 0"))
+    return dataclasses.replace(sim, **{key: number})
+
+
+def _steering(args: argparse.Namespace) -> int:
+    """The expert's steering histogram for a profile's maps, driven without rendering (seconds)."""
+    import numpy as np
+
+    from mmx_bench.data.bins import PAPER_BIN_PERCENT, STEER_BINS, bin_counts
+    from mmx_bench.sim.generate import steering_labels
+
+    cfg = load_profile(args.profile).data
+    for item in args.sim or []:
+        cfg.sim = sim_override(cfg.sim, item)
+    paper = np.asarray(PAPER_BIN_PERCENT) / sum(PAPER_BIN_PERCENT)
+    share = bin_counts(steering_labels(cfg, args.split)) / getattr(cfg, args.split)
+    print(" | ".join(f"{b.label} {100 * f:.1f}%" for b, f in zip(STEER_BINS, share, strict=True))
+          + f" | total variation vs the paper {0.5 * np.abs(share - paper).sum():.3f}")
+    return 0
+
+
 def _validate(args: argparse.Namespace) -> int:
     from mmx_bench.data.format import validate_dataset
-    from mmx_bench.data.module import bin_counts
+    from mmx_bench.data.bins import bin_counts
 
     ds = validate_dataset(args.path)
     sizes = ", ".join(f"{s} {len(ds.split(s))}" for s in ds.splits)
@@ -69,11 +105,19 @@ def add_data_commands(subparsers: argparse._SubParsersAction) -> None:
     sim.add_argument("--profile", help="take sizes and seed from experiments/profiles/NAME.yaml")
     for key in ("train", "val", "test", "seed", "maps_train", "maps_val", "maps_test"):
         sim.add_argument(f"--{key.replace('_', '-')}", dest=key, type=int, help=f"override data.{key}")
+    sim.add_argument("--sim", action="append", metavar="KEY=VALUE",
+                     help="override a world / driver setting (config.SimConfig), e.g. look_ahead_scale=2")
     sim.add_argument("--out", help="output folder (default data/<profile>)")
     sim.add_argument("--workers", type=int, default=2, help="processes (default 2)")
     sim.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
     sim.add_argument("--quiet", action="store_true", help="no progress bar")
     sim.set_defaults(func=_run(_simulate))
+
+    st = sub.add_parser("steering", help="the expert's steering histogram for a profile, without rendering")
+    st.add_argument("--profile", default="cpu")
+    st.add_argument("--split", default="train", choices=["train", "val", "test"])
+    st.add_argument("--sim", action="append", metavar="KEY=VALUE", help="override a world / driver setting")
+    st.set_defaults(func=_run(_steering))
 
     val = sub.add_parser("validate", help="check a dataset; explains the first fault")
     val.add_argument("path")

@@ -12,7 +12,6 @@ from __future__ import annotations
 import math
 import warnings
 from pathlib import Path
-from typing import NamedTuple
 
 import lightning as L
 import numpy as np
@@ -20,38 +19,8 @@ import torch
 import torch.distributed as dist
 from torch.utils.data import DataLoader, DistributedSampler, default_collate
 
+from mmx_bench.data.bins import STEER_BINS, SteerBin, ZERO_EPS, bin_counts, steer_bin  # noqa: F401  (re-exported)
 from mmx_bench.data.format import Dataset, Split, open_dataset
-
-
-class SteerBin(NamedTuple):
-    label: str
-    lo: float
-    hi: float
-
-
-# DESIGN.md section 5: the paper's 7 categories; the exactly-zero bin is |y| < 1e-6
-STEER_BINS = (
-    SteerBin("[-1, -0.67)", -1.0, -0.67),
-    SteerBin("[-0.67, -0.33)", -0.67, -0.33),
-    SteerBin("[-0.33, 0)", -0.33, 0.0),
-    SteerBin("0", 0.0, 0.0),
-    SteerBin("(0, 0.33]", 0.0, 0.33),
-    SteerBin("(0.33, 0.67]", 0.33, 0.67),
-    SteerBin("(0.67, 1]", 0.67, 1.0),
-)
-ZERO_EPS = 1e-6
-
-
-def steer_bin(steer: np.ndarray) -> np.ndarray:
-    """Bin index 0..6 of each steering value (left bins closed below, right bins closed above)."""
-    y = np.asarray(steer, dtype=np.float64)
-    left = np.digitize(y, [-0.67, -0.33])  # 0, 1, 2 for y < 0
-    right = 4 + np.digitize(y, [0.33, 0.67], right=True)  # 4, 5, 6 for y > 0
-    return np.where(np.abs(y) < ZERO_EPS, 3, np.where(y < 0, left, right)).astype(np.int64)
-
-
-def bin_counts(steer: np.ndarray) -> np.ndarray:
-    return np.bincount(steer_bin(steer), minlength=len(STEER_BINS))
 
 
 def balanced_indices(steer: np.ndarray, k: int, seed: int, epoch: int) -> np.ndarray:

@@ -11,7 +11,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from mmx_bench.data.format import Dataset
-from mmx_bench.data.module import STEER_BINS, bin_counts, steer_bin
+from mmx_bench.data.bins import STEER_BINS, bin_counts, steer_bin
 
 
 def pick_frames(steer: np.ndarray, n: int) -> np.ndarray:

@@ -14,7 +14,7 @@ from torch import nn
 
 from mmx_bench.nets.base import FlopRow, Head, SteeringNet, check_inputs, register_network
 from mmx_bench.nets.extractors import CAMERA_EXPERT, LIDAR_EXPERT, Extractor
-from mmx_bench.nets.fusion import FEAT, N_SENSORS, NetGated
+from mmx_bench.nets.fusion import FEAT, N_SENSORS, NetGated, gated_fusion
 from mmx_bench.nets.gates import GateMLP, LidarGate, MainGate
 from mmx_bench.sensors import LIDAR, N_CAMS, WINDOW, WINDOW_STARTS, crop_lidar
 
@@ -23,14 +23,17 @@ from mmx_bench.sensors import LIDAR, N_CAMS, WINDOW, WINDOW_STARTS, crop_lidar
 class LidarWindowExperts(SteeringNet):
     """Stage 1.1: five LiDAR experts on overlapping 60-degree windows, soft gate, head.
 
-    The gated features are scaled by the gate and concatenated into the head.
+    The experts' features, scaled by the gate, are summed into the head (the mixture of
+    equation 4, DESIGN.md section 4), so the experts compete for the head.
     """
+
+    FUSION = "sum"
 
     def __init__(self) -> None:
         super().__init__()
         self.experts = nn.ModuleList(Extractor(LIDAR_EXPERT) for _ in WINDOW_STARTS)
         self.gate = GateMLP(len(WINDOW_STARTS) * FEAT, len(WINDOW_STARTS))
-        self.head = Head(len(WINDOW_STARTS) * FEAT)
+        self.head = Head(len(WINDOW_STARTS) * FEAT if self.FUSION == "concat" else FEAT)
 
     def forward_aux(self, cams: torch.Tensor, lidar: torch.Tensor) -> dict[str, torch.Tensor]:
         check_inputs(cams, lidar)
@@ -38,7 +41,36 @@ class LidarWindowExperts(SteeringNet):
         f = torch.stack([ex(lidar[..., s : s + WINDOW]) for ex, s in zip(self.experts, WINDOW_STARTS, strict=True)], 1)
         logits = self.gate(f.flatten(1))
         g = logits.softmax(-1)
-        return {"steer": self.head((f * g[:, :, None]).flatten(1)), "gate": g, "gate_logits": logits}
+        return {"steer": self.head(gated_fusion(f, g, self.FUSION)), "gate": g, "gate_logits": logits}
+
+
+@register_network("s11_concat", stage="s11")
+class LidarWindowExpertsConcat(LidarWindowExperts):
+    """Ablation of step 1.1: the gated window features concatenated into the head (the earlier reading)."""
+
+    FUSION = "concat"
+
+
+@register_network("lidar_windows", stage="diagnosis")
+class FixedLidarWindows(SteeringNet):
+    """Diagnosis: a LiDAR expert + head on each of the five fixed 60-degree windows, side by side.
+
+    The five pairs share no parameter and train on the sum of their MSEs, so with Adam each pair
+    follows exactly the updates it would get trained alone on the same batches. ``steer`` is the
+    mean of the five predictions; ``window_steer`` ``[B, 5]`` holds each window's.
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.experts = nn.ModuleList(Extractor(LIDAR_EXPERT) for _ in WINDOW_STARTS)
+        self.heads = nn.ModuleList(Head(LIDAR_EXPERT.out_dim) for _ in WINDOW_STARTS)
+
+    def forward_aux(self, cams: torch.Tensor, lidar: torch.Tensor) -> dict[str, torch.Tensor]:
+        check_inputs(cams, lidar)
+        lidar = lidar.float()
+        ws = torch.stack([h(ex(lidar[..., s : s + WINDOW]))
+                          for ex, h, s in zip(self.experts, self.heads, WINDOW_STARTS, strict=True)], 1)
+        return {"steer": ws.mean(1), "window_steer": ws}
 
 
 def lidar_branch(gate: LidarGate, expert: Extractor, lidar: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -68,10 +100,19 @@ class LidarGating(SteeringNet):
 class SensorExperts(NetGated):
     """Stage 2.1: three camera experts and LiDAR_full, soft gate over the four, head.
 
-    The same architecture as NetGated (the four features feed the gate and, scaled by it
-    and concatenated, the head); it differs in training: one failure case per network and
-    the sparsity loss, so that its gate learns which sensor matters.
+    NetGated's extractors and gate, but the gate-scaled features are summed into the head
+    (the mixture of equation 4), and it trains on one failure case per network with the
+    sparsity loss, so that its gate learns which sensor matters.
     """
+
+    FUSION = "sum"
+
+
+@register_network("s21_concat", stage="s21", multimodal=True)
+class SensorExpertsConcat(SensorExperts):
+    """Ablation of step 2.1: the gated sensor features concatenated into the head, as NetGated does."""
+
+    FUSION = "concat"
 
 
 @register_network(

@@ -18,6 +18,17 @@ N_SENSORS = N_CAMS + 1
 FEAT = CAMERA_EXPERT.out_dim  # 512, the same for LIDAR_FULL
 
 
+def gated_fusion(f: torch.Tensor, g: torch.Tensor, how: str) -> torch.Tensor:
+    """Features ``f [B, k, D]`` weighted by the gate ``g [B, k]``: summed (``"sum"``, the mixture of
+    equation 4: ``[B, D]``) or concatenated (``"concat"``, NetGated's form: ``[B, k D]``)."""
+    weighted = f * g[:, :, None].to(f.dtype)
+    if how == "sum":
+        return weighted.sum(1)
+    if how == "concat":
+        return weighted.flatten(1)
+    raise ValueError(f"fusion {how!r}: expected 'sum' or 'concat'")
+
+
 class FourSensorFeatures(nn.Module):
     """The four 512-d sensor features, ``[B, 4, 512]`` in the gates' order (left, center, right, LiDAR)."""
 
@@ -48,21 +59,24 @@ class Baseline(SteeringNet):
 class NetGated(SteeringNet):
     """Patel et al. 2017: a gate MLP (2048 -> 64 -> 4, softmax) weights the four embeddings.
 
-    The weighted embeddings are concatenated into the head (DESIGN.md section 4).
+    The weighted embeddings are concatenated into the head (DESIGN.md section 4); subclasses
+    that fuse as a mixture set ``FUSION = "sum"``.
     """
+
+    FUSION = "concat"
 
     def __init__(self) -> None:
         super().__init__()
         self.features = FourSensorFeatures()
         self.gate = GateMLP(N_SENSORS * FEAT, N_SENSORS)
-        self.head = Head(N_SENSORS * FEAT)
+        self.head = Head(N_SENSORS * FEAT if self.FUSION == "concat" else FEAT)
 
     def forward_aux(self, cams: torch.Tensor, lidar: torch.Tensor) -> dict[str, torch.Tensor]:
         check_inputs(cams, lidar)
         f = self.features(cams, lidar)
         logits = self.gate(f.flatten(1))
         g = logits.softmax(-1)
-        return {"steer": self.head((f * g[:, :, None]).flatten(1)), "gate": g, "gate_logits": logits}
+        return {"steer": self.head(gated_fusion(f, g, self.FUSION)), "gate": g, "gate_logits": logits}
 
 
 @register_network("sensor_dropout", multimodal=True, paper_row="Sensor Dropout (SD)", paper_mflops=204.69)

@@ -5,6 +5,8 @@ Each ablated stage is compared with the regular stage on the same data and seeds
 - step 1.1 with both gate losses (``s11``), without the sparsity loss (``s11_nosparsity``),
   without the negative-entropy loss (``s11_noentropy``) and without either (``s11_noreg``);
 - step 2.1 with and without the sparsity loss (``s21_caseN`` / ``s21_noreg_caseN``);
+- steps 1.1 and 2.1 fusing as equation 4's mixture (the regular stages) or concatenating the
+  gated features (``s11_concat``, ``s21_concat_caseN``, the earlier reading);
 - MMEN trained in steps (``mmen``, its main gate from ``s22``) and end to end (``mmen_e2e``).
 
 Gate statistics come from the per-sample gate outputs every run logged
@@ -32,8 +34,9 @@ from mmx_bench.report.tables import IncompleteTable, RunIndex, Stat, csv_text, p
 from mmx_bench.sensors import FAILURE_CASES, SENSOR_NAMES, WINDOW_NAMES
 
 S11_VARIANTS = {"s11": "both losses", "s11_nosparsity": "no sparsity loss", "s11_noentropy": "no neg.-entropy loss",
-                "s11_noreg": "neither loss"}
+                "s11_noreg": "neither loss", "s11_concat": "both losses; features concatenated, not summed"}
 S21_PAIRS = [(f"s21_case{c}", f"s21_noreg_case{c}") for c in FAILURE_CASES]
+S21_CONCAT = [f"s21_concat_case{c}" for c in FAILURE_CASES]  # the gated features concatenated, not summed
 MMEN_VARIANTS = {"mmen": "multi-step (s11 .. s3)", "mmen_e2e": "end to end"}
 USED = 0.05  # an expert counts as used when it holds the largest gate value on >= 5% of the test frames
 WINDOW_COLORS = ("tab:blue", "tab:cyan", "tab:green", "tab:orange", "tab:red")
@@ -41,7 +44,7 @@ WINDOW_COLORS = ("tab:blue", "tab:cyan", "tab:green", "tab:orange", "tab:red")
 
 def needed() -> list[str]:
     """Every network id the ablation table and figures read (``main_gate`` scores the regular MMEN)."""
-    return [*S11_VARIANTS, *(n for pair in S21_PAIRS for n in pair), *MMEN_VARIANTS, "main_gate"]
+    return [*S11_VARIANTS, *(n for pair in S21_PAIRS for n in pair), *S21_CONCAT, *MMEN_VARIANTS, "main_gate"]
 
 
 def columns_2d(df: pd.DataFrame, key: str) -> np.ndarray | None:
@@ -123,11 +126,12 @@ def ablation_tables(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str
                               *WINDOW_NAMES, "used"), s11_rows, "llrrrrr" + "r" * len(WINDOW_NAMES) + "r"))
 
     # Step 2.1, each case's network with and without the sparsity loss.
-    md.append("\n## Step 2.1: the sensor gate with and without the sparsity loss (Fig. 8b), each on its own case\n\n"
+    md.append("\n## Step 2.1: the sensor gate with and without the sparsity loss (Fig. 8b), and concatenating "
+              "instead of summing, each on its own case\n\n"
               "Mean max gate: 1 = one-hot, 0.25 = uniform; entropy 0 .. 1.39 nats.\n\n")
     s21_rows, s21_cells = [], {}
-    for c_id, (reg, noreg) in zip(FAILURE_CASES, S21_PAIRS, strict=True):
-        for n in (reg, noreg):
+    for c_id, (reg, noreg), concat in zip(FAILURE_CASES, S21_PAIRS, S21_CONCAT, strict=True):
+        for n in (reg, noreg, concat):
             c = s21_cells[n] = cell(idx, n, c_id)
             record("s21", n, c_id, c)
             s21_rows.append((f"({c_id})", n, _f(c.get("test_mse")), _f(c.get("gate_max")), _f(c.get("gate_entropy")),
@@ -225,6 +229,11 @@ def claims(idx: RunIndex, s11: dict[str, Cell], s21: dict[str, Cell]) -> str:
               "left, center and rightmost; the leftmost ignored): windows used with vs without it",
               metric(s11["s11"], "experts_used"), metric(s11["s11_noentropy"], "experts_used"), +1,
               f" (leftmost chosen on {_pct(s11['s11_noentropy'].get('usage_leftmost'))} of frames without it)"),
+        judge("(Not the paper's claim: its reading.) Fusing as equation 4's mixture makes the step-1.1 gate more "
+              "confident than concatenating: mean max gate, summed vs concatenated",
+              metric(s11["s11"], "gate_max"), metric(s11.get("s11_concat"), "gate_max"), +1),
+        judge("(Not the paper's claim: its reading.) The same for the step-2.1 gates: mean max gate over the five "
+              "cases, summed vs concatenated", s21_mean([r for r, _ in S21_PAIRS]), s21_mean(S21_CONCAT), +1),
     ]
     return "\n".join(lines) + "\n"
 
@@ -242,7 +251,8 @@ def _per_case_panels(run: Callable[[str], object], columns: list[tuple[str, Call
                      log_to: object) -> Path:
     """One row per failure case, one column per (title, the stage shown for case c): sensor gate values."""
     colors = [SENSOR_COLORS[s] for s in SENSOR_NAMES]
-    fig, axes = plt.subplots(len(FAILURE_CASES), len(columns), figsize=(13, 10), sharex=True, sharey=True)
+    fig, axes = plt.subplots(len(FAILURE_CASES), len(columns), figsize=(4.5 * len(columns), 10), sharex=True,
+                             sharey=True)
     for row, c in zip(axes, FAILURE_CASES, strict=True):
         for ax, (_, stage_of) in zip(row, columns, strict=True):
             _gate_plot(ax, case_frames(predictions(run(stage_of(c))), c).head(N_FRAMES), SENSOR_NAMES, colors)
@@ -275,7 +285,8 @@ def fig8(idx: RunIndex, out: Path) -> list[Path]:
 
     # Step 2.1's sensor gate with and without the sparsity loss (Fig. 8b).
     paths.append(_per_case_panels(run, [("step 2.1 with the sparsity loss (s21)", lambda c: f"s21_case{c}"),
-                                        ("without it (s21_noreg): Fig. 8(b)", lambda c: f"s21_noreg_case{c}")],
+                                        ("without it (s21_noreg): Fig. 8(b)", lambda c: f"s21_noreg_case{c}"),
+                                        ("concatenated, not summed (s21_concat)", lambda c: f"s21_concat_case{c}")],
                                   out / "fig8_s21_gates.png", run("s21_noreg_case5")))
     # The main gate of MMEN trained in steps against end to end (Fig. 8a).
     paths.append(_per_case_panels(run, [("main gate, multi-step training (s22, used by mmen)", lambda c: "mmen"),

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mmx_bench.config import SimConfig
 from mmx_bench.sim.world import World
 
 HZ = 5.0
@@ -52,8 +53,10 @@ def _path_frame(w: World) -> tuple[np.ndarray, np.ndarray]:
     return ref, np.arctan2(tangent[:, 1], tangent[:, 0])
 
 
-def drive(w: World, n_frames: int, rng: np.random.Generator) -> Drive:
+def drive(w: World, n_frames: int, rng: np.random.Generator, habits: SimConfig | None = None) -> Drive:
     """Record ``n_frames`` frames: episodes along the route, restarted when they end.
+
+    ``habits`` sets the look-ahead, the swerves, the tolerated offset and the reaction lag.
 
     The recording of ``n`` frames is a prefix of the recording of more frames (same ``rng``).
     The step loop is scalar Python (``math``, lists): small numpy calls would cost more than the maths.
@@ -61,7 +64,8 @@ def drive(w: World, n_frames: int, rng: np.random.Generator) -> Drive:
     ref, heading = _path_frame(w)
     n_path = len(ref)
     ref_xy, head, widths = ref.tolist(), heading.tolist(), w.path_width.tolist()
-    lag = 1.0 - math.exp(-DT / 0.3)  # first-order response per step
+    habits = habits or SimConfig()
+    lag = 1.0 - math.exp(-DT / habits.lag_s)  # first-order response per step
     speed_map = rng.uniform(0.9, 1.4)  # the operator's pace on this map (m/s)
     poses, labels, times = [], [], []
     t_clock = 0.0
@@ -85,8 +89,15 @@ def drive(w: World, n_frames: int, rng: np.random.Generator) -> Drive:
             if idx >= n_path - int(1.5 / PATH_DS):
                 break  # the end of the route
             speed = speed_map * (1.0 - 0.35 * abs(u))  # slower in turns
-            look = min(max(0.7 + 0.45 * speed, 0.9), 1.4)
-            tx, ty = ref_xy[min(idx + int(look / PATH_DS), n_path - 1)]
+            look = min(max(0.7 + 0.45 * speed, 0.9), 1.4) * habits.look_ahead_scale
+            j = min(idx + int(look / PATH_DS), n_path - 1)
+            tx, ty = ref_xy[j]
+            if habits.offset_tolerance_m > 0:
+                # a person lets a small offset be: aim at the path shifted by the offset, up to the tolerance
+                off = (rx - ref_xy[idx][0]) * -math.sin(head[idx]) + (ry - ref_xy[idx][1]) * math.cos(head[idx])
+                tol = min(habits.offset_tolerance_m, max(0.5 * widths[idx] - 0.45, 0.0))
+                shift = min(max(off, -tol), tol)
+                tx, ty = tx - math.sin(head[j]) * shift, ty + math.cos(head[j]) * shift
             alpha = math.atan2(ty - by, tx - bx) - yaw
             alpha = (alpha + math.pi) % (2 * math.pi) - math.pi
             delta_left = math.atan2(2.0 * WHEELBASE * math.sin(alpha), look)
@@ -100,7 +111,7 @@ def drive(w: World, n_frames: int, rng: np.random.Generator) -> Drive:
             if released:
                 label = 0.0
                 u = 0.0
-            elif abs(demand) > 0.9 and abs(u) > 0.75:
+            elif abs(demand) > habits.saturate_above and abs(u) > 0.8 * habits.saturate_above:
                 label = math.copysign(1.0, demand)  # pushed to the stop
             else:
                 label = min(max(u + rng.normal(0.0, 0.02), -1.0), 1.0)
@@ -109,12 +120,14 @@ def drive(w: World, n_frames: int, rng: np.random.Generator) -> Drive:
             times.append(t_clock)
             t_clock += DT
             # --- perturbations (recovery data): the truck swerves, the label corrects ----
-            if perturb_left <= 0 and rng.uniform() < DT / 7.0:
+            swerve = rng.uniform()  # drawn whether or not swerves are on: the rest of the drive stays the same
+            if perturb_left <= 0 and habits.swerve_every_s > 0 and swerve < DT / habits.swerve_every_s:
                 perturb, perturb_left = rng.choice([-1.0, 1.0]) * rng.uniform(0.4, 0.9), rng.uniform(0.6, 1.4)
             off = (rx - ref_xy[idx][0]) * -math.sin(head[idx]) + (ry - ref_xy[idx][1]) * math.cos(head[idx])
             if abs(off) > 0.3 * widths[idx]:
                 perturb_left = 0.0  # never swerve into the wall
-            executed = label + (perturb if perturb_left > 0 else 0.0)
+            # the truck's steering trim pulls it to one side; the person corrects only what the drift causes
+            executed = label + habits.steer_trim + (perturb if perturb_left > 0 else 0.0)
             perturb_left -= DT
             # --- the truck: kinematic bicycle, 4 sub-steps ------------------------------
             d_left = -min(max(executed, -1.0), 1.0) * MAX_STEER

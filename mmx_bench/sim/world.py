@@ -21,6 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mmx_bench.config import SimConfig
+
 CELL = 0.1  # occupancy grid resolution (m)
 TEX_H, TEX_W = 128, 192  # every surface texture, rows top (v = 1) to bottom (v = 0)
 WALL_PERIOD = 3.0  # a wall texture tile spans 3 m: one door or poster at most
@@ -35,6 +37,8 @@ class Style:
     ceiling_h: float
     width_lo: float
     width_hi: float
+    leg_lo: float  # corridor legs between turns (m)
+    leg_hi: float
     wall_paints: np.ndarray  # [3, 3] RGB in [0, 1], one per wing
     baseboard: np.ndarray  # [3]
     door: np.ndarray  # [3]
@@ -57,7 +61,9 @@ def _hsv(h: float, s: float, v: float) -> np.ndarray:
     return (v - v * s * np.clip(np.minimum(k, 4.0 - k), 0.0, 1.0)).astype(np.float32)
 
 
-def make_style(rng: np.random.Generator) -> Style:
+def make_style(rng: np.random.Generator, sim: SimConfig | None = None) -> Style:
+    """A building style; ``sim`` sets its corridor widths and leg lengths (default: the calibrated ones)."""
+    sim = sim or SimConfig()
     hue = rng.uniform()
     paints = np.stack([_hsv((hue + rng.uniform(-0.15, 0.15)) % 1, rng.uniform(0.05, 0.3), rng.uniform(0.72, 0.95))
                        for _ in range(3)])
@@ -67,8 +73,10 @@ def make_style(rng: np.random.Generator) -> Style:
     warm = rng.uniform()
     return Style(
         ceiling_h=float(rng.uniform(2.6, 3.2)),
-        width_lo=1.5,
-        width_hi=3.0,
+        width_lo=sim.width_lo,
+        width_hi=sim.width_hi,
+        leg_lo=sim.leg_lo,
+        leg_hi=sim.leg_hi,
         wall_paints=paints,
         baseboard=_hsv(rng.uniform(), rng.uniform(0, 0.4), rng.uniform(0.05, 0.3)),
         door=_hsv(rng.uniform(0.05, 0.12) if rng.uniform() < 0.6 else rng.uniform(), rng.uniform(0.3, 0.7),
@@ -272,7 +280,7 @@ def _plan_legs(rng: np.random.Generator, st: Style, target_len: float) -> list[_
         for _ in range(12):
             turn = rng.choice([1, -1, 0], p=[0.42, 0.42, 0.16]) if legs else 0
             nd = (d + turn) % 4
-            length, width = rng.uniform(5.0, 16.0), rng.uniform(st.width_lo, st.width_hi)
+            length, width = rng.uniform(st.leg_lo, st.leg_hi), rng.uniform(st.width_lo, st.width_hi)
             end = p + _DIRS[nd] * length
             pad = st.width_hi / 2 + 1.0
             box = np.r_[np.minimum(p, end) - pad, np.maximum(p, end) + pad]

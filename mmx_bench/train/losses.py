@@ -45,3 +45,8 @@ def sensor_dropout_loss(
 ) -> torch.Tensor:
     """Liu et al.: MSE of the dropped-subset prediction + lambda ||y_subset - stopgrad(y_full)||^2."""
     return F.mse_loss(pred_subset, y) + lam * F.mse_loss(pred_subset, pred_full.detach())
+
+
+def windows_loss(window_pred: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """The fixed-window diagnosis: the sum over windows of each window's MSE (``[B, k]`` predictions)."""
+    return ((window_pred - y[:, None]) ** 2).mean(0).sum()

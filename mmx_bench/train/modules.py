@@ -121,6 +121,8 @@ class StageModule(L.LightningModule):
             # mmen_e2e trains through the soft relaxation; validation, like the test, takes the argmax.
             soft = train and cfg.gate_relaxation == "soft"
             out = self.net.forward_soft(cams, lidar) if soft else self.net.forward_aux(cams, lidar)
+            if "window_steer" in out:  # fixed windows: train and pick on every window's own error
+                return losses.windows_loss(out["window_steer"], y), out
             mse = F.mse_loss(out["steer"], y)
             if train and "gate" in out:
                 return losses.gated_loss(out["steer"], y, out["gate"], cfg.alpha, cfg.beta), out

@@ -259,21 +259,28 @@ def evaluate_stage(
         if "route" in pred and case != 0:
             for name, frac in evaluate.selection_fractions(pred["route"]).items():
                 metrics[f"select_case{case}_{name}"] = frac
+        if "window_steer" in pred:
+            metrics |= evaluate.window_metrics(pred)
         g = evaluate.gate_probabilities(pred)
         if g is not None:  # the gate's confidence and expert usage (Fig. 8)
             metrics |= {_per_case(k, case): v for k, v in evaluate.gate_stats(g).items()}
         tables.append(evaluate.flatten_for_csv(pred))
     if all(f"test_mse_case{c}" in metrics for c in FAILURE_CASES):
         metrics["test_mse_avg"] = float(np.mean([metrics[f"test_mse_case{c}"] for c in FAILURE_CASES]))
+    pred_path = out_dir / "predictions_test.csv"
+    atomic_write_text(pred_path, predictions_csv(tables))
+    return metrics, [pred_path]
+
+
+def predictions_csv(tables: list[dict[str, np.ndarray]]) -> str:
+    """Per-sample tables (one per case, flattened) as one CSV; a column a table lacks is empty there."""
     cols = list(dict.fromkeys(k for t in tables for k in t))
     rows = [",".join(cols)]
     for t in tables:
         n = len(t["index"])
         arrs = [t.get(c, np.full(n, np.nan)) for c in cols]
         rows += [",".join(_fmt(a[i]) for a in arrs) for i in range(n)]
-    pred_path = out_dir / "predictions_test.csv"
-    atomic_write_text(pred_path, "\n".join(rows) + "\n")
-    return metrics, [pred_path]
+    return "\n".join(rows) + "\n"
 
 
 def _per_case(key: str, case: int) -> str:
@@ -368,6 +375,10 @@ def run_stage(stage: str, profile_name: str, seed: int, data_dir: Path | None = 
     # Everything that can be refused is checked before any long work.
     profile = load_profile(profile_name)
     cfg = load_stage(stage)
+    if cfg.objective == "diagnose":  # evaluation only: nothing to train
+        from mmx_bench.train.diagnosis import run_diagnosis
+
+        return run_diagnosis(stage, cfg, profile, seed, data_dir)
     uri = tracking.check_tracking_uri()
     data_path = Path(data_dir) if data_dir is not None else default_data_dir(profile_name)
     ds = open_dataset(data_path)  # manifest, files, dtypes and shapes; `mmx-bench data validate` scans contents
@@ -389,7 +400,7 @@ def run_stage(stage: str, profile_name: str, seed: int, data_dir: Path | None = 
     net = build_net(cfg)  # initialised after seeding
     init_from(net, cfg, paths, fp)
     tp = profile.train
-    epochs = cfg.epochs or tp.epochs
+    epochs = (cfg.epochs or tp.epochs) * cfg.schedule_factor
     k = cfg.samples_per_bin or tp.samples_per_bin
     dm = DriveDataModule(data_path, batch_size=tp.batch_size, samples_per_bin=k, seed=seed,
                          num_workers=tp.num_workers, eval_batch_size=tp.eval_batch_size)
@@ -461,7 +472,8 @@ def run_stage(stage: str, profile_name: str, seed: int, data_dir: Path | None = 
         if rank0:
             c.set_terminated(run_id, "FAILED")
         raise
-    summary = ", ".join(f"{a} {v:.4g}" for a, v in metrics.items() if a.startswith(("test_mse", "gate_acc")))
+    summary = ", ".join(f"{a} {v:.4g}" for a, v in metrics.items()
+                        if a.startswith(("test_mse", "gate_acc")) and "_bin" not in a)
     print(f"[{stage} seed {seed}] done in {metrics['wall_time_s']:.0f}s: {summary}", flush=True)
     return final
 
@@ -471,8 +483,11 @@ def is_matrix_stage(stage: str) -> bool:
 
 
 def run_kind(stage: str) -> str:
-    """The ``mmx.kind`` tag: ``train`` for the main matrix (what Tables I-III read), ``ablation`` else."""
-    return "train" if is_matrix_stage(stage) else "ablation"
+    """The ``mmx.kind`` tag: ``train`` for the main matrix (what Tables I-III read), ``diagnosis`` for
+    ``make diagnose``'s stages, ``ablation`` for the ablations and checks."""
+    if is_matrix_stage(stage):
+        return "train"
+    return "diagnosis" if stage in list_stages("diagnosis") else "ablation"
 
 
 def run_stage_id(stage: str) -> str:

@@ -19,7 +19,7 @@ import numpy as np
 from mmx_bench import sensors
 from mmx_bench.data.format import DatasetError, DatasetWriter, open_dataset
 from mmx_bench.data.importers.sync import RATE_HZ, SyncResult, synchronise
-from mmx_bench.data.module import STEER_BINS, bin_counts
+from mmx_bench.data.bins import STEER_BINS, bin_counts
 
 CAMS = sensors.CAM_NAMES  # stream names of the three cameras, in dataset order
 STREAMS = (*CAMS, "lidar", "steer")

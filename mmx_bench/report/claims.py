@@ -1,0 +1,173 @@
+"""The paper's claims, each with the paper's number, ours over seeds and a verdict (``make claims``).
+
+Everything comes from MLflow runs (the matrix, the ablations); every verdict follows the one
+rule of :mod:`mmx_bench.report.verdicts`: paired by seed, a 95% interval, and ``holds``,
+``contradicted`` or ``not resolved``. With one seed nothing is resolved.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from mmx_bench.io import atomic_write_text, markdown_table
+from mmx_bench.report import verdicts
+from mmx_bench.report.ablations import S21_PAIRS, cell
+from mmx_bench.report.tables import IncompleteTable, RunIndex, csv_text, provenance, stat
+from mmx_bench.sensors import FAILURE_CASES
+
+EQUIVALENCE_MARGIN = 0.10  # "MMEN equals BL": within +-10% of BL's mean test MSE
+ALWAYS = 0.95  # "always picks LiDAR": at least 95% of the frames
+FLOP_TOLERANCE = 0.05  # each route's FLOP ratio within 5% of the paper's
+# Table III: the baseline's FLOPs over each MMEN route's
+PAPER_FLOP_RATIO = {"camera": 204.69 / 58.15, "lidar": 204.69 / 35.71}
+# Table II, average and case 2 (Ours / BL / NG / SD)
+PAPER_AVG = {"mmen": 0.026, "baseline": 0.026, "netgated": 0.022, "sensor_dropout": 0.031}
+PAPER_CASE2 = {"mmen": 0.033, "baseline": 0.026, "netgated": 0.023, "sensor_dropout": 0.045}
+LABEL = {"mmen": "MMEN", "baseline": "BL", "netgated": "NG", "sensor_dropout": "SD"}
+
+
+@dataclass(frozen=True)
+class Claim:
+    id: str
+    text: str
+    paper: str  # the paper's number or statement
+    measured: float
+    low: float
+    high: float
+    verdict: str
+    detail: str  # the numbers behind the verdict, in words
+
+
+def per_seed(idx: RunIndex, network: str, metric: str) -> dict[int, float]:
+    return {s: float(idx.runs[(network, s)].data.metrics[metric]) for s in idx.seeds(network)
+            if metric in idx.runs[(network, s)].data.metrics}
+
+
+def _pair_claim(cid: str, text: str, paper: str, a: dict[int, float], b: dict[int, float], sign: int,
+                what: str) -> Claim:
+    p = verdicts.paired(a, b)
+    v = verdicts.directional(p, sign)
+    return Claim(cid, text, paper, p.diff.mean, p.diff.lo, p.diff.hi, v,
+                 f"{what}: {p.a.cell(4)} vs {p.b.cell(4)}, paired difference {_signed(p.diff.mean)} over "
+                 f"{p.seeds} seed(s)")
+
+
+def _signed(x: float) -> str:
+    return "n/a" if math.isnan(x) else f"{x:+.4f}"
+
+
+def _all_of(cid: str, text: str, paper: str, parts: list[Claim]) -> Claim:
+    """A claim made of several pairwise ones: holds if all hold, contradicted if any is."""
+    vs = [c.verdict for c in parts]
+    v = verdicts.CONTRADICTED if verdicts.CONTRADICTED in vs else (
+        verdicts.HOLDS if vs and all(x == verdicts.HOLDS for x in vs) else verdicts.NOT_RESOLVED)
+    worst = max(parts, key=lambda c: c.high if not math.isnan(c.high) else -math.inf) if parts else None
+    return Claim(cid, text, paper, worst.measured if worst else math.nan, worst.low if worst else math.nan,
+                 worst.high if worst else math.nan, v, "; ".join(c.detail for c in parts))
+
+
+def build_claims(idx: RunIndex) -> list[Claim]:
+    out = []
+    # Table I case 1 / section IV-C: with LiDAR on, the gate picks LiDAR.
+    s = stat(list(per_seed(idx, "main_gate", "select_case1_lidar").values()))
+    out.append(Claim("main_gate_picks_lidar_case1", "The main gate picks LiDAR whenever it is on (case 1)",
+                     "always (Table I case 1: 100%)", s.mean, s.lo, s.hi, verdicts.at_least(s, ALWAYS),
+                     f"share of case-1 test frames routed to LiDAR {s.cell(3)} (claim: >= {ALWAYS:.0%})"))
+    # Table II: MMEN's average equals BL's.
+    mm, bl = per_seed(idx, "mmen", "test_mse_avg"), per_seed(idx, "baseline", "test_mse_avg")
+    p = verdicts.paired(mm, bl)
+    margin = EQUIVALENCE_MARGIN * p.b.mean if p.seeds else math.nan
+    v = verdicts.equivalent(p, margin) if p.seeds else verdicts.NOT_RESOLVED
+    way = "" if v != verdicts.CONTRADICTED else (" (MMEN worse)" if p.diff.mean > 0 else " (MMEN better)")
+    out.append(Claim("mmen_equals_baseline_avg", "MMEN's average test MSE equals the baseline's (within +-10%)",
+                     "0.026 vs 0.026", p.diff.mean, p.diff.lo, p.diff.hi, v,
+                     f"MMEN {p.a.cell(4)} vs BL {p.b.cell(4)}, paired difference {_signed(p.diff.mean)}, margin "
+                     f"+-{margin:.4f}{way}"))
+    # Table II: NetGated is best on average.
+    others = [n for n in PAPER_AVG if n != "netgated"]
+    parts = [_pair_claim(f"netgated_best_avg_vs_{n}", "", "", per_seed(idx, "netgated", "test_mse_avg"),
+                         per_seed(idx, n, "test_mse_avg"), -1, f"NG vs {LABEL[n]}") for n in others]
+    out.append(_all_of("netgated_best_avg", "NetGated has the lowest average test MSE",
+                       " / ".join(f"{LABEL[n]} {PAPER_AVG[n]}" for n in PAPER_AVG), parts))
+    # Table II case 2: Sensor Dropout is worst with the LiDAR off.
+    others = [n for n in PAPER_CASE2 if n != "sensor_dropout"]
+    parts = [_pair_claim(f"sensor_dropout_worst_case2_vs_{n}", "", "",
+                         per_seed(idx, "sensor_dropout", "test_mse_case2"), per_seed(idx, n, "test_mse_case2"), +1,
+                         f"SD vs {LABEL[n]}") for n in others]
+    out.append(_all_of("sensor_dropout_worst_case2", "Sensor Dropout has the highest test MSE with the LiDAR off "
+                       "(case 2)", " / ".join(f"{LABEL[n]} {PAPER_CASE2[n]}" for n in PAPER_CASE2), parts))
+    out.append(_flops_claim(idx))
+    # Section IV-D and Fig. 8.
+    out.append(_pair_claim("mmen_e2e_worse", "End-to-end training of MMEN works worse than the multi-step "
+                           "training (Fig. 8a)", "worse (no number)", per_seed(idx, "mmen_e2e", "test_mse_avg"),
+                           per_seed(idx, "mmen", "test_mse_avg"), +1, "test MSE avg, end to end vs multi-step"))
+    c_reg, c_nos, c_noe = (cell(idx, n, 0) for n in ("s11", "s11_nosparsity", "s11_noentropy"))
+    out.append(_pair_claim("sparsity_confident_s11", "The sparsity loss makes the step-1.1 gate more confident",
+                           "more confident (Fig. 5)", c_reg.per_seed.get("gate_max", {}),
+                           c_nos.per_seed.get("gate_max", {}), +1, "mean max gate, with vs without it"))
+    out.append(_pair_claim("sparsity_confident_s21", "The sparsity loss makes the step-2.1 gates more confident",
+                           "more confident (Fig. 8b)", _s21_gate_max(idx, [r for r, _ in S21_PAIRS]),
+                           _s21_gate_max(idx, [n for _, n in S21_PAIRS]), +1,
+                           "mean max gate over cases 1-5, with vs without it"))
+    out.append(_pair_claim("nentropy_prevents_collapse", "The negative-entropy loss keeps the step-1.1 selection "
+                           "from collapsing onto fewer windows", "3 windows without it: left / center / rightmost",
+                           c_reg.per_seed.get("experts_used", {}), c_noe.per_seed.get("experts_used", {}), +1,
+                           "windows used (>= 5% of frames), with vs without it"))
+    return out
+
+
+def _s21_gate_max(idx: RunIndex, stages: list[str]) -> dict[int, float]:
+    """Per seed, the mean over the five cases of each case's network's mean max gate."""
+    per = [cell(idx, n, c).per_seed.get("gate_max", {}) for n, c in zip(stages, FAILURE_CASES, strict=True)]
+    seeds = set.intersection(*(set(p) for p in per))
+    return {s: float(np.mean([p[s] for p in per])) for s in seeds}
+
+
+def _flops_claim(idx: RunIndex) -> Claim:
+    """Baseline FLOPs over MMEN's (fvcore, the paper's convention): per route, and weighted by the routes taken."""
+    base = per_seed(idx, "baseline", "flops_paper")
+    routes = {r: per_seed(idx, "mmen", f"flops_paper_{r}") for r in PAPER_FLOP_RATIO}
+    mixed = per_seed(idx, "mmen", "flops_paper")
+    if not base or not all(routes.values()) or not mixed:
+        return Claim("mmen_flops_fewer", "MMEN needs 3.5-5.7x fewer FLOPs than the baseline", "3.52x - 5.73x",
+                     math.nan, math.nan, math.nan, verdicts.NOT_RESOLVED, "missing runs")
+    b = float(np.mean(list(base.values())))
+    ratio = {r: b / float(np.mean(list(v.values()))) for r, v in routes.items()}
+    ok = all(abs(ratio[r] / PAPER_FLOP_RATIO[r] - 1) <= FLOP_TOLERANCE for r in ratio)
+    weighted = b / float(np.mean(list(mixed.values())))
+    return Claim("mmen_flops_fewer", "MMEN needs 3.5-5.7x fewer FLOPs than the baseline", "3.52x - 5.73x", weighted,
+                 ratio["camera"], ratio["lidar"], verdicts.HOLDS if ok else verdicts.CONTRADICTED,
+                 f"camera route {ratio['camera']:.2f}x, LiDAR route {ratio['lidar']:.2f}x (each within "
+                 f"{FLOP_TOLERANCE:.0%} of the paper's?), {weighted:.2f}x weighted by the routes MMEN took on the "
+                 "test cases 1-5; the interval columns hold the two routes, not a confidence interval")
+
+
+def claims_table(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str) -> list[Path]:
+    claims = build_claims(idx)
+    paths = [out / "claims.csv", out / "claims.md"]
+    atomic_write_text(paths[0], csv_text(["claim", "paper", "measured", "interval_low", "interval_high", "verdict"],
+                                         [[c.id, c.paper, c.measured, c.low, c.high, c.verdict]
+                                          for c in claims]))
+    n_seeds = max((len(idx.seeds(n)) for n in PAPER_AVG), default=0)
+    md = ("# The paper's claims, judged (`make claims`)\n\n" + provenance(idx, profile_tag, fingerprint)
+          + f"\n{n_seeds} seed(s). A comparison is paired by seed; *holds* / *contradicted* when the 95% interval "
+            "of the paired difference excludes 0 on the claimed / the other side, *not resolved* otherwise "
+            "(always with one seed). Equivalence: the whole interval inside +-10% of BL's mean. Measured: the "
+            "mean paired difference (first named minus second), or the share / ratio named.\n\n"
+          + markdown_table(("claim", "paper", "measured", "95% interval", "verdict"),
+                           [(c.text, c.paper, _fmt(c.measured), f"[{_fmt(c.low)}, {_fmt(c.high)}]", f"**{c.verdict}**")
+                            for c in claims], "llrrl")
+          + "\n## The numbers behind each verdict\n\n" + "".join(f"- {c.text}: {c.detail}\n" for c in claims))
+    atomic_write_text(paths[1], md)
+    missing = [n for n in (*PAPER_AVG, "main_gate") if not idx.seeds(n)]
+    if missing:
+        raise IncompleteTable(f"claims: no finished run for {', '.join(missing)} (written to {paths[1]})")
+    return paths
+
+
+def _fmt(x: float) -> str:
+    return "-" if math.isnan(x) else f"{x:.4g}"

@@ -1,0 +1,68 @@
+"""How a claim is judged from per-seed numbers: the one rule every report uses.
+
+A comparison of two networks (or a network and its ablation) is paired by seed. With two or
+more seeds a directional claim *holds* when the 95% interval of the paired difference
+excludes 0 on the claimed side, is *contradicted* when it excludes 0 on the other side, and
+is *not resolved* otherwise. An equivalence claim holds when the whole interval lies inside
+the margin, and is contradicted when the whole interval lies outside it. With one seed
+there is no interval: the verdict is ``not resolved`` and only the direction is reported.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from mmx_bench.report.tables import Stat, stat
+
+HOLDS, CONTRADICTED, NOT_RESOLVED = "holds", "contradicted", "not resolved"
+
+
+@dataclass(frozen=True)
+class Paired:
+    a: Stat  # the first side's values over the common seeds
+    b: Stat
+    diff: Stat  # a - b, per seed
+
+    @property
+    def seeds(self) -> int:
+        return self.diff.n
+
+
+def paired(a: dict[int, float], b: dict[int, float]) -> Paired:
+    """Per-seed values of two sides, compared on the seeds both have."""
+    seeds = sorted(set(a) & set(b))
+    return Paired(stat([a[s] for s in seeds]), stat([b[s] for s in seeds]), stat([a[s] - b[s] for s in seeds]))
+
+
+def directional(p: Paired, claimed_sign: int) -> str:
+    """``a - b`` has the claimed sign (+1: a larger)."""
+    d = p.diff
+    if d.n < 2 or math.isnan(d.lo):
+        return NOT_RESOLVED
+    if d.lo > 0 or d.hi < 0:
+        return HOLDS if math.copysign(1, d.mean) == claimed_sign else CONTRADICTED
+    return NOT_RESOLVED
+
+
+def equivalent(p: Paired, margin: float) -> str:
+    """``|a - b| <= margin`` (the whole interval inside +-margin), or clearly not."""
+    d = p.diff
+    if d.n < 2 or math.isnan(d.lo):
+        return NOT_RESOLVED
+    if -margin <= d.lo and d.hi <= margin:
+        return HOLDS
+    if d.lo > margin or d.hi < -margin:
+        return CONTRADICTED
+    return NOT_RESOLVED
+
+
+def at_least(s: Stat, threshold: float) -> str:
+    """A mean over seeds is at least ``threshold``: its interval above it, or below it."""
+    if s.n < 2 or math.isnan(s.lo):
+        return NOT_RESOLVED
+    if s.lo >= threshold:
+        return HOLDS
+    if s.hi < threshold:
+        return CONTRADICTED
+    return NOT_RESOLVED

@@ -1,0 +1,137 @@
+"""The simulator's calibration knobs (config.SimConfig) and the fitness report of DESIGN section 8."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from mmx_bench.config import ConfigError, SimConfig
+from mmx_bench.data.bins import PAPER_BIN_PERCENT
+from mmx_bench.data.cli import sim_override
+from mmx_bench.report import fitness
+from mmx_bench.report.tables import RunIndex
+from mmx_bench.sim import world
+from mmx_bench.sim.driver import drive
+
+
+def _drive(habits: SimConfig, n: int = 600, legs: tuple[float, float] = (5.0, 16.0)):
+    style = world.make_style(np.random.default_rng(0), dataclasses.replace(habits, leg_lo=legs[0], leg_hi=legs[1]))
+    return [drive(world.make_world(np.random.default_rng(m), style, 120.0), n, np.random.default_rng(m), habits)
+            for m in range(3)]
+
+
+def _lateral_offsets(rec, w) -> np.ndarray:
+    """Distance of each rig pose from the nearest point of the route's centre line."""
+    d = np.linalg.norm(rec.pose[:, None, :2] - w.path[None, ::4], axis=2)
+    return d.min(1)
+
+
+def test_swerves_off_keeps_the_truck_closer_to_its_path() -> None:
+    style = world.make_style(np.random.default_rng(0))
+    w = world.make_world(np.random.default_rng(3), style, 120.0)
+    with_sw = drive(w, 600, np.random.default_rng(3), SimConfig(swerve_every_s=2.0))
+    without = drive(w, 600, np.random.default_rng(3), SimConfig(swerve_every_s=0.0))
+    assert np.mean(_lateral_offsets(without, w)) < np.mean(_lateral_offsets(with_sw, w))
+
+
+def test_a_lower_saturation_threshold_pushes_to_the_stop_more_often() -> None:
+    hard = np.concatenate([r.steer for r in _drive(SimConfig(saturate_above=0.9))])
+    soft = np.concatenate([r.steer for r in _drive(SimConfig(saturate_above=0.5))])
+    assert (np.abs(soft) == 1).mean() > (np.abs(hard) == 1).mean()
+
+
+def test_a_right_pulling_trim_makes_small_left_corrections_outnumber_small_right_ones() -> None:
+    steer = np.concatenate([r.steer for r in _drive(SimConfig(steer_trim=0.05, swerve_every_s=0.0))])
+    small_left, small_right = ((steer < 0) & (steer > -0.33)).mean(), ((steer > 0) & (steer < 0.33)).mean()
+    assert small_left > 1.2 * small_right
+    assert steer.min() >= -1 and steer.max() <= 1
+
+
+def test_shorter_legs_give_more_turning() -> None:
+    long = np.concatenate([r.steer for r in _drive(SimConfig(), legs=(10.0, 16.0))])
+    short = np.concatenate([r.steer for r in _drive(SimConfig(), legs=(3.0, 6.0))])
+    assert (np.abs(short) > 0.67).mean() > (np.abs(long) > 0.67).mean()
+
+
+def test_offset_tolerance_leaves_more_frames_at_exactly_zero() -> None:
+    strict = np.concatenate([r.steer for r in _drive(SimConfig(swerve_every_s=0.0))])
+    lenient = np.concatenate([r.steer for r in _drive(SimConfig(swerve_every_s=0.0, offset_tolerance_m=0.35))])
+    assert (lenient == 0).mean() > (strict == 0).mean()
+
+
+def test_sim_override_refuses_unknown_keys_and_bad_values() -> None:
+    assert sim_override(SimConfig(), "look_ahead_scale=2").look_ahead_scale == 2.0
+    assert sim_override(SimConfig(), "steer_trim=-0.05").steer_trim == -0.05
+    with pytest.raises(ConfigError, match="KEY one of"):
+        sim_override(SimConfig(), "lookahead=2")
+    with pytest.raises(ConfigError, match="not a number"):
+        sim_override(SimConfig(), "lag_s=fast")
+    with pytest.raises(ConfigError, match=">= 0"):
+        sim_override(SimConfig(), "lag_s=-1")
+
+
+def test_steering_labels_are_the_labels_of_the_simulated_dataset(tmp_path) -> None:
+    from mmx_bench.data.format import open_dataset
+    from mmx_bench.sim.generate import simulate_dataset, steering_labels
+    from tests.conftest_data import TINY
+
+    cfg = dataclasses.replace(TINY, sim=SimConfig(steer_trim=0.02))
+    ds = open_dataset(simulate_dataset(tmp_path / "d", cfg, workers=1, progress=False))
+    for split in ("train", "test"):
+        np.testing.assert_array_equal(steering_labels(cfg, split), np.asarray(ds.split(split).steer))
+
+
+# --- the fitness report ------------------------------------------------------------------
+def _run(metrics: dict[str, float]) -> SimpleNamespace:
+    return SimpleNamespace(data=SimpleNamespace(metrics=metrics, tags={}, params={}))
+
+
+class _DS:
+    """A dataset stand-in: the paper's histogram in every split."""
+
+    splits = ("train", "val", "test")
+    fingerprint = "f" * 8
+
+    def split(self, name: str) -> SimpleNamespace:
+        edges = [-0.9, -0.5, -0.1, 0.0, 0.1, 0.5, 0.9]
+        return SimpleNamespace(steer=np.repeat(edges, [int(10 * p) for p in PAPER_BIN_PERCENT]).astype(np.float32))
+
+
+def _index(single: list[float], three: list[float], lidar: list[float], window: list[float]) -> RunIndex:
+    runs = {}
+    for s, (a, b, c, d) in enumerate(zip(single, three, lidar, window, strict=True)):
+        runs[("single_camera", s)] = _run({"test_mse_case0": a})
+        runs[("three_cameras", s)] = _run({"test_mse_case0": b})
+        runs[("lidar_only", s)] = _run({"test_mse_case0": c})
+        runs[("windows", s)] = _run({"test_mse_window_best": d})
+        runs[("baseline_clean", s)] = _run({"test_mse_case0": 0.02, **{f"test_mse_case{k}": 0.02 + 0.01 * k
+                                                                        for k in range(1, 6)}})
+    runs[("lidar_only_2x", 0)] = _run({"test_mse_case0": lidar[0] * 1.01})
+    return RunIndex(runs)
+
+
+def test_fitness_rows_judge_each_band() -> None:
+    rows = {r.id: r for r in fitness.fitness_rows(_index([0.048] * 3, [0.036] * 3, [0.02] * 3, [0.025] * 3), _DS())}
+    assert rows["single_over_three"].measured == pytest.approx(0.048 / 0.036) and rows["single_over_three"].ok == "yes"
+    assert rows["lidar_over_single"].ok == "yes" and rows["best_window_over_lidar"].measured == pytest.approx(1.25)
+    assert rows["histogram_tv"].measured < 0.01 and rows["histogram_tv"].ok == "yes"
+    assert rows["clean_baseline_worst_over_clean"].measured == pytest.approx(0.07 / 0.02)
+    assert rows["fewest_frames_per_bin"].ok == "yes"
+    # no 2x run for three_cameras: missing; one seed: no spread to judge by
+    assert rows["schedule_x2_three_cameras"].ok == "missing"
+    one = {r.id: r for r in fitness.fitness_rows(_index([0.05], [0.04], [0.02], [0.03]), _DS())}
+    assert one["schedule_x2_lidar_only"].ok == "n/a"
+    rows = {r.id: r for r in fitness.fitness_rows(_index([0.1] * 2, [0.05] * 2, [0.01] * 2, [0.03] * 2), _DS())}
+    assert rows["single_over_three"].ok == "no" and rows["lidar_over_single"].ok == "no"
+    assert rows["best_window_over_lidar"].ok == "no"
+
+
+def test_schedule_row_compares_the_change_with_the_seed_spread() -> None:
+    idx = _index([0.05] * 3, [0.04] * 3, [0.020, 0.022, 0.024], [0.03] * 3)
+    row = {r.id: r for r in fitness.fitness_rows(idx, _DS())}["schedule_x2_lidar_only"]
+    assert row.high == pytest.approx(0.002) and row.measured == pytest.approx(abs(0.0202 - 0.022))
+    assert row.ok == "yes" and not math.isnan(row.measured)
