@@ -112,11 +112,12 @@ table-ablations: $(call stages_for,$(ABLATIONS_STAGES) s11 s21_case1 s21_case2 s
 table-precision: $(call stages_for,baseline baseline_fp32) ## bf16 vs fp32 test MSE over SEEDS -> results/PROFILE/precision.*
 	$(call TABLE_CMD,table-precision)
 
-# The schedule-sufficiency checks (*_2x) run on the first seed unless SCHEDULE_SEEDS says otherwise.
-SCHEDULE_SEEDS ?= $(firstword $(SEEDS))
-FITNESS_STAGES := lidar_only single_camera three_cameras windows baseline_clean
-SCHEDULE_STAGES := lidar_only_2x single_camera_2x three_cameras_2x windows_2x
-fitness: $(call stages_for,$(FITNESS_STAGES)) $(foreach s,$(SCHEDULE_SEEDS),$(foreach st,$(SCHEDULE_STAGES),$(RUNS)/seed$(s)/$(st).pt)) ## is the data fit for the comparison? reference networks only -> results/PROFILE/fitness.*
+# The clean-trained baseline and the schedule-sufficiency checks (*_2x) run on the first seed
+# unless CHECK_SEEDS says otherwise; the reference networks on every seed of SEEDS.
+CHECK_SEEDS ?= $(firstword $(SEEDS))
+FITNESS_STAGES := lidar_only single_camera three_cameras windows
+CHECK_STAGES := baseline_clean lidar_only_2x single_camera_2x three_cameras_2x windows_2x
+fitness: $(call stages_for,$(FITNESS_STAGES)) $(foreach s,$(CHECK_SEEDS),$(foreach st,$(CHECK_STAGES),$(RUNS)/seed$(s)/$(st).pt)) ## is the data fit for the comparison? reference networks only -> results/PROFILE/fitness.*
 	$(call TABLE_CMD,fitness)
 
 diagnose: $(call stages_for,$(DIAGNOSIS_STAGES) lidar_only s12 s13) ## fixed windows, teacher crop, MMEN with forced routes -> results/PROFILE/diagnosis.*

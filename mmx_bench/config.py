@@ -46,16 +46,16 @@ class SimConfig:
     overrides them with ``mmx-bench data simulate --sim KEY=VALUE``.
     """
 
-    look_ahead_scale: float = 1.0  # pure-pursuit look-ahead, times the speed-dependent 0.9-1.4 m
-    swerve_every_s: float = 7.0  # mean time between recovery swerves; 0 = none
-    offset_tolerance_m: float = 0.0  # offsets up to this are left alone (aim at the centre line shifted by them)
+    look_ahead_scale: float = 1.5  # pure-pursuit look-ahead, times the speed-dependent 0.9-1.4 m
+    swerve_every_s: float = 20.0  # mean time between recovery swerves; 0 = none
+    offset_tolerance_m: float = 0.35  # offsets up to this are left alone (aim at the centre line shifted by them)
     lag_s: float = 0.3  # first-order reaction time of the hand
-    saturate_above: float = 0.9  # a demand beyond this pushes the stick to its stop (a game pad's habit)
-    steer_trim: float = 0.0  # the truck's steering pulls by this much (+ = right) when the stick is released
+    saturate_above: float = 0.6  # a demand beyond this pushes the stick to its stop (a game pad's habit)
+    steer_trim: float = 0.03  # the truck's steering pulls by this much (+ = right) when the stick is released
     width_lo: float = 1.5  # corridor widths (m)
     width_hi: float = 3.0
-    leg_lo: float = 5.0  # corridor legs between turns (m)
-    leg_hi: float = 16.0
+    leg_lo: float = 3.0  # corridor legs between turns (m)
+    leg_hi: float = 7.0
 
 
 @dataclass

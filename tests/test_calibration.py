@@ -58,7 +58,7 @@ def test_shorter_legs_give_more_turning() -> None:
 
 
 def test_offset_tolerance_leaves_more_frames_at_exactly_zero() -> None:
-    strict = np.concatenate([r.steer for r in _drive(SimConfig(swerve_every_s=0.0))])
+    strict = np.concatenate([r.steer for r in _drive(SimConfig(swerve_every_s=0.0, offset_tolerance_m=0.0))])
     lenient = np.concatenate([r.steer for r in _drive(SimConfig(swerve_every_s=0.0, offset_tolerance_m=0.35))])
     assert (lenient == 0).mean() > (strict == 0).mean()
 

@@ -108,7 +108,7 @@ def test_ablations_and_the_precision_check_are_tabled_from_their_own_runs(smoke)
             ("s21_noreg_case3", "3", "gate_entropy"), ("mmen_e2e", "2", "gate_acc"), ("mmen_e2e", "avg", "test_mse"),
             ("mmen", "2", "gate_acc")} <= got
     md = (out / "ablations.md").read_text()
-    assert md.count("\n- ") == 4 and "missing" not in md  # one line per claim, every cell filled
+    assert md.count("\n- ") == 6 and "missing" not in md  # one line per claim, every cell filled
     for name in ("fig8_s11_gates.png", "fig8_s21_gates.png", "fig8_e2e_main_gate.png"):
         assert (out / "figures" / name).read_bytes()[:4] == b"\x89PNG"
     assert [r["metric"] for r in read_csv(out / "precision.csv")][-2:] == ["test_mse_avg", "wall_time_s"]
@@ -122,7 +122,33 @@ def test_ablations_and_the_precision_check_are_tabled_from_their_own_runs(smoke)
     assert {f"gate_acc_case{c}" for c in FAILURE_CASES} | {"test_mse_avg", "select_case2_lidar"} <= set(e2e)
     assert by["baseline_fp32"].data.params["cfg.precision"] == "32-true"
     wall = read_csv(out / "walltime.csv")  # every stage run, matrix and ablations, with its wall time
-    assert len(wall) == 16 + len(by) and all(float(r["wall_time_s"]) > 0 for r in wall)
+    n_diagnosis = len(list_stages("diagnosis"))
+    assert len(wall) == 16 + len(by) + n_diagnosis and all(float(r["wall_time_s"]) > 0 for r in wall)
+
+
+def test_fitness_diagnosis_and_claims_are_tabled_from_mlflow(smoke) -> None:
+    from mmx_bench import tracking
+    from mmx_bench.config import list_stages
+
+    out = smoke["root"] / "results/tiny"
+    fit = read_csv(out / "fitness.csv")
+    assert list(fit[0]) == ["property", "paper", "band_low", "band_high", "measured", "ok", "n_seeds"]
+    got = {r["property"]: r for r in fit}
+    assert {"single_over_three", "lidar_over_single", "best_window_over_lidar", "histogram_tv",
+            "clean_baseline_worst_over_clean", "fewest_frames_per_bin", "schedule_x2_lidar_only"} <= set(got)
+    assert all(r["ok"] in ("yes", "no", "n/a") for r in fit)  # every run there; one seed: no spread to judge by
+    assert float(got["single_over_three"]["measured"]) > 0 and got["schedule_x2_best_window"]["ok"] == "n/a"
+    diag = read_csv(out / "diagnosis.csv")
+    assert {r["part"] for r in diag} == {"a", "a_bin", "b", "c", "d", "e"}
+    metrics = {(r["network"], r["metric"]) for r in diag if r["n_seeds"] == "1"}
+    assert {("windows", "test_mse_window_best"), ("teacher_crop", "test_mse_teacher_crop"),
+            ("mmen_routes", "test_regret_case2"), ("mmen_routes", "test_lidar_routed_case4")} <= metrics
+    claims = read_csv(out / "claims.csv")
+    assert list(claims[0]) == ["claim", "paper", "measured", "interval_low", "interval_high", "verdict"]
+    assert len(claims) == 9 and {r["verdict"] for r in claims} <= {"holds", "contradicted", "not resolved"}
+    c = tracking.client(smoke["env"]["MLFLOW_TRACKING_URI"])
+    runs = tracking.find_runs(c, "mmx-tiny", "tags.`mmx.kind` = 'diagnosis'")
+    assert {r.data.tags["mmx.network"] for r in runs} == set(list_stages("diagnosis"))
 
 
 def test_a_finished_matrix_is_not_rerun(smoke) -> None:

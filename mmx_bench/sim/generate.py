@@ -29,7 +29,7 @@ from mmx_bench.sim.driver import Drive, drive
 from mmx_bench.sim.render import Renderer, geometry
 from mmx_bench.sim.world import make_style, make_world
 
-SIM_VERSION = 2  # bump when the simulator's output changes for the same config
+SIM_VERSION = 3  # bump when the simulator's output changes for the same config
 CHUNK = 128  # frames per work item
 _SPLIT_CODE = {"train": 1, "val": 2, "test": 3}
 
