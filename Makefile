@@ -66,7 +66,7 @@ test-fast: $(STAMP) ## the quick inner loop: tests not marked slow
 	$(PY) -m pytest -m "not slow"
 
 lint: $(STAMP) ## ruff
-	$(VENV)/bin/ruff check mmx_bench tests
+	$(VENV)/bin/ruff check mmx_bench tests experiments
 
 check: lint test ## ruff and the tests
 

@@ -32,8 +32,8 @@ def changes(probe: str) -> str:
 
 
 def main(root: str) -> None:
-    print("| probe | settings (SimConfig) | " + " | ".join(SHOWN) + " |")
-    print("| --- | --- |" + " ---: |" * len(SHOWN))
+    print("| probe | settings (SimConfig) | seeds | " + " | ".join(SHOWN) + " |")
+    print("| --- | --- | ---: |" + " ---: |" * len(SHOWN))
     for path in sorted(Path(root).glob("cpu-*/fitness.csv")):
         probe = path.parent.name.removeprefix("cpu-")
         rows = {r["property"]: r for r in csv.DictReader(path.open())}
@@ -44,7 +44,8 @@ def main(root: str) -> None:
                 cells.append("-")
                 continue
             cells.append(f"{float(r['measured']):.3g}" + ("" if r["ok"] == "yes" else " (out)"))
-        print(f"| {probe} | {changes(probe)} | " + " | ".join(cells) + " |")
+        seeds = next((rows[p]["n_seeds"] for p in SHOWN[:2] if p in rows and rows[p]["n_seeds"] != "0"), "?")
+        print(f"| {probe} | {changes(probe)} | {seeds} | " + " | ".join(cells) + " |")
 
 
 if __name__ == "__main__":

@@ -58,7 +58,8 @@ def diagnosis_table(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str
     md.append(markdown_table(("", "value"), [
         ("s13 cropping at the s11 teacher's g_L: test MSE", cell("teacher_crop", "test_mse_teacher_crop", "c")),
         ("s13 cropping at its own G^L (the student): test MSE", cell("teacher_crop", "test_mse_student_crop", "c")),
-        ("mean absolute difference of g_L, student vs teacher", cell("teacher_crop", "test_gl_abs_diff", "c", digits=3)),
+        ("mean absolute difference of g_L, student vs teacher",
+         cell("teacher_crop", "test_gl_abs_diff", "c", digits=3)),
         ("overlap of the student's crop with the teacher's (1 = same columns)",
          cell("teacher_crop", "test_crop_overlap", "c", digits=3)),
         ("s12: the student's most likely window = the teacher's (% of test frames)",
