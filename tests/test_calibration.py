@@ -70,8 +70,10 @@ def test_sim_override_refuses_unknown_keys_and_bad_values() -> None:
         sim_override(SimConfig(), "lookahead=2")
     with pytest.raises(ConfigError, match="not a number"):
         sim_override(SimConfig(), "lag_s=fast")
-    with pytest.raises(ConfigError, match=">= 0"):
-        sim_override(SimConfig(), "lag_s=-1")
+    with pytest.raises(ConfigError, match="> 0"):
+        sim_override(SimConfig(), "lag_s=0")
+    with pytest.raises(ConfigError, match="leg_lo 8 > leg_hi 7"):
+        sim_override(SimConfig(), "leg_lo=8")
 
 
 def test_steering_labels_are_the_labels_of_the_simulated_dataset(tmp_path) -> None:
@@ -133,5 +135,15 @@ def test_fitness_rows_judge_each_band() -> None:
 def test_schedule_row_compares_the_change_with_the_seed_spread() -> None:
     idx = _index([0.05] * 3, [0.04] * 3, [0.020, 0.022, 0.024], [0.03] * 3)
     row = {r.id: r for r in fitness.fitness_rows(idx, _DS())}["schedule_x2_lidar_only"]
-    assert row.high == pytest.approx(0.002) and row.measured == pytest.approx(abs(0.0202 - 0.022))
-    assert row.ok == "yes" and not math.isnan(row.measured)
+    # seed 0 with twice the epochs against seed 0 (not against the mean of the seeds)
+    assert row.high == pytest.approx(0.002) and row.measured == pytest.approx(0.0202 - 0.020)
+    assert row.ok == "yes" and row.n_seeds == 1 and not math.isnan(row.measured)
+
+
+def test_ratios_use_the_seeds_both_networks_have_and_a_missing_case_is_missing() -> None:
+    idx = _index([0.05, 0.07], [0.04, 0.04], [0.02, 0.02], [0.03, 0.03])
+    del idx.runs[("three_cameras", 1)]
+    rows = {r.id: r for r in fitness.fitness_rows(idx, _DS())}
+    assert rows["single_over_three"].measured == pytest.approx(0.05 / 0.04) and rows["single_over_three"].n_seeds == 1
+    del idx.runs[("baseline_clean", 0)].data.metrics["test_mse_case3"]
+    assert math.isnan({r.id: r for r in fitness.fitness_rows(idx, _DS())}["clean_baseline_worst_over_clean"].measured)

@@ -54,3 +54,13 @@ def test_one_seed_resolves_nothing() -> None:
     idx = _index([0.026], [0.026], [0.020], [0.031], [1.0])
     got = {c.id: c for c in claims.build_claims(idx)}
     assert all(c.verdict == "not resolved" for cid, c in got.items() if cid != "mmen_flops_fewer")
+
+
+def test_a_combined_claim_shows_its_weakest_part() -> None:
+    # SD clearly worse than NG and BL in case 2, but only barely (not resolved) against MMEN
+    idx = _index([0.030, 0.040, 0.036], [0.026, 0.027, 0.025], [0.020, 0.021, 0.019], [0.017, 0.021, 0.019],
+                 [1.0, 1.0, 1.0])
+    sd = {c.id: c for c in claims.build_claims(idx)}["sensor_dropout_worst_case2"]
+    assert sd.verdict == "not resolved"
+    mm = [0.030, 0.040, 0.036]
+    assert sd.measured == pytest.approx(sum(2 * a - b for a, b in zip([0.017, 0.021, 0.019], mm, strict=True)) / 3)

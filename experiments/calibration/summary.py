@@ -43,7 +43,7 @@ def main(root: str) -> None:
             if r is None or not r["measured"]:
                 cells.append("-")
                 continue
-            cells.append(f"{float(r['measured']):.3g}" + ("" if r["ok"] == "yes" else " (out)"))
+            cells.append(f"{float(r['measured']):.3g}" + (" (out)" if r["ok"] == "no" else ""))
         seeds = next((rows[p]["n_seeds"] for p in SHOWN[:2] if p in rows and rows[p]["n_seeds"] != "0"), "?")
         print(f"| {probe} | {changes(probe)} | {seeds} | " + " | ".join(cells) + " |")
 

@@ -36,9 +36,14 @@ def sim_override(sim: SimConfig, item: str) -> SimConfig:
         number = float(value)
     except ValueError:
         raise ConfigError(f"--sim {item!r}: {value!r} is not a number") from None
-    if not math.isfinite(number) or (number < 0 and key != "steer_trim"):
-        raise ConfigError(f"--sim {item!r}: expected a finite number" + ("" if key == "steer_trim" else " >= 0"))
-    return dataclasses.replace(sim, **{key: number})
+    if not math.isfinite(number) or (number < 0 and key != "steer_trim") or (number == 0 and key == "lag_s"):
+        want = {"steer_trim": "", "lag_s": " > 0"}.get(key, " >= 0")
+        raise ConfigError(f"--sim {item!r}: expected a finite number{want}")
+    out = dataclasses.replace(sim, **{key: number})
+    for lo, hi in (("width_lo", "width_hi"), ("leg_lo", "leg_hi")):
+        if getattr(out, lo) > getattr(out, hi):
+            raise ConfigError(f"--sim {item!r}: {lo} {getattr(out, lo):g} > {hi} {getattr(out, hi):g}")
+    return out
 
 
 def _steering(args: argparse.Namespace) -> int:

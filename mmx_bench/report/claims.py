@@ -60,12 +60,18 @@ def _signed(x: float) -> str:
     return "n/a" if math.isnan(x) else f"{x:+.4f}"
 
 
-def _all_of(cid: str, text: str, paper: str, parts: list[Claim]) -> Claim:
-    """A claim made of several pairwise ones: holds if all hold, contradicted if any is."""
+def _all_of(cid: str, text: str, paper: str, parts: list[Claim], sign: int) -> Claim:
+    """A claim made of several pairwise ones: holds if all hold, contradicted if any is. Its numbers
+    are those of the weakest part: the interval reaching furthest against the claimed ``sign``."""
     vs = [c.verdict for c in parts]
     v = verdicts.CONTRADICTED if verdicts.CONTRADICTED in vs else (
         verdicts.HOLDS if vs and all(x == verdicts.HOLDS for x in vs) else verdicts.NOT_RESOLVED)
-    worst = max(parts, key=lambda c: c.high if not math.isnan(c.high) else -math.inf) if parts else None
+
+    def against(c: Claim) -> float:
+        edge = c.high if sign < 0 else -c.low
+        return edge if not math.isnan(edge) else (c.measured if sign < 0 else -c.measured)
+
+    worst = max(parts, key=lambda c: against(c) if not math.isnan(against(c)) else -math.inf) if parts else None
     return Claim(cid, text, paper, worst.measured if worst else math.nan, worst.low if worst else math.nan,
                  worst.high if worst else math.nan, v, "; ".join(c.detail for c in parts))
 
@@ -92,14 +98,14 @@ def build_claims(idx: RunIndex) -> list[Claim]:
     parts = [_pair_claim(f"netgated_best_avg_vs_{n}", "", "", per_seed(idx, "netgated", "test_mse_avg"),
                          per_seed(idx, n, "test_mse_avg"), -1, f"NG vs {LABEL[n]}") for n in others]
     out.append(_all_of("netgated_best_avg", "NetGated has the lowest average test MSE",
-                       " / ".join(f"{LABEL[n]} {PAPER_AVG[n]}" for n in PAPER_AVG), parts))
+                       " / ".join(f"{LABEL[n]} {PAPER_AVG[n]}" for n in PAPER_AVG), parts, -1))
     # Table II case 2: Sensor Dropout is worst with the LiDAR off.
     others = [n for n in PAPER_CASE2 if n != "sensor_dropout"]
     parts = [_pair_claim(f"sensor_dropout_worst_case2_vs_{n}", "", "",
                          per_seed(idx, "sensor_dropout", "test_mse_case2"), per_seed(idx, n, "test_mse_case2"), +1,
                          f"SD vs {LABEL[n]}") for n in others]
     out.append(_all_of("sensor_dropout_worst_case2", "Sensor Dropout has the highest test MSE with the LiDAR off "
-                       "(case 2)", " / ".join(f"{LABEL[n]} {PAPER_CASE2[n]}" for n in PAPER_CASE2), parts))
+                       "(case 2)", " / ".join(f"{LABEL[n]} {PAPER_CASE2[n]}" for n in PAPER_CASE2), parts, +1))
     out.append(_flops_claim(idx))
     # Section IV-D and Fig. 8.
     out.append(_pair_claim("mmen_e2e_worse", "End-to-end training of MMEN works worse than the multi-step "

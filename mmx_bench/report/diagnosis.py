@@ -43,7 +43,7 @@ def diagnosis_table(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str
     md.append(markdown_table(("LiDAR input", "test MSE"), t, "lr"))
     md.append("\nPer steering bin (test MSE of each window on the frames of that bin):\n\n")
     md.append(markdown_table(("window", *(b.label for b in STEER_BINS)),
-                             [(name, *(cell("windows", f"test_mse_window_{name}_bin{k}", "a_bin", k, 3)
+                             [(name, *(cell("windows", f"test_mse_window_{name}_bin{k}", "a_bin", 0, 3)
                                        for k in range(len(STEER_BINS)))) for name in WINDOW_NAMES],
                              "l" + "r" * len(STEER_BINS)))
 

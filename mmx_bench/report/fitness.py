@@ -19,6 +19,7 @@ import numpy as np
 from mmx_bench.data.bins import PAPER_BIN_PERCENT, STEER_BINS, bin_counts
 from mmx_bench.data.format import Dataset
 from mmx_bench.io import atomic_write_text, markdown_table
+from mmx_bench.report import verdicts
 from mmx_bench.report.tables import IncompleteTable, RunIndex, csv_text, provenance, stat
 from mmx_bench.sensors import FAILURE_CASES
 
@@ -52,14 +53,18 @@ class Row:
         return "yes" if self.low <= self.measured <= self.high else "no"
 
 
-def _mean(idx: RunIndex, key: str, metric: str) -> tuple[float, int]:
-    s = stat(idx.values(key, metric))
-    return s.mean, s.n
+def _per_seed(idx: RunIndex, key: str, metric: str) -> dict[int, float]:
+    return {s: float(idx.runs[(key, s)].data.metrics[metric]) for s in idx.seeds(key)
+            if metric in idx.runs[(key, s)].data.metrics}
 
 
 def _ratio(idx: RunIndex, a: str, b: str) -> tuple[float, int]:
-    (ma, na), (mb, nb) = _mean(idx, *REFERENCES[a]), _mean(idx, *REFERENCES[b])
-    return ma / mb if na and nb else math.nan, min(na, nb)
+    """Mean test MSE of ``a`` over that of ``b``, on the seeds both have."""
+    pa, pb = _per_seed(idx, *REFERENCES[a]), _per_seed(idx, *REFERENCES[b])
+    seeds = sorted(set(pa) & set(pb))
+    if not seeds:
+        return math.nan, 0
+    return float(np.mean([pa[s] for s in seeds]) / np.mean([pb[s] for s in seeds])), len(seeds)
 
 
 def histogram_tv(ds: Dataset, split: str = "train") -> float:
@@ -85,8 +90,9 @@ def fitness_rows(idx: RunIndex, ds: Dataset) -> list[Row]:
     rows.append(Row("histogram_tv", "steering histogram vs the paper's 7 bins (total variation, train)", nan, 0.0,
                     0.15, histogram_tv(ds), 0, "paper: " + " / ".join(f"{p:g}" for p in PAPER_BIN_PERCENT) + " %"))
     clean = idx.values("baseline_clean", "test_mse_case0")
-    worst = [max(idx.runs[("baseline_clean", s)].data.metrics.get(f"test_mse_case{c}", nan)
-                 for c in FAILURE_CASES) for s in idx.seeds("baseline_clean")]
+    # a seed's worst case, NaN if any case is missing (max() would skip a NaN after the first)
+    worst = [float(np.max([idx.runs[("baseline_clean", s)].data.metrics.get(f"test_mse_case{c}", nan)
+                           for c in FAILURE_CASES])) for s in idx.seeds("baseline_clean")]
     ratio = float(np.mean(worst) / np.mean(clean)) if clean and worst else nan
     rows.append(Row("clean_baseline_worst_over_clean", "clean-trained baseline: worst failure case / clean test MSE",
                     nan, 1.3, inf, ratio, len(clean), "the failures must matter"))
@@ -94,12 +100,13 @@ def fitness_rows(idx: RunIndex, ds: Dataset) -> list[Row]:
     rows.append(Row("fewest_frames_per_bin", "fewest frames in a steering bin (train, val, test)", nan, 1, inf,
                     float(least), 0, f"all {len(STEER_BINS)} bins populated in every split"))
     for name, (key, metric) in REFERENCES.items():
-        base, longer = idx.values(key, metric), idx.values(f"{key}_2x", metric)
-        spread = stat(base).std
-        diff = abs(float(np.mean(longer)) - float(np.mean(base))) if base and longer else nan
+        # the longer schedule against the same seed's regular one; the band is the regular one's seed std
+        d = verdicts.paired(_per_seed(idx, f"{key}_2x", metric), _per_seed(idx, key, metric)).diff
+        spread = stat(idx.values(key, metric)).std
         rows.append(Row(f"schedule_x{SCHEDULE_FACTOR}_{name}",
-                        f"change of {name}'s test MSE with {SCHEDULE_FACTOR}x the epochs", nan, 0.0, spread, diff,
-                        len(base), "band: its seed std" if not math.isnan(spread) else "needs >= 2 seeds for a spread"))
+                        f"change of {name}'s test MSE with {SCHEDULE_FACTOR}x the epochs (same seeds)", nan, 0.0,
+                        spread, abs(d.mean) if d.n else nan, d.n,
+                        "band: its std over seeds" if not math.isnan(spread) else "needs >= 2 seeds for a spread"))
     return rows
 
 

@@ -120,7 +120,9 @@ def drive(w: World, n_frames: int, rng: np.random.Generator, habits: SimConfig |
             times.append(t_clock)
             t_clock += DT
             # --- perturbations (recovery data): the truck swerves, the label corrects ----
-            swerve = rng.uniform()  # drawn whether or not swerves are on: the rest of the drive stays the same
+            # drawn whether or not swerves are on; a swerve that fires draws three more values, and the hand
+            # noise is drawn only on analog frames, so other settings still shift the later draws
+            swerve = rng.uniform()
             if perturb_left <= 0 and habits.swerve_every_s > 0 and swerve < DT / habits.swerve_every_s:
                 perturb, perturb_left = rng.choice([-1.0, 1.0]) * rng.uniform(0.4, 0.9), rng.uniform(0.6, 1.4)
             off = (rx - ref_xy[idx][0]) * -math.sin(head[idx]) + (ry - ref_xy[idx][1]) * math.cos(head[idx])
