@@ -91,7 +91,7 @@ class TrainConfig:
 
 @dataclass
 class StageConfig:
-    """One training stage (DESIGN.md section 5). A stage file sets only what differs.
+    """One training stage (docs/design.md section 5). A stage file sets only what differs.
 
     ``init`` maps a module prefix of this stage's network to ``"stage:prefix"`` of an
     earlier stage's checkpoint (an empty prefix means the whole module); ``frozen`` lists
@@ -112,7 +112,7 @@ class StageConfig:
     kd_weight: float = 0.9
     sd_lambda: float = 0.0  # Sensor Dropout's auxiliary loss weight
     epochs: int | None = None  # None: the profile's
-    schedule_factor: int = 1  # train this many times the epochs (the sufficiency check of DESIGN.md section 8)
+    schedule_factor: int = 1  # train this many times the epochs (the sufficiency check of docs/design.md section 8)
     samples_per_bin: int | None = None  # None: the profile's
     precision: str | None = None  # None: the profile's (a precision ablation sets it)
     channels_last: bool | None = None  # None: the profile's

@@ -1,6 +1,6 @@
 """Sensor geometry, the paper's failure cases, and the LiDAR windows and crop.
 
-Everything here follows ../shared/DESIGN.md sections 1-3. This is the one place
+Everything here follows docs/design.md sections 1-3. This is the one place
 that knows which inputs a failure case disables: training, evaluation and the
 teacher caches all call :func:`apply_failure`.
 """
@@ -13,7 +13,7 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
-# --- geometry (DESIGN.md section 1) -------------------------------------------------
+# --- geometry (docs/design.md section 1) --------------------------------------------
 N_CAMS = 3
 CAM_NAMES = ("left", "center", "right")
 CAM_YAW_DEG = (60.0, 0.0, -60.0)  # azimuth positive to the left, as in ROS
@@ -29,12 +29,12 @@ LIDAR = 3
 CAMS_SHAPE = (N_CAMS, 3, CAM_H, CAM_W)
 LIDAR_SHAPE = (2, LIDAR_RINGS, LIDAR_COLS)
 
-# --- LiDAR windows (DESIGN.md section 3) --------------------------------------------
+# --- LiDAR windows (docs/design.md section 3) ---------------------------------------
 WINDOW = 150  # 60 degrees of the 180-degree scan
 WINDOW_STARTS = (0, 75, 150, 225, 300)
 WINDOW_R = (-1.0, -0.5, 0.0, 0.5, 1.0)  # g_L value of each window, -1 = leftmost
 
-# --- failure cases (DESIGN.md section 2) --------------------------------------------
+# --- failure cases (docs/design.md section 2) ---------------------------------------
 CASES = {
     0: "clean",
     1: "LiDAR on, one of {none, left, center, right} camera off",
@@ -131,7 +131,7 @@ def train_draws(
     return cases_t[torch.from_numpy(pick)], torch.from_numpy(cam)
 
 
-# --- LiDAR crop of G^L (DESIGN.md section 3) ------------------------------------------
+# --- LiDAR crop of G^L (docs/design.md section 3) -------------------------------------
 def crop_start(g_l: torch.Tensor) -> torch.Tensor:
     """First column of the 150-column crop for g_L in [-1, 1]: round(150 (g_L + 1))."""
     return torch.round(WINDOW * (g_l.detach() + 1.0)).clamp_(0, LIDAR_COLS - WINDOW).long()

@@ -2,7 +2,7 @@
 
 The tracking URI is always passed explicitly (MLflow 3 refuses the old ``./mlruns``
 file store that some integrations fall back to): ``MLFLOW_TRACKING_URI`` if set, else
-``sqlite:///<repo>/mlflow.db``. Tags follow DESIGN.md section 6.
+``sqlite:///<repo>/mlflow.db``. Tags follow docs/design.md section 6.
 """
 
 from __future__ import annotations
@@ -71,7 +71,7 @@ def git_commit() -> str:
 
 def run_tags(kind: str, stage: str, network: str, profile: str = "-", seed: int | str = "-",
              dataset: str = "-") -> dict[str, str]:
-    """The tags every run carries (DESIGN.md section 6)."""
+    """The tags every run carries (docs/design.md section 6)."""
     return {
         "mmx.kind": kind,
         "mmx.stage": stage,

@@ -1,4 +1,4 @@
-"""The simulator's calibration knobs (config.SimConfig) and the fitness report of DESIGN section 8."""
+"""The simulator's calibration knobs (config.SimConfig) and the fitness report of docs/design.md section 8."""
 
 from __future__ import annotations
 

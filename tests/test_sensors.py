@@ -1,4 +1,4 @@
-"""Failure cases, deterministic draws and the LiDAR crop (DESIGN.md sections 2-3)."""
+"""Failure cases, deterministic draws and the LiDAR crop (docs/design.md sections 2-3)."""
 
 import pytest
 import torch

@@ -1,4 +1,4 @@
-"""The paper's seven steering bins (DESIGN.md section 5), with no heavy imports.
+"""The paper's seven steering bins (docs/design.md section 5), with no heavy imports.
 
 The balanced sampler, the importers' reports and ``mmx-bench data show`` all bin with these.
 """
@@ -16,7 +16,7 @@ class SteerBin(NamedTuple):
     hi: float
 
 
-# DESIGN.md section 5: the paper's 7 categories; the exactly-zero bin is |y| < 1e-6
+# docs/design.md section 5: the paper's 7 categories; the exactly-zero bin is |y| < 1e-6
 STEER_BINS = (
     SteerBin("[-1, -0.67)", -1.0, -0.67),
     SteerBin("[-0.67, -0.33)", -0.67, -0.33),

@@ -1,4 +1,4 @@
-"""The suite's on-disk dataset format (DESIGN.md sections 1 and 8).
+"""The suite's on-disk dataset format (docs/design.md sections 1 and 8).
 
 A dataset is a folder::
 

@@ -1,6 +1,6 @@
 """What every network shares: the raw-batch interface, input checks, the head, the registry.
 
-Every network takes the raw batch of DESIGN.md section 1, ``cams uint8 [B, 3, 3, 120, 192]``
+Every network takes the raw batch of docs/design.md section 1, ``cams uint8 [B, 3, 3, 120, 192]``
 and ``lidar float [B, 2, 16, 450]``, and normalises inside, so failure masks (zeros in the
 raw input) mean the same to every network. ``forward`` returns the steering ``[B]``;
 ``forward_aux`` also returns what the figures and gate metrics need (gate outputs, routes).
@@ -93,7 +93,7 @@ class FlopRow:
 class NetworkSpec:
     id: str
     cls: Callable[..., SteeringNet]
-    stage: str  # the training stage that produces it (DESIGN.md section 5), or end_to_end
+    stage: str  # the training stage that produces it (docs/design.md section 5), or end_to_end
     multimodal: bool  # evaluated under failure cases 1-5 (else only case 0)
     rows: tuple[FlopRow, ...]
     summary: str

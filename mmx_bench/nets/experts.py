@@ -24,7 +24,7 @@ class LidarWindowExperts(SteeringNet):
     """Stage 1.1: five LiDAR experts on overlapping 60-degree windows, soft gate, head.
 
     The experts' features, scaled by the gate, are summed into the head (the mixture of
-    equation 4, DESIGN.md section 4), so the experts compete for the head.
+    equation 4, docs/design.md section 4), so the experts compete for the head.
     """
 
     FUSION = "sum"

@@ -77,7 +77,7 @@ LIDAR_GATE = ExtractorSpec(
 
 # Camera Expert. "The conv1,2,4,5,6 layers are followed by a 2x2 maxpooling with a
 # stride of 2. A 3x3 maxpooling with a stride of 2 follows the conv3 layer." That pool
-# needs padding 1 to give conv4's 8 x 12 (DESIGN.md section 4).
+# needs padding 1 to give conv4's 8 x 12 (docs/design.md section 4).
 CAMERA_EXPERT = ExtractorSpec(
     "Camera Expert",
     (3, 120, 192),

@@ -59,7 +59,7 @@ class Baseline(SteeringNet):
 class NetGated(SteeringNet):
     """Patel et al. 2017: a gate MLP (2048 -> 64 -> 4, softmax) weights the four embeddings.
 
-    The weighted embeddings are concatenated into the head (DESIGN.md section 4); subclasses
+    The weighted embeddings are concatenated into the head (docs/design.md section 4); subclasses
     that fuse as a mixture set ``FUSION = "sum"``.
     """
 

@@ -27,7 +27,7 @@ class GateMLP(nn.Module):
 
 
 def window_gate_value(logits: torch.Tensor) -> torch.Tensor:
-    """g_L = sum_i softmax(o)_i r_i over the five LiDAR windows, in [-1, 1] (DESIGN.md section 3)."""
+    """g_L = sum_i softmax(o)_i r_i over the five LiDAR windows, in [-1, 1] (docs/design.md section 3)."""
     r = torch.tensor(WINDOW_R, dtype=torch.float32, device=logits.device)
     return (logits.softmax(-1) * r).sum(-1)
 
@@ -35,7 +35,7 @@ def window_gate_value(logits: torch.Tensor) -> torch.Tensor:
 class LidarGate(nn.Module):
     """G^L: the appendix's LiDAR gating extractor and an FC layer to 5 window logits.
 
-    g_L = sum_i softmax(o)_i r_i with r = [-1, -0.5, 0, 0.5, 1] (DESIGN.md section 3), so the
+    g_L = sum_i softmax(o)_i r_i with r = [-1, -0.5, 0, 0.5, 1] (docs/design.md section 3), so the
     distillation of step 1.2 matches a 5-way distribution and g_L lies in [-1, 1].
     """
 
@@ -52,7 +52,7 @@ class LidarGate(nn.Module):
 class MainGate(nn.Module):
     """G^M: three camera gate extractors, its own LiDAR gate extractor, one FC to 4 logits.
 
-    Its LiDAR extractor is a separate instance from G^L's (DESIGN.md section 4).
+    Its LiDAR extractor is a separate instance from G^L's (docs/design.md section 4).
     """
 
     def __init__(self) -> None:

@@ -1,4 +1,4 @@
-"""Is the dataset fit for the paper's comparison? DESIGN.md section 8's bands, measured.
+"""Is the dataset fit for the paper's comparison? docs/design.md section 8's bands, measured.
 
 Only the reference networks may calibrate the simulator: ``lidar_only``, ``single_camera``,
 ``three_cameras`` (the matrix), the fixed-window LiDAR experts (diagnosis stage
@@ -134,7 +134,7 @@ def fitness_table(idx: RunIndex, ds: Dataset, out: Path, profile_tag: str) -> li
                    f" **Not judged** (its band is a seed spread: run SEEDS=\"0 1 2\"): {'; '.join(unjudged)}."
                    if unjudged else ""))
     md = ("# Fitness of the data for the comparison (`make fitness`)\n\n" + provenance(idx, profile_tag, ds.fingerprint)
-          + "\nDESIGN section 8: the reference networks only (never MMEN, BL, NG or SD), trained with the "
+          + "\ndocs/design.md section 8: the reference networks only (never MMEN, BL, NG or SD), trained with the "
             "profile's schedule; ratios of the mean test MSE over seeds. The histogram and the bins come from "
             "the dataset.\n\n" + verdict + "\n\n"
           + markdown_table(("property", "paper", "band", "measured", "ok", "seeds", "note"),

@@ -1,4 +1,4 @@
-"""Tables I-III, built only from MLflow queries (DESIGN.md sections 6-7).
+"""Tables I-III, built only from MLflow queries (docs/design.md sections 6-7).
 
 A cell takes the FINISHED ``train`` runs of the same profile and dataset fingerprint, the
 latest per (network, seed). A cell with no such run is reported missing, never filled:

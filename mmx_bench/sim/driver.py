@@ -13,7 +13,7 @@ Recovery: every episode starts off-centre and mis-aligned, and now and then the
 truck is perturbed (it executes the expert's command plus a swerve) while the label
 stays the expert's corrective command, so the data teach how to return to the centre.
 
-Steering sign (DESIGN.md section 1): +1 = maximal right. Yaw is counter-clockwise.
+Steering sign (docs/design.md section 1): +1 = maximal right. Yaw is counter-clockwise.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Quick fits that check a dataset is fit for the comparison (DESIGN.md section 8).
+"""Quick fits that check a dataset is fit for the comparison (docs/design.md section 8).
 
     python -m mmx_bench.sim.quickfit DATA_DIR [--nets lidar_only single_camera] [--seconds 150]
 

@@ -12,7 +12,7 @@ wall lighting) is cheap; per-pixel work is a handful of float32 array ops, write
 in place, and one texture gather per sensor. Selections are ``np.copyto(where=)``
 (coherent masks, no temporaries) rather than chains of ``np.where``.
 
-Geometry follows DESIGN.md section 1 (constants from :mod:`mmx_bench.sensors`):
+Geometry follows docs/design.md section 1 (constants from :mod:`mmx_bench.sensors`):
 cameras left/center/right yawed +60/0/-60 deg, 60 deg FOV, 120 x 192; LiDAR rows
 +15 deg (row 0) to -15 deg, 450 columns from azimuth +90 deg (column 0, left) to
 -90 deg, 0 = no return.

@@ -1,6 +1,6 @@
 """The LightningModule that trains every stage, apart from the plain networks it trains.
 
-One module, three objectives (DESIGN.md section 5):
+One module, three objectives (docs/design.md section 5):
 
 - ``regress``: steering MSE, plus the sparsity / negative-entropy terms for gated networks
   (s11, s21) and Sensor Dropout's subset dropout with its auxiliary loss;

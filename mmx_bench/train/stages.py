@@ -51,7 +51,7 @@ class StageError(RuntimeError):
 
 # --- where things live -----------------------------------------------------------------
 def profile_tag(profile: str, data_dir: Path | None) -> str:
-    """``<profile>``, or ``<profile>-<folder>`` when training on a user's dataset (DESIGN.md section 7)."""
+    """``<profile>``, or ``<profile>-<folder>`` when training on a user's dataset (docs/design.md section 7)."""
     return profile if data_dir is None else f"{profile}-{Path(data_dir).resolve().name}"
 
 
@@ -228,7 +228,7 @@ def network_outputs(net: nn.Module, rt: Runtime = Runtime()):
 def evaluate_stage(
     stage: str, cfg: StageConfig, net: nn.Module, dm, fingerprint: str, out_dir: Path, rt: Runtime, teachers: dict,
 ) -> tuple[dict[str, float], list[Path]]:
-    """Test metrics of DESIGN.md section 6 and the per-sample predictions artifact."""
+    """Test metrics of docs/design.md section 6 and the per-sample predictions artifact."""
     fn = network_outputs(net, rt)
     metrics: dict[str, float] = {}
     tables = []

@@ -1,4 +1,4 @@
-"""Importers: a user's own recordings -> the suite's dataset format (DESIGN.md section 8).
+"""Importers: a user's own recordings -> the suite's dataset format (docs/design.md section 8).
 
 ``mmx-bench data import-bag`` (ROS1/ROS2 bags, via ``rosbags``) and
 ``mmx-bench data import-pcap`` (raw VLP-16 captures, via ``velodyne-decoder``), both

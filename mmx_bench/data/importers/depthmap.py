@@ -1,4 +1,4 @@
-"""A point cloud -> the paper's 16 x 450 front-180-degree depth map (DESIGN.md section 1).
+"""A point cloud -> the paper's 16 x 450 front-180-degree depth map (docs/design.md section 1).
 
 Conventions (the simulator's, so imported and simulated datasets mean the same):
 x forward, y left, z up (ROS); azimuth = atan2(y, x), positive to the left.

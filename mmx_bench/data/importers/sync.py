@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-RATE_HZ = 5.0  # the paper's 5 examples per second (DESIGN.md section 1)
+RATE_HZ = 5.0  # the paper's 5 examples per second (docs/design.md section 1)
 
 
 @dataclass
