@@ -43,3 +43,10 @@ def bin_counts(steer: np.ndarray) -> np.ndarray:
 
 # The paper's histogram of its training data over these bins (section IV-B), in percent.
 PAPER_BIN_PERCENT = (16.7, 4.8, 22.2, 34.5, 3.5, 6.7, 11.7)
+
+
+def distance_from_paper(steer: np.ndarray) -> float:
+    """Total variation between the steering histogram of ``steer`` and the paper's (0 = the same, 1 = disjoint)."""
+    counts = bin_counts(np.asarray(steer))
+    paper = np.asarray(PAPER_BIN_PERCENT) / sum(PAPER_BIN_PERCENT)
+    return float(0.5 * np.abs(counts / max(counts.sum(), 1) - paper).sum())

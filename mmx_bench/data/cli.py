@@ -18,8 +18,7 @@ def _simulate(args: argparse.Namespace) -> int:
     for key in ("train", "val", "test", "seed", "maps_train", "maps_val", "maps_test"):
         if getattr(args, key) is not None:
             setattr(cfg, key, getattr(args, key))
-    for item in args.sim or []:
-        cfg.sim = sim_override(cfg.sim, item)
+    cfg.sim = sim_overrides(cfg.sim, args.sim)
     out = Path(args.out) if args.out else data_root() / (args.profile or "custom")
     path = simulate_dataset(out, cfg, workers=args.workers, progress=not args.quiet, overwrite=args.overwrite)
     print(path)
@@ -46,20 +45,24 @@ def sim_override(sim: SimConfig, item: str) -> SimConfig:
     return out
 
 
+def sim_overrides(sim: SimConfig, items: list[str] | None) -> SimConfig:
+    """``sim`` with every ``--sim KEY=VALUE`` of ``items`` applied in order."""
+    for item in items or []:
+        sim = sim_override(sim, item)
+    return sim
+
+
 def _steering(args: argparse.Namespace) -> int:
     """The expert's steering histogram for a profile's maps, driven without rendering (seconds)."""
-    import numpy as np
-
-    from mmx_bench.data.bins import PAPER_BIN_PERCENT, STEER_BINS, bin_counts
+    from mmx_bench.data.bins import STEER_BINS, bin_counts, distance_from_paper
     from mmx_bench.sim.generate import steering_labels
 
     cfg = load_profile(args.profile).data
-    for item in args.sim or []:
-        cfg.sim = sim_override(cfg.sim, item)
-    paper = np.asarray(PAPER_BIN_PERCENT) / sum(PAPER_BIN_PERCENT)
-    share = bin_counts(steering_labels(cfg, args.split)) / getattr(cfg, args.split)
+    cfg.sim = sim_overrides(cfg.sim, args.sim)
+    steer = steering_labels(cfg, args.split)
+    share = bin_counts(steer) / max(len(steer), 1)
     print(" | ".join(f"{b.label} {100 * f:.1f}%" for b, f in zip(STEER_BINS, share, strict=True))
-          + f" | total variation vs the paper {0.5 * np.abs(share - paper).sum():.3f}")
+          + f" | total variation vs the paper {distance_from_paper(steer):.3f}")
     return 0
 
 

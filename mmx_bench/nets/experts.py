@@ -14,7 +14,7 @@ from torch import nn
 
 from mmx_bench.nets.base import FlopRow, Head, SteeringNet, check_inputs, register_network
 from mmx_bench.nets.extractors import CAMERA_EXPERT, LIDAR_EXPERT, Extractor
-from mmx_bench.nets.fusion import FEAT, N_SENSORS, NetGated, gated_fusion
+from mmx_bench.nets.fusion import FEAT, N_SENSORS, NetGated, fused_dim, gated_fusion
 from mmx_bench.nets.gates import GateMLP, LidarGate, MainGate
 from mmx_bench.sensors import LIDAR, N_CAMS, WINDOW, WINDOW_STARTS, crop_lidar
 
@@ -33,7 +33,7 @@ class LidarWindowExperts(SteeringNet):
         super().__init__()
         self.experts = nn.ModuleList(Extractor(LIDAR_EXPERT) for _ in WINDOW_STARTS)
         self.gate = GateMLP(len(WINDOW_STARTS) * FEAT, len(WINDOW_STARTS))
-        self.head = Head(len(WINDOW_STARTS) * FEAT if self.FUSION == "concat" else FEAT)
+        self.head = Head(fused_dim(len(WINDOW_STARTS), self.FUSION))
 
     def forward_aux(self, cams: torch.Tensor, lidar: torch.Tensor) -> dict[str, torch.Tensor]:
         check_inputs(cams, lidar)

@@ -29,6 +29,11 @@ def gated_fusion(f: torch.Tensor, g: torch.Tensor, how: str) -> torch.Tensor:
     raise ValueError(f"fusion {how!r}: expected 'sum' or 'concat'")
 
 
+def fused_dim(k: int, how: str) -> int:
+    """Width of :func:`gated_fusion`'s output for ``k`` features of ``FEAT`` values."""
+    return k * FEAT if how == "concat" else FEAT
+
+
 class FourSensorFeatures(nn.Module):
     """The four 512-d sensor features, ``[B, 4, 512]`` in the gates' order (left, center, right, LiDAR)."""
 
@@ -69,7 +74,7 @@ class NetGated(SteeringNet):
         super().__init__()
         self.features = FourSensorFeatures()
         self.gate = GateMLP(N_SENSORS * FEAT, N_SENSORS)
-        self.head = Head(N_SENSORS * FEAT if self.FUSION == "concat" else FEAT)
+        self.head = Head(fused_dim(N_SENSORS, self.FUSION))
 
     def forward_aux(self, cams: torch.Tensor, lidar: torch.Tensor) -> dict[str, torch.Tensor]:
         check_inputs(cams, lidar)

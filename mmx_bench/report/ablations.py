@@ -215,8 +215,7 @@ def claims(idx: RunIndex, s11: dict[str, Cell], s21: dict[str, Cell]) -> str:
         seeds = set.intersection(*(set(p) for p in per))
         return {s: float(np.mean([p[s] for p in per])) for s in seeds}
 
-    e2e = {s: idx.runs[("mmen_e2e", s)].data.metrics["test_mse_avg"] for s in idx.seeds("mmen_e2e")}
-    steps = {s: idx.runs[("mmen", s)].data.metrics["test_mse_avg"] for s in idx.seeds("mmen")}
+    e2e, steps = idx.by_seed("mmen_e2e", "test_mse_avg"), idx.by_seed("mmen", "test_mse_avg")
     lines = [
         judge("End-to-end training does not work well (Fig. 8a): test MSE over cases 1-5, end to end vs multi-step",
               e2e, steps, +1),

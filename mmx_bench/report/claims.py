@@ -42,11 +42,6 @@ class Claim:
     detail: str  # the numbers behind the verdict, in words
 
 
-def per_seed(idx: RunIndex, network: str, metric: str) -> dict[int, float]:
-    return {s: float(idx.runs[(network, s)].data.metrics[metric]) for s in idx.seeds(network)
-            if metric in idx.runs[(network, s)].data.metrics}
-
-
 def _pair_claim(cid: str, text: str, paper: str, a: dict[int, float], b: dict[int, float], sign: int,
                 what: str) -> Claim:
     p = verdicts.paired(a, b)
@@ -79,12 +74,12 @@ def _all_of(cid: str, text: str, paper: str, parts: list[Claim], sign: int) -> C
 def build_claims(idx: RunIndex) -> list[Claim]:
     out = []
     # Table I case 1 / section IV-C: with LiDAR on, the gate picks LiDAR.
-    s = stat(list(per_seed(idx, "main_gate", "select_case1_lidar").values()))
+    s = stat(list(idx.by_seed("main_gate", "select_case1_lidar").values()))
     out.append(Claim("main_gate_picks_lidar_case1", "The main gate picks LiDAR whenever it is on (case 1)",
                      "always (Table I case 1: 100%)", s.mean, s.lo, s.hi, verdicts.at_least(s, ALWAYS),
                      f"share of case-1 test frames routed to LiDAR {s.cell(3)} (claim: >= {ALWAYS:.0%})"))
     # Table II: MMEN's average equals BL's.
-    mm, bl = per_seed(idx, "mmen", "test_mse_avg"), per_seed(idx, "baseline", "test_mse_avg")
+    mm, bl = idx.by_seed("mmen", "test_mse_avg"), idx.by_seed("baseline", "test_mse_avg")
     p = verdicts.paired(mm, bl)
     margin = EQUIVALENCE_MARGIN * p.b.mean if p.seeds else math.nan
     v = verdicts.equivalent(p, margin) if p.seeds else verdicts.NOT_RESOLVED
@@ -95,22 +90,22 @@ def build_claims(idx: RunIndex) -> list[Claim]:
                      f"+-{margin:.4f}{way}"))
     # Table II: NetGated is best on average.
     others = [n for n in PAPER_AVG if n != "netgated"]
-    parts = [_pair_claim(f"netgated_best_avg_vs_{n}", "", "", per_seed(idx, "netgated", "test_mse_avg"),
-                         per_seed(idx, n, "test_mse_avg"), -1, f"NG vs {LABEL[n]}") for n in others]
+    parts = [_pair_claim(f"netgated_best_avg_vs_{n}", "", "", idx.by_seed("netgated", "test_mse_avg"),
+                         idx.by_seed(n, "test_mse_avg"), -1, f"NG vs {LABEL[n]}") for n in others]
     out.append(_all_of("netgated_best_avg", "NetGated has the lowest average test MSE",
                        " / ".join(f"{LABEL[n]} {PAPER_AVG[n]}" for n in PAPER_AVG), parts, -1))
     # Table II case 2: Sensor Dropout is worst with the LiDAR off.
     others = [n for n in PAPER_CASE2 if n != "sensor_dropout"]
     parts = [_pair_claim(f"sensor_dropout_worst_case2_vs_{n}", "", "",
-                         per_seed(idx, "sensor_dropout", "test_mse_case2"), per_seed(idx, n, "test_mse_case2"), +1,
+                         idx.by_seed("sensor_dropout", "test_mse_case2"), idx.by_seed(n, "test_mse_case2"), +1,
                          f"SD vs {LABEL[n]}") for n in others]
     out.append(_all_of("sensor_dropout_worst_case2", "Sensor Dropout has the highest test MSE with the LiDAR off "
                        "(case 2)", " / ".join(f"{LABEL[n]} {PAPER_CASE2[n]}" for n in PAPER_CASE2), parts, +1))
     out.append(_flops_claim(idx))
     # Section IV-D and Fig. 8.
     out.append(_pair_claim("mmen_e2e_worse", "End-to-end training of MMEN works worse than the multi-step "
-                           "training (Fig. 8a)", "worse (no number)", per_seed(idx, "mmen_e2e", "test_mse_avg"),
-                           per_seed(idx, "mmen", "test_mse_avg"), +1, "test MSE avg, end to end vs multi-step"))
+                           "training (Fig. 8a)", "worse (no number)", idx.by_seed("mmen_e2e", "test_mse_avg"),
+                           idx.by_seed("mmen", "test_mse_avg"), +1, "test MSE avg, end to end vs multi-step"))
     c_reg, c_nos, c_noe = (cell(idx, n, 0) for n in ("s11", "s11_nosparsity", "s11_noentropy"))
     out.append(_pair_claim("sparsity_confident_s11", "The sparsity loss makes the step-1.1 gate more confident",
                            "more confident (Fig. 5)", c_reg.per_seed.get("gate_max", {}),
@@ -135,9 +130,9 @@ def _s21_gate_max(idx: RunIndex, stages: list[str]) -> dict[int, float]:
 
 def _flops_claim(idx: RunIndex) -> Claim:
     """Baseline FLOPs over MMEN's (fvcore, the paper's convention): per route, and weighted by the routes taken."""
-    base = per_seed(idx, "baseline", "flops_paper")
-    routes = {r: per_seed(idx, "mmen", f"flops_paper_{r}") for r in PAPER_FLOP_RATIO}
-    mixed = per_seed(idx, "mmen", "flops_paper")
+    base = idx.by_seed("baseline", "flops_paper")
+    routes = {r: idx.by_seed("mmen", f"flops_paper_{r}") for r in PAPER_FLOP_RATIO}
+    mixed = idx.by_seed("mmen", "flops_paper")
     if not base or not all(routes.values()) or not mixed:
         return Claim("mmen_flops_fewer", "MMEN needs 3.5-5.7x fewer FLOPs than the baseline", "3.52x - 5.73x",
                      math.nan, math.nan, math.nan, verdicts.NOT_RESOLVED, "missing runs")

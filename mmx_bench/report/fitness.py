@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mmx_bench.data.bins import PAPER_BIN_PERCENT, STEER_BINS, bin_counts
+from mmx_bench.data.bins import PAPER_BIN_PERCENT, STEER_BINS, bin_counts, distance_from_paper
 from mmx_bench.data.format import Dataset
 from mmx_bench.io import atomic_write_text, markdown_table
 from mmx_bench.report import verdicts
@@ -53,14 +53,9 @@ class Row:
         return "yes" if self.low <= self.measured <= self.high else "no"
 
 
-def _per_seed(idx: RunIndex, key: str, metric: str) -> dict[int, float]:
-    return {s: float(idx.runs[(key, s)].data.metrics[metric]) for s in idx.seeds(key)
-            if metric in idx.runs[(key, s)].data.metrics}
-
-
 def _ratio(idx: RunIndex, a: str, b: str) -> tuple[float, int]:
     """Mean test MSE of ``a`` over that of ``b``, on the seeds both have."""
-    pa, pb = _per_seed(idx, *REFERENCES[a]), _per_seed(idx, *REFERENCES[b])
+    pa, pb = idx.by_seed(*REFERENCES[a]), idx.by_seed(*REFERENCES[b])
     seeds = sorted(set(pa) & set(pb))
     if not seeds:
         return math.nan, 0
@@ -69,10 +64,7 @@ def _ratio(idx: RunIndex, a: str, b: str) -> tuple[float, int]:
 
 def histogram_tv(ds: Dataset, split: str = "train") -> float:
     """Total variation distance between the split's steering histogram and the paper's 7 bins."""
-    counts = bin_counts(np.asarray(ds.split(split).steer))
-    ours = counts / max(counts.sum(), 1)
-    paper = np.asarray(PAPER_BIN_PERCENT) / sum(PAPER_BIN_PERCENT)
-    return float(0.5 * np.abs(ours - paper).sum())
+    return distance_from_paper(np.asarray(ds.split(split).steer))
 
 
 def fitness_rows(idx: RunIndex, ds: Dataset) -> list[Row]:
@@ -101,7 +93,7 @@ def fitness_rows(idx: RunIndex, ds: Dataset) -> list[Row]:
                     float(least), 0, f"all {len(STEER_BINS)} bins populated in every split"))
     for name, (key, metric) in REFERENCES.items():
         # the longer schedule against the same seed's regular one; the band is the regular one's seed std
-        d = verdicts.paired(_per_seed(idx, f"{key}_2x", metric), _per_seed(idx, key, metric)).diff
+        d = verdicts.paired(idx.by_seed(f"{key}_2x", metric), idx.by_seed(key, metric)).diff
         spread = stat(idx.values(key, metric)).std
         rows.append(Row(f"schedule_x{SCHEDULE_FACTOR}_{name}",
                         f"change of {name}'s test MSE with {SCHEDULE_FACTOR}x the epochs (same seeds)", nan, 0.0,

@@ -43,6 +43,11 @@ class RunIndex:
                 out.append(float(v))
         return out
 
+    def by_seed(self, network: str, metric: str) -> dict[int, float]:
+        """``metric`` of ``network``'s run per seed (seeds whose run lacks it are left out)."""
+        return {s: float(self.runs[(network, s)].data.metrics[metric]) for s in self.seeds(network)
+                if metric in self.runs[(network, s)].data.metrics}
+
     def common_seed(self, networks: list[str]) -> int | None:
         """The lowest seed that every one of ``networks`` has a run of (a figure shows one seed)."""
         common = set.intersection(*(set(self.seeds(n)) for n in networks)) if networks else set()

@@ -56,7 +56,8 @@ def _path_frame(w: World) -> tuple[np.ndarray, np.ndarray]:
 def drive(w: World, n_frames: int, rng: np.random.Generator, habits: SimConfig | None = None) -> Drive:
     """Record ``n_frames`` frames: episodes along the route, restarted when they end.
 
-    ``habits`` sets the look-ahead, the swerves, the tolerated offset and the reaction lag.
+    ``habits`` sets the look-ahead, the swerves, the tolerated offset, the reaction lag, when the
+    stick goes to its stop and the steering trim (corridor widths and legs are the world's).
 
     The recording of ``n`` frames is a prefix of the recording of more frames (same ``rng``).
     The step loop is scalar Python (``math``, lists): small numpy calls would cost more than the maths.

@@ -78,19 +78,20 @@ def route_length(frames: int) -> float:
     return float(np.clip(frames * 0.2, 40.0, 250.0))
 
 
-def _style(cfg: DataConfig):
-    """One building style per dataset seed."""
-    return make_style(_seed(cfg, 0), cfg.sim)
+def _map_drive(cfg: DataConfig, split: str, map_index: int, map_frames: int, n_frames: int):
+    """The map of (split, map_index) in the dataset's one building style, and the expert's first
+    ``n_frames`` on it (a prefix of its whole drive): what rendering and ``steering_labels`` share."""
+    key = (_SPLIT_CODE[split], map_index)
+    world = make_world(_seed(cfg, *key, 1), make_style(_seed(cfg, 0), cfg.sim), route_length(map_frames))
+    return world, drive(world, n_frames, _seed(cfg, *key, 2), cfg.sim)
 
 
 def render_chunks(cfg: DataConfig, chunks: list[Chunk]) -> Iterator[tuple[Chunk, dict[str, np.ndarray]]]:
     """The arrays (every field of the format) of chunks of one map, in order."""
     ch = chunks[0]
     assert all((c.split, c.map_index) == (ch.split, ch.map_index) for c in chunks), "one map per call"
-    style = _style(cfg)
     key = (_SPLIT_CODE[ch.split], ch.map_index)
-    world = make_world(_seed(cfg, *key, 1), style, route_length(ch.map_frames))
-    rec = drive(world, max(c.first + c.n for c in chunks), _seed(cfg, *key, 2), cfg.sim)  # a prefix of the whole drive
+    world, rec = _map_drive(cfg, ch.split, ch.map_index, ch.map_frames, max(c.first + c.n for c in chunks))
     r = Renderer(world, _seed(cfg, *key, 3, ch.first))  # the per-map work (textures, falloffs) once
     for i, ch in enumerate(chunks):
         if i:
@@ -100,12 +101,8 @@ def render_chunks(cfg: DataConfig, chunks: list[Chunk]) -> Iterator[tuple[Chunk,
 
 def steering_labels(cfg: DataConfig, split: str) -> np.ndarray:
     """The expert's labels of ``split``, exactly as :func:`render_chunks` drives them, without rendering."""
-    style = _style(cfg)
-    out = []
-    for i, n in enumerate({c.map_index: c.map_frames for c in plan(cfg) if c.split == split}.values()):
-        key = (_SPLIT_CODE[split], i)
-        world = make_world(_seed(cfg, *key, 1), style, route_length(n))
-        out.append(drive(world, n, _seed(cfg, *key, 2), cfg.sim).steer)
+    maps = {c.map_index: c.map_frames for c in plan(cfg) if c.split == split}
+    out = [_map_drive(cfg, split, i, n, n)[1].steer for i, n in maps.items()]
     return np.concatenate(out) if out else np.zeros(0, np.float32)
 
 

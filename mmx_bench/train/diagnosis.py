@@ -72,12 +72,9 @@ class ForcedRoutes(SteeringNet):
 
 
 def _load(stage: str, paths, fingerprint: str) -> torch.nn.Module:
-    from mmx_bench.config import load_stage
-    from mmx_bench.train.stages import build_net, load_final
+    from mmx_bench.train.stages import load_stage_net
 
-    net = build_net(load_stage(stage))
-    net.load_state_dict(load_final(paths.final(stage), fingerprint, net)["state_dict"])
-    return net.eval()
+    return load_stage_net(stage, paths, fingerprint).eval()
 
 
 def teacher_crop_metrics(preds: dict[int, dict[str, np.ndarray]]) -> dict[str, float]:

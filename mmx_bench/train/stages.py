@@ -111,6 +111,13 @@ def load_final(path: Path, fingerprint: str, net: nn.Module | None = None) -> di
     return ck
 
 
+def load_stage_net(stage: str, paths: StagePaths, fingerprint: str) -> nn.Module:
+    """A finished stage's network with its checkpoint's weights (refusing a stale or missing file)."""
+    net = build_net(load_stage(stage))
+    net.load_state_dict(load_final(paths.final(stage), fingerprint, net)["state_dict"])
+    return net
+
+
 def init_from(net: nn.Module, cfg: StageConfig, paths: StagePaths, fingerprint: str) -> None:
     """Copy the modules ``cfg.init`` names from earlier stages' checkpoints."""
     for prefix, src in cfg.init.items():
@@ -136,9 +143,7 @@ def load_teachers(cfg: StageConfig, paths: StagePaths, fingerprint: str, rt: Run
         return {}
     out = {}
     for n in cfg.needs:
-        t = build_net(load_stage(n))
-        t.load_state_dict(load_final(paths.final(n), fingerprint, t)["state_dict"])
-        out[n] = network_outputs(t, rt)
+        out[n] = network_outputs(load_stage_net(n, paths, fingerprint), rt)
     return out
 
 
