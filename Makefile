@@ -34,6 +34,7 @@ endif
 DATASET := $(DATA_DIR)/manifest.json
 RUNS := $(MMX_RUNS_DIR)/$(TAG)
 STAGE_CMD = $(LAUNCH) $(PY) -m mmx_bench train $(1) --profile $(PROFILE) --seed $* --matrix-seeds "$(SEEDS)" $(DATA_FLAG)
+DRIVE_CMD = $(LAUNCH) $(PY) -m mmx_bench drive-net $(1) --profile $(PROFILE) --seed $* $(DATA_FLAG)
 TABLE_CMD = $(PY) -m mmx_bench $(1) --profile $(PROFILE) --seeds "$(SEEDS)" $(DATA_FLAG)
 
 export PYTHONHASHSEED := 0
@@ -41,7 +42,7 @@ export MMX_THREADS
 
 .DEFAULT_GOAL := help
 .PHONY: help setup test test-fast check lint flops bench data matrix table1 table2 table3 figures smoke ui matrix-rules \
-	ablations table-ablations table-precision walltime fitness diagnose claims
+	ablations table-ablations table-precision walltime fitness diagnose claims drive
 .DELETE_ON_ERROR:
 # Finished stages and the dataset are never remade as intermediates.
 .SECONDARY:
@@ -126,11 +127,14 @@ diagnose: $(call stages_for,$(DIAGNOSIS_STAGES) lidar_only s12 s13) ## fixed win
 claims: $(call stages_for,$(MATRIX_STAGES) $(ABLATIONS_STAGES)) ## each of the paper's claims, judged over SEEDS -> results/PROFILE/claims.*
 	$(call TABLE_CMD,claims)
 
+drive: $(foreach s,$(SEEDS),$(foreach n,$(DRIVE_NETWORKS),$(RUNS)/seed$(s)/drive/$(n).json)) ## closed-loop driving under sensor failures, every network -> results/PROFILE/drive.* and figures/drive_*
+	$(call TABLE_CMD,drive)
+
 walltime: $(DATASET) | $(STAMP) ## per-stage wall time of every finished stage run, from MLflow -> results/PROFILE/walltime.*
 	$(call TABLE_CMD,walltime)
 
 smoke: ## the whole matrix, the ablations and every table and figure on PROFILE=tiny
-	$(MAKE) PROFILE=tiny SEEDS=0 table1 table2 table3 figures table-ablations table-precision fitness diagnose claims
+	$(MAKE) PROFILE=tiny SEEDS=0 table1 table2 table3 figures table-ablations table-precision fitness diagnose drive claims
 	$(MAKE) PROFILE=tiny SEEDS=0 walltime
 
 ui: $(STAMP) ## the MLflow UI on 127.0.0.1:PORT over the same store, with links to the runs tables

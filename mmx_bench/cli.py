@@ -49,6 +49,14 @@ def _cmd_matrix_rules(args: argparse.Namespace) -> None:
     print(f"wrote {matrix.MATRIX_MK}")
 
 
+def _cmd_drive_net(args: argparse.Namespace) -> None:
+    from mmx_bench.drive.run import drive_network
+    from mmx_bench.train import stages
+
+    stages.threads_from_env()
+    print("wrote " + str(drive_network(args.network, args.profile, args.seed, Path(args.data) if args.data else None)))
+
+
 def _cmd_table(args: argparse.Namespace) -> None:
     from mmx_bench.data.format import open_dataset
     from mmx_bench.report import ablations, claims, diagnosis, figures, fitness, precision, tables
@@ -64,7 +72,7 @@ def _cmd_table(args: argparse.Namespace) -> None:
     # The ablation and check runs are read only by the reports about them.
     kinds = {"table-ablations": ("train", "ablation"), "table-precision": ("train", "ablation"),
              "walltime": ("train", "ablation", "diagnosis"), "fitness": ("train", "ablation", "diagnosis"),
-             "diagnose": ("train", "diagnosis"), "claims": ("train", "ablation")}
+             "diagnose": ("train", "diagnosis"), "claims": ("train", "ablation", "drive"), "drive": ("train", "drive")}
     idx = tables.load_runs(args.profile, tag, fp, seeds, kinds=kinds.get(args.which, ("train",)))
     if args.which == "figures":
         paths = figures.figures(idx, out)
@@ -74,6 +82,13 @@ def _cmd_table(args: argparse.Namespace) -> None:
         paths = fitness.fitness_table(idx, ds, out, tag)
     elif args.which == "diagnose":
         paths = diagnosis.diagnosis_table(idx, out, tag, fp)
+    elif args.which == "drive":
+        from mmx_bench.drive.run import simulated_config
+        from mmx_bench.report import drive
+        from mmx_bench.sim.generate import split_maps
+
+        maps = split_maps(simulated_config(ds), "test")
+        paths = drive.drive_table(idx, out, tag, fp, lambda m: maps[m][0])
     elif args.which == "claims":
         paths = claims.claims_table(idx, out, tag, fp)
     elif args.which == "table-precision":
@@ -132,8 +147,16 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--matrix-seeds", default="", help="the matrix's seeds, for the progress line")
     s.set_defaults(func=_cmd_train)
 
+    s = sub.add_parser("drive-net", help="drive one trained network of one seed through the closed-loop episodes "
+                       "(docs/design.md section 8b); runs in MLflow (mmx.kind drive)")
+    s.add_argument("network")
+    s.add_argument("--profile", default="cpu")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--data", help="a simulated dataset folder instead of data/<profile>")
+    s.set_defaults(func=_cmd_drive_net)
+
     for which in ("table1", "table2", "table3", "figures", "table-ablations", "table-precision", "walltime",
-                  "fitness", "diagnose", "claims"):
+                  "fitness", "diagnose", "claims", "drive"):
         s = sub.add_parser(which, help=f"build {which} from MLflow into results/<profile>/")
         s.add_argument("--profile", default="cpu")
         s.add_argument("--data")

@@ -121,11 +121,26 @@ class StageConfig:
 
 
 @dataclass
+class DriveConfig:
+    """Closed-loop driving (``make drive``, docs/design.md section 8b): episodes, schedules, interventions."""
+
+    starts_per_map: int = 2  # seeded start poses per test map; every schedule drives from each
+    duration_s: float = 20.0  # an episode's length (it ends earlier at the end of the route)
+    takeover_s: float = 3.0  # the expert drives this long after each intervention
+    clearance_m: float = 0.15  # closer to a wall or obstacle than this: an intervention
+    heading_limit_deg: float = 45.0  # heading further off the path's direction than this: an intervention
+    mixed_lo_s: float = 4.0  # mixed schedules: a new failure case every lo..hi seconds
+    mixed_hi_s: float = 8.0
+    seed: int = 0  # start poses and failure schedules (the same for every network and training seed)
+
+
+@dataclass
 class Profile:
     name: str = "tiny"
     seeds: list[int] = field(default_factory=lambda: [0])
     data: DataConfig = field(default_factory=DataConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
+    drive: DriveConfig = field(default_factory=DriveConfig)
 
 
 def _type_ok(value: object, tp: object) -> bool:

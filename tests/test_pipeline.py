@@ -145,10 +145,33 @@ def test_fitness_diagnosis_and_claims_are_tabled_from_mlflow(smoke) -> None:
             ("mmen_routes", "test_regret_case2"), ("mmen_routes", "test_lidar_routed_case4")} <= metrics
     claims = read_csv(out / "claims.csv")
     assert list(claims[0]) == ["claim", "paper", "measured", "interval_low", "interval_high", "verdict"]
-    assert len(claims) == 9 and {r["verdict"] for r in claims} <= {"holds", "contradicted", "not resolved"}
+    assert len(claims) == 11 and {r["verdict"] for r in claims} <= {"holds", "contradicted", "not resolved"}
+    assert {"mmen_most_autonomous_mixed", "offline_order_predicts_driving"} <= {r["claim"] for r in claims}
     c = tracking.client(smoke["env"]["MLFLOW_TRACKING_URI"])
     runs = tracking.find_runs(c, "mmx-tiny", "tags.`mmx.kind` = 'diagnosis'")
     assert {r.data.tags["mmx.network"] for r in runs} == set(list_stages("diagnosis"))
+
+
+def test_drive_is_tabled_from_its_runs_with_figures_and_animations(smoke) -> None:
+    from mmx_bench import tracking
+    from mmx_bench.drive.run import drive_networks
+    from mmx_bench.drive.schedules import SCHEDULES
+
+    out = smoke["root"] / "results/tiny"
+    rows = read_csv(out / "drive.csv")
+    assert list(rows[0]) == ["network", "case", "autonomy_mean", "autonomy_std", "interventions_per_100m",
+                             "collisions", "mean_abs_offset_m", "episodes", "n_seeds"]
+    assert {(r["network"], r["case"]) for r in rows} == {(n, s) for n in drive_networks() for s in SCHEDULES}
+    assert all(0.0 <= float(r["autonomy_mean"]) <= 1.0 and r["n_seeds"] == "1" for r in rows)
+    for name in ("drive_trajectories.png", "drive_mmen_gate.png"):
+        assert (out / "figures" / name).stat().st_size > 10_000
+    c = tracking.client(smoke["env"]["MLFLOW_TRACKING_URI"])
+    runs = tracking.find_runs(c, "mmx-tiny", "tags.`mmx.kind` = 'drive'")
+    assert {(r.data.tags["mmx.network"], r.data.tags["mmx.schedule"]) for r in runs} == {
+        (n, f) for n in drive_networks() for f in ("whole", "mixed")}
+    mixed = next(r for r in runs if r.data.tags["mmx.schedule"] == "mixed")
+    names = {a.path for a in c.list_artifacts(mixed.info.run_id)}
+    assert {"episodes_mixed.npz", f"drive_{mixed.data.tags['mmx.network']}.gif"} <= names
 
 
 def test_a_finished_matrix_is_not_rerun(smoke) -> None:

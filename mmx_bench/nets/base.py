@@ -98,6 +98,11 @@ class NetworkSpec:
     rows: tuple[FlopRow, ...]
     summary: str
 
+    @property
+    def stage_file(self) -> str:
+        """The stage (experiments/stages/<name>.yaml) whose checkpoint holds this network's final weights."""
+        return self.id if self.stage == "end_to_end" else self.stage
+
 
 _REGISTRY: dict[str, NetworkSpec] = {}
 

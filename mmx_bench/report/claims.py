@@ -118,7 +118,18 @@ def build_claims(idx: RunIndex) -> list[Claim]:
                            "from collapsing onto fewer windows", "3 windows without it: left / center / rightmost",
                            c_reg.per_seed.get("experts_used", {}), c_noe.per_seed.get("experts_used", {}), +1,
                            "windows used (>= 5% of frames), with vs without it"))
+    out += drive_claims(idx)
     return out
+
+
+def drive_claims(idx: RunIndex) -> list[Claim]:
+    """The closed-loop questions of ``make drive`` (the paper does not drive); not resolved without drive runs."""
+    from mmx_bench.drive.run import drive_networks
+    from mmx_bench.report.drive import most_autonomous, offline_vs_closed_loop
+
+    nets = drive_networks()
+    return [Claim(q.id, q.text, "- (not driven in the paper)", q.measured, q.low, q.high, q.verdict, q.detail)
+            for q in (most_autonomous(idx, nets), offline_vs_closed_loop(idx, nets))]
 
 
 def _s21_gate_max(idx: RunIndex, stages: list[str]) -> dict[int, float]:

@@ -63,7 +63,10 @@ def load_runs(profile: str, profile_tag: str, fingerprint: str, seeds: list[int]
         flt = (f"tags.`mmx.kind` = '{kind}' AND tags.`mmx.profile` = '{profile_tag}' "
                f"AND tags.`mmx.dataset` = '{fingerprint}'")
         for r in tracking.find_runs(c, tracking.experiment_name(profile), flt):  # newest first
-            key = (r.data.tags["mmx.network"], int(r.data.tags["mmx.seed"]))
+            network = r.data.tags["mmx.network"]
+            if "mmx.schedule" in r.data.tags:  # a drive run: one per schedule family
+                network = f"{network}@{r.data.tags['mmx.schedule']}"
+            key = (network, int(r.data.tags["mmx.seed"]))
             if (seeds is None or key[1] in seeds) and key not in idx.runs:
                 idx.runs[key] = r
     return idx

@@ -53,6 +53,66 @@ def _path_frame(w: World) -> tuple[np.ndarray, np.ndarray]:
     return ref, np.arctan2(tangent[:, 1], tangent[:, 0])
 
 
+class Route:
+    """A world's reference path as the expert follows it; shared by the recording and closed-loop driving.
+
+    The per-step maths is scalar Python (``math``, lists): small numpy calls would cost more than the maths.
+    """
+
+    def __init__(self, w: World) -> None:
+        self.ref, self.heading = _path_frame(w)
+        self.n = len(self.ref)
+        self.ref_xy, self.head, self.widths = self.ref.tolist(), self.heading.tolist(), w.path_width.tolist()
+
+    def nearest(self, idx: int, bx: float, by: float) -> int:
+        """The path index nearest the rear axle, searched around the previous ``idx``."""
+        lo, hi = max(idx - 20, 0), min(idx + 60, self.n)
+        win = self.ref[lo:hi]
+        return lo + int(np.argmin((win[:, 0] - bx) ** 2 + (win[:, 1] - by) ** 2))
+
+    def offset(self, idx: int, rx: float, ry: float) -> float:
+        """The rig's lateral offset from the reference path at ``idx`` (m, left positive)."""
+        (px, py), h = self.ref_xy[idx], self.head[idx]
+        return (rx - px) * -math.sin(h) + (ry - py) * math.cos(h)
+
+    def pursuit(self, idx: int, bx: float, by: float, yaw: float, rx: float, ry: float, speed: float,
+                habits: SimConfig) -> float:
+        """The expert's steering demand (+1 = right): pure pursuit on the reference path."""
+        look = min(max(0.7 + 0.45 * speed, 0.9), 1.4) * habits.look_ahead_scale
+        j = min(idx + int(look / PATH_DS), self.n - 1)
+        tx, ty = self.ref_xy[j]
+        if habits.offset_tolerance_m > 0:
+            # a person lets a small offset be: aim at the path shifted by the offset, up to the tolerance
+            off = self.offset(idx, rx, ry)
+            tol = min(habits.offset_tolerance_m, max(0.5 * self.widths[idx] - 0.45, 0.0))
+            shift = min(max(off, -tol), tol)
+            tx, ty = tx - math.sin(self.head[j]) * shift, ty + math.cos(self.head[j]) * shift
+        alpha = math.atan2(ty - by, tx - bx) - yaw
+        alpha = (alpha + math.pi) % (2 * math.pi) - math.pi
+        delta_left = math.atan2(2.0 * WHEELBASE * math.sin(alpha), look)
+        return min(max(-1.15 * delta_left / MAX_STEER, -1.0), 1.0)
+
+
+def truck_step(bx: float, by: float, yaw: float, executed: float, speed: float) -> tuple[float, float, float]:
+    """One 5 Hz step of the kinematic bicycle (4 sub-steps) under the executed command: the new rear axle
+    (x, y) and yaw. The rig sits :data:`RIG_AHEAD` ahead of the axle (:func:`rig`)."""
+    d_left = -min(max(executed, -1.0), 1.0) * MAX_STEER
+    for _ in range(4):
+        bx, by = bx + speed * DT / 4 * math.cos(yaw), by + speed * DT / 4 * math.sin(yaw)
+        yaw += speed * DT / 4 * math.tan(d_left) / WHEELBASE
+    return bx, by, yaw
+
+
+def rig(bx: float, by: float, yaw: float) -> tuple[float, float]:
+    """The sensors' position, :data:`RIG_AHEAD` ahead of the rear axle."""
+    return bx + RIG_AHEAD * math.cos(yaw), by + RIG_AHEAD * math.sin(yaw)
+
+
+def truck_speed(speed_map: float, u: float) -> float:
+    """The operator's pace on a map, slower in turns (``u`` the current command)."""
+    return speed_map * (1.0 - 0.35 * abs(u))
+
+
 def drive(w: World, n_frames: int, rng: np.random.Generator, habits: SimConfig | None = None) -> Drive:
     """Record ``n_frames`` frames: episodes along the route, restarted when they end.
 
@@ -60,11 +120,9 @@ def drive(w: World, n_frames: int, rng: np.random.Generator, habits: SimConfig |
     stick goes to its stop and the steering trim (corridor widths and legs are the world's).
 
     The recording of ``n`` frames is a prefix of the recording of more frames (same ``rng``).
-    The step loop is scalar Python (``math``, lists): small numpy calls would cost more than the maths.
     """
-    ref, heading = _path_frame(w)
-    n_path = len(ref)
-    ref_xy, head, widths = ref.tolist(), heading.tolist(), w.path_width.tolist()
+    route = Route(w)
+    n_path, ref_xy, head, widths = route.n, route.ref_xy, route.head, route.widths
     habits = habits or SimConfig()
     lag = 1.0 - math.exp(-DT / habits.lag_s)  # first-order response per step
     speed_map = rng.uniform(0.9, 1.4)  # the operator's pace on this map (m/s)
@@ -84,25 +142,11 @@ def drive(w: World, n_frames: int, rng: np.random.Generator, habits: SimConfig |
         idx = k
         while len(labels) < n_frames:
             # --- the expert: pure pursuit on the reference path -----------------------
-            lo, hi = max(idx - 20, 0), min(idx + 60, n_path)
-            win = ref[lo:hi]
-            idx = lo + int(np.argmin((win[:, 0] - bx) ** 2 + (win[:, 1] - by) ** 2))
+            idx = route.nearest(idx, bx, by)
             if idx >= n_path - int(1.5 / PATH_DS):
                 break  # the end of the route
-            speed = speed_map * (1.0 - 0.35 * abs(u))  # slower in turns
-            look = min(max(0.7 + 0.45 * speed, 0.9), 1.4) * habits.look_ahead_scale
-            j = min(idx + int(look / PATH_DS), n_path - 1)
-            tx, ty = ref_xy[j]
-            if habits.offset_tolerance_m > 0:
-                # a person lets a small offset be: aim at the path shifted by the offset, up to the tolerance
-                off = (rx - ref_xy[idx][0]) * -math.sin(head[idx]) + (ry - ref_xy[idx][1]) * math.cos(head[idx])
-                tol = min(habits.offset_tolerance_m, max(0.5 * widths[idx] - 0.45, 0.0))
-                shift = min(max(off, -tol), tol)
-                tx, ty = tx - math.sin(head[j]) * shift, ty + math.cos(head[j]) * shift
-            alpha = math.atan2(ty - by, tx - bx) - yaw
-            alpha = (alpha + math.pi) % (2 * math.pi) - math.pi
-            delta_left = math.atan2(2.0 * WHEELBASE * math.sin(alpha), look)
-            demand = min(max(-1.15 * delta_left / MAX_STEER, -1.0), 1.0)  # +1 = right
+            speed = truck_speed(speed_map, u)
+            demand = route.pursuit(idx, bx, by, yaw, rx, ry, speed, habits)
             # --- the human: lag, noise, released stick, end stops -----------------------
             u += lag * (demand - u)
             if released and abs(demand) > 0.15:
@@ -126,18 +170,13 @@ def drive(w: World, n_frames: int, rng: np.random.Generator, habits: SimConfig |
             swerve = rng.uniform()
             if perturb_left <= 0 and habits.swerve_every_s > 0 and swerve < DT / habits.swerve_every_s:
                 perturb, perturb_left = rng.choice([-1.0, 1.0]) * rng.uniform(0.4, 0.9), rng.uniform(0.6, 1.4)
-            off = (rx - ref_xy[idx][0]) * -math.sin(head[idx]) + (ry - ref_xy[idx][1]) * math.cos(head[idx])
-            if abs(off) > 0.3 * widths[idx]:
+            if abs(route.offset(idx, rx, ry)) > 0.3 * widths[idx]:
                 perturb_left = 0.0  # never swerve into the wall
             # the truck's steering trim pulls it to one side; the person corrects only what the drift causes
             executed = label + habits.steer_trim + (perturb if perturb_left > 0 else 0.0)
             perturb_left -= DT
-            # --- the truck: kinematic bicycle, 4 sub-steps ------------------------------
-            d_left = -min(max(executed, -1.0), 1.0) * MAX_STEER
-            for _ in range(4):
-                bx, by = bx + speed * DT / 4 * math.cos(yaw), by + speed * DT / 4 * math.sin(yaw)
-                yaw += speed * DT / 4 * math.tan(d_left) / WHEELBASE
-            rx, ry = bx + RIG_AHEAD * math.cos(yaw), by + RIG_AHEAD * math.sin(yaw)
+            bx, by, yaw = truck_step(bx, by, yaw, executed, speed)
+            rx, ry = rig(bx, by, yaw)
             if not w.free_at(rx, ry, 0.12):
                 break  # touched something: a new episode
         t_clock += 10.0  # a gap in the clock between episodes

@@ -27,7 +27,7 @@ from mmx_bench.config import DataConfig
 from mmx_bench.data.format import SPLITS, DatasetError, DatasetWriter, open_dataset
 from mmx_bench.sim.driver import Drive, drive
 from mmx_bench.sim.render import Renderer, geometry
-from mmx_bench.sim.world import make_style, make_world
+from mmx_bench.sim.world import World, make_style, make_world
 
 SIM_VERSION = 3  # bump when the simulator's output changes for the same config
 CHUNK = 128  # frames per work item
@@ -84,6 +84,18 @@ def _map_drive(cfg: DataConfig, split: str, map_index: int, map_frames: int, n_f
     key = (_SPLIT_CODE[split], map_index)
     world = make_world(_seed(cfg, *key, 1), make_style(_seed(cfg, 0), cfg.sim), route_length(map_frames))
     return world, drive(world, n_frames, _seed(cfg, *key, 2), cfg.sim)
+
+
+def split_maps(cfg: DataConfig, split: str) -> list[tuple[World, float]]:
+    """The maps of ``split``, each with the operator's pace on it (m/s), as :func:`_map_drive` builds them:
+    what closed-loop driving (``mmx_bench.drive``) drives on."""
+    maps = {c.map_index: c.map_frames for c in plan(cfg) if c.split == split}
+    out = []
+    for i, n in maps.items():
+        key = (_SPLIT_CODE[split], i)
+        world = make_world(_seed(cfg, *key, 1), make_style(_seed(cfg, 0), cfg.sim), route_length(n))
+        out.append((world, float(_seed(cfg, *key, 2).uniform(0.9, 1.4))))  # drive()'s first draw
+    return out
 
 
 def render_chunks(cfg: DataConfig, chunks: list[Chunk]) -> Iterator[tuple[Chunk, dict[str, np.ndarray]]]:

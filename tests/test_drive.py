@@ -1,0 +1,161 @@
+"""Closed-loop driving (docs/design.md section 8b): schedules, interventions, policies, determinism."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from mmx_bench.config import DriveConfig, load_profile
+from mmx_bench.data.format import Dataset, DatasetError
+from mmx_bench.drive.episodes import (
+    DriveMap,
+    EpisodeLog,
+    constant_policy,
+    expert_policy,
+    network_policy,
+    plan_episodes,
+    run_episodes,
+)
+from mmx_bench.drive.metrics import episode_metrics, summarise
+from mmx_bench.drive.run import drive_networks, family_metrics, simulated_config
+from mmx_bench.drive.schedules import SCHEDULES, make_schedule
+from mmx_bench.nets import create_network
+from mmx_bench.sensors import NO_CAMERA
+from mmx_bench.sim.driver import HZ, PATH_DS
+from mmx_bench.sim.generate import split_maps
+
+PROFILE = load_profile("tiny")
+CFG = DriveConfig(starts_per_map=2, duration_s=12.0, takeover_s=1.0)
+
+
+@pytest.fixture(scope="module")
+def maps() -> list[DriveMap]:
+    # the tiny profile's test map and the cpu profile's first: two building layouts
+    cpu = load_profile("cpu")
+    return [DriveMap(w, pace) for w, pace in split_maps(PROFILE.data, "test") + split_maps(cpu.data, "test")[:1]]
+
+
+def only(episodes, name):
+    return [e for e in episodes if e.schedule.name == name]
+
+
+def test_schedules_are_seeded_whole_or_mixed_in_4_to_8_s_segments() -> None:
+    for seed in range(20):
+        s = make_schedule("mixed", 200, HZ, np.random.default_rng(seed))
+        cuts = np.flatnonzero(np.diff(s.case)) + 1
+        lengths = np.diff(np.r_[0, cuts, 200])
+        assert all(4 * HZ <= n <= 8 * HZ for n in lengths[:-1]) and lengths[-1] <= 8 * HZ
+        assert np.all(s.case[cuts] != s.case[cuts - 1])  # a new case each time
+        assert np.all(s.cam_off[s.case != 1] == NO_CAMERA)  # case 1 may disable no camera, too
+    w = make_schedule("case1", 50, HZ, np.random.default_rng(3))
+    assert set(w.case) == {1} and len(set(w.cam_off)) == 1
+    with pytest.raises(ValueError, match="failure schedule 'case9'"):
+        make_schedule("case9", 10, HZ, np.random.default_rng(0))
+
+
+def test_the_expert_as_driver_never_intervenes(maps) -> None:
+    logs, _ = run_episodes(expert_policy, maps, only(plan_episodes(maps, CFG), "case0"), CFG, PROFILE.data.sim)
+    assert len(logs) == 2 * len(maps)
+    s = summarise(logs, CFG.takeover_s)
+    assert s["interventions"] == 0 and s["collisions"] == 0 and s["autonomy_mean"] == 1.0
+    assert s["distance_m"] > 10 * len(logs) and s["mean_abs_offset_m"] < 0.4
+
+
+def test_a_constant_zero_policy_intervenes_at_the_first_turn(maps) -> None:
+    logs, _ = run_episodes(constant_policy(0.0), maps, only(plan_episodes(maps, CFG), "case0"), CFG,
+                           PROFILE.data.sim)
+    for g in logs:
+        r = maps[g.episode.map_index].route
+        k = g.episode.start
+        # the first turn ahead: where the path's direction has turned by 45 degrees from the start's
+        turned = [j for j in range(k, r.n) if abs((r.head[j] - r.head[k] + math.pi) % (2 * math.pi) - math.pi)
+                  > math.radians(45)]
+        assert turned and g.intervention.any()
+        t = int(np.flatnonzero(g.intervention)[0])
+        d = np.hypot(*(r.ref[k:] - g.pose[t, :2]).T)
+        at = k + int(d.argmin())
+        assert abs(at - turned[0]) * PATH_DS < 2.0, (at, turned[0])
+
+
+def test_schedules_and_starts_are_the_same_for_every_network(maps) -> None:
+    a, b = plan_episodes(maps, CFG), plan_episodes(maps, CFG)
+    assert [e.schedule.name for e in a] == [n for _ in range(2 * len(maps)) for n in SCHEDULES]
+    for x, y in zip(a, b, strict=True):
+        assert np.array_equal(x.schedule.case, y.schedule.case) and x.start == y.start
+    eps = only(a, "mixed")
+    la, _ = run_episodes(constant_policy(0.0), maps, eps, CFG, PROFILE.data.sim)
+    lb, _ = run_episodes(expert_policy, maps, eps, CFG, PROFILE.data.sim)
+    for x, y in zip(la, lb, strict=True):  # what each policy met at step t is the schedule's case at t
+        n = min(len(x.case), len(y.case))
+        assert np.array_equal(x.case[:n], y.case[:n]) and np.array_equal(x.case, x.episode.schedule.case[:len(x.case)])
+
+
+def test_the_same_seed_drives_the_same_way_and_the_inputs_are_masked(maps) -> None:
+    torch.manual_seed(0)
+    net = create_network("baseline")
+    eps = only(plan_episodes(maps, CFG), "case2")[:1]  # LiDAR off
+    seen = []
+
+    def spy(cams, lidar, expert):
+        seen.append(float(lidar.abs().sum()))
+        return network_policy(net)(cams, lidar, expert)
+
+    cfg = replace(CFG, duration_s=3.0)
+    (a,), frames = run_episodes(spy, maps, eps, cfg, PROFILE.data.sim, render_seed=1, keep_frames=0)
+    (b,), _ = run_episodes(network_policy(net), maps, eps, cfg, PROFILE.data.sim, render_seed=1)
+    assert np.array_equal(a.pose, b.pose) and np.array_equal(a.command, b.command)
+    assert seen and max(seen) == 0.0  # case 2: the network saw no LiDAR
+    assert len(frames) == len(a.speed) and frames[0][0].dtype == np.uint8
+
+
+def test_a_network_that_answers_nan_intervenes_and_does_not_crash(maps) -> None:
+    eps = only(plan_episodes(maps, CFG), "case0")
+    logs, _ = run_episodes(constant_policy(float("nan")), maps, eps, CFG, PROFILE.data.sim)
+    s = summarise(logs, CFG.takeover_s)
+    # the first step hands over, and again every time the takeover ends
+    assert s["autonomy_mean"] < 0.5 and all(g.intervention[0] for g in logs)
+    assert np.all(np.isfinite(np.concatenate([g.pose for g in logs])))
+
+
+def test_autonomy_and_per_case_measures() -> None:
+    ep = plan_episodes([], CFG)
+    assert ep == []
+    n = 50
+    case = np.r_[np.zeros(30, np.int64), np.full(20, 2)]
+    inter = np.zeros(n, bool)
+    inter[[5, 40]] = True
+    log = EpisodeLog(None, np.zeros((n, 3)), np.zeros(n), np.zeros(n), np.zeros(n), np.full(n, -1), case,
+                     np.ones(n, bool), inter, np.zeros(n, bool), np.full(n, 0.1), np.full(n, 1.0))
+    m = episode_metrics(log, takeover_s=2.0)
+    assert m["duration_s"] == pytest.approx(10.0) and m["distance_m"] == pytest.approx(10.0)
+    assert m["autonomy"] == pytest.approx(1 - 2 * 2.0 / 10.0) and m["mean_abs_offset_m"] == pytest.approx(0.1)
+    s = summarise([log], 2.0)
+    assert s["interventions_per_100m"] == pytest.approx(20.0)
+    assert s["autonomy_mean_case0"] == pytest.approx(1 - 2.0 / 6.0) and s["interventions_case2"] == 1
+
+
+def test_mixed_metrics_are_named_per_case() -> None:
+    n = 40
+    sched = make_schedule("mixed", n, HZ, np.random.default_rng(0))
+    ep = type("E", (), {"schedule": sched})()
+    log = EpisodeLog(ep, np.zeros((n, 3)), np.zeros(n), np.zeros(n), np.zeros(n), np.full(n, -1), sched.case,
+                     np.ones(n, bool), np.zeros(n, bool), np.zeros(n, bool), np.zeros(n), np.ones(n))
+    m = family_metrics([log], "mixed", 1.0)
+    assert m["autonomy_mean_mixed"] == 1.0
+    assert {f"autonomy_mean_mixed_case{c}" for c in np.unique(sched.case)} <= set(m)
+
+
+def test_only_a_simulated_dataset_can_be_driven(tmp_path) -> None:
+    with pytest.raises(DatasetError, match="needs a simulated dataset"):
+        simulated_config(Dataset(tmp_path, {"source": {"generator": "mmx_bench.data.importers.rosbag"}}))
+    with pytest.raises(DatasetError, match="simulator version"):
+        simulated_config(Dataset(tmp_path, {"source": {"generator": "mmx_bench.sim", "sim_version": 1}}))
+
+
+def test_every_table3_network_drives() -> None:
+    assert drive_networks() == ["lidar_only", "single_camera", "three_cameras", "baseline", "netgated",
+                                "sensor_dropout", "lidar_gating", "mmen"]
