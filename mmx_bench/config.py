@@ -106,6 +106,7 @@ class StageConfig:
     init: dict[str, str] = field(default_factory=dict)
     frozen: list[str] = field(default_factory=list)
     lr: float = 1e-3
+    lr_schedule: str = "constant"  # constant (the paper names no schedule) | cosine (decays to 0 over the stage)
     alpha: float = 0.0  # weight of the sparsity loss (gated stages)
     beta: float = 0.0  # weight of the negative-entropy loss (gated stages)
     kd_temperature: float = 1.0
@@ -187,6 +188,7 @@ DIAGNOSIS_DIR = EXPERIMENTS / "diagnosis"  # what explains the results (``make d
 STAGE_DIRS = {"matrix": STAGES_DIR, "ablations": ABLATIONS_DIR, "checks": CHECKS_DIR, "diagnosis": DIAGNOSIS_DIR}
 OBJECTIVES = ("regress", "distill_lidar_gate", "distill_main_gate", "diagnose")
 RELAXATIONS = ("none", "soft")
+LR_SCHEDULES = ("constant", "cosine")
 
 
 def _read_yaml(path: Path) -> dict:
@@ -259,6 +261,8 @@ def load_stage(stage: str) -> StageConfig:
         cfg.cases = [case]
     if cfg.objective not in OBJECTIVES:
         raise ConfigError(f"{path}.objective: {cfg.objective!r} is not one of {', '.join(OBJECTIVES)}")
+    if cfg.lr_schedule not in LR_SCHEDULES:
+        raise ConfigError(f"{path}.lr_schedule: {cfg.lr_schedule!r} is not one of {', '.join(LR_SCHEDULES)}")
     if cfg.schedule_factor < 1:
         raise ConfigError(f"{path}.schedule_factor: {cfg.schedule_factor} (expected an integer >= 1)")
     if cfg.gate_relaxation not in RELAXATIONS or (cfg.gate_relaxation != "none" and cfg.network != "mmen"):

@@ -89,3 +89,11 @@ def test_a_soft_gate_relaxation_is_only_for_mmen(tmp_path, monkeypatch) -> None:
     _stage_dirs(tmp_path, monkeypatch, {"x.yaml": "network: baseline\ngate_relaxation: soft\n"})
     with pytest.raises(ConfigError, match=r"x.yaml.gate_relaxation: 'soft' \(expected 'none', or 'soft' for network"):
         config.load_stage("x")
+
+
+def test_an_lr_schedule_is_constant_or_cosine(tmp_path, monkeypatch) -> None:
+    _stage_dirs(tmp_path, monkeypatch, {"x.yaml": "network: baseline\nlr_schedule: step\n",
+                                        "y.yaml": "network: baseline\nlr_schedule: cosine\n"})
+    with pytest.raises(ConfigError, match=r"x.yaml.lr_schedule: 'step' is not one of constant, cosine"):
+        config.load_stage("x")
+    assert config.load_stage("y").lr_schedule == "cosine" and config.StageConfig().lr_schedule == "constant"

@@ -99,9 +99,15 @@ class StageModule(L.LightningModule):
         for m in self.frozen:
             m.eval()
 
-    def configure_optimizers(self) -> torch.optim.Optimizer:
+    def configure_optimizers(self) -> torch.optim.Optimizer | dict:
         params = [p for p in self.net.parameters() if p.requires_grad]
-        return torch.optim.Adam(params, lr=self.cfg.lr)
+        opt = torch.optim.Adam(params, lr=self.cfg.lr)
+        if self.cfg.lr_schedule == "constant":
+            return opt
+        # cosine: the stage's lr decays to 0 over its whole schedule, step by step
+        steps = max(int(self.trainer.estimated_stepping_batches), 1)
+        sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=steps)
+        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
 
     # --- one objective, used by training and validation alike -------------------------
     def objective(
