@@ -97,3 +97,35 @@ def test_an_lr_schedule_is_constant_or_cosine(tmp_path, monkeypatch) -> None:
     with pytest.raises(ConfigError, match=r"x.yaml.lr_schedule: 'step' is not one of constant, cosine"):
         config.load_stage("x")
     assert config.load_stage("y").lr_schedule == "cosine" and config.StageConfig().lr_schedule == "constant"
+
+
+@pytest.mark.parametrize(("text", "message"), [
+    ("train: {epochs: -1}", r"p.yaml.train.epochs: -1 \(expected a finite number >= 1\)"),
+    ("train: {epochs: 0}", r"p.yaml.train.epochs: 0 \(expected a finite number >= 1\)"),
+    ("train: {samples_per_bin: 0}", r"train.samples_per_bin: 0"),
+    ("train: {batch_size: 0}", r"train.batch_size: 0"),
+    ("data: {maps_test: 0}", r"data.maps_test: 0"),
+    ("data: {sim: {lag_s: 0.0}}", r"data.sim.lag_s: 0.0 \(expected a finite number > 0\)"),
+    ("data: {sim: {leg_lo: 8.0}}", r"data.sim: leg_lo 8 > leg_hi 7"),
+    ("drive: {duration_s: .nan}", r"drive.duration_s: nan \(expected a finite number > 0\)"),
+    ("drive: {mixed_lo_s: 9.0}", r"drive: mixed_lo_s 9 > mixed_hi_s 8"),
+    ("drive: {heading_limit_deg: 270.0}", r"heading_limit_deg: 270.0 \(expected a finite number > 0 and <= 180\)"),
+])
+def test_every_numeric_profile_setting_is_range_checked(tmp_path, monkeypatch, text: str, message: str) -> None:
+    monkeypatch.setattr(config, "PROFILES_DIR", tmp_path)
+    (tmp_path / "p.yaml").write_text(text + "\n")
+    with pytest.raises(ConfigError, match=message):
+        config.load_profile("p")
+
+
+@pytest.mark.parametrize(("text", "message"), [
+    ("lr: -0.001", r"x.yaml.lr: -0.001 \(expected a finite number > 0\)"),
+    ("lr: .nan", r"x.yaml.lr: nan"),
+    ("kd_weight: 1.5", r"x.yaml.kd_weight: 1.5 \(expected a finite number >= 0 and <= 1\)"),
+    ("epochs: 0", r"x.yaml.epochs: 0"),
+    ("schedule_factor: 0", r"x.yaml.schedule_factor: 0 \(expected a finite number >= 1\)"),
+])
+def test_every_numeric_stage_setting_is_range_checked(tmp_path, monkeypatch, text: str, message: str) -> None:
+    _stage_dirs(tmp_path, monkeypatch, {"x.yaml": f"network: baseline\n{text}\n"})
+    with pytest.raises(ConfigError, match=message):
+        config.load_stage("x")

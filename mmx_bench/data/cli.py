@@ -4,11 +4,10 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import math
 import sys
 from pathlib import Path
 
-from mmx_bench.config import ConfigError, DataConfig, SimConfig, data_root, load_profile
+from mmx_bench.config import ConfigError, DataConfig, SimConfig, check_ranges, data_root, load_profile
 
 
 def _simulate(args: argparse.Namespace) -> int:
@@ -35,13 +34,8 @@ def sim_override(sim: SimConfig, item: str) -> SimConfig:
         number = float(value)
     except ValueError:
         raise ConfigError(f"--sim {item!r}: {value!r} is not a number") from None
-    if not math.isfinite(number) or (number < 0 and key != "steer_trim") or (number == 0 and key == "lag_s"):
-        want = {"steer_trim": "", "lag_s": " > 0"}.get(key, " >= 0")
-        raise ConfigError(f"--sim {item!r}: expected a finite number{want}")
     out = dataclasses.replace(sim, **{key: number})
-    for lo, hi in (("width_lo", "width_hi"), ("leg_lo", "leg_hi")):
-        if getattr(out, lo) > getattr(out, hi):
-            raise ConfigError(f"--sim {item!r}: {lo} {getattr(out, lo):g} > {hi} {getattr(out, hi):g}")
+    check_ranges(out, f"--sim {item!r}: sim")
     return out
 
 
