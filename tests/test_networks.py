@@ -179,3 +179,22 @@ def test_mmen_soft_relaxation_runs_every_expert_and_reaches_the_main_gate() -> N
     assert all(v == [4] for v in calls.values()), calls
     out["steer"].sum().backward()
     assert net.main_gate.fc.weight.grad is not None and net.main_gate.fc.weight.grad.abs().sum() > 0
+
+
+@pytest.mark.parametrize("nid", list_networks())
+def test_a_non_finite_lidar_value_reads_as_no_return_and_is_counted(nid: str) -> None:
+    torch.manual_seed(0)
+    net = create_network(nid).eval()
+    cams = torch.randint(0, 256, (3, *CAMS_SHAPE), dtype=torch.uint8)
+    lidar = torch.rand(3, *LIDAR_SHAPE)
+    lidar[:, :, 2:6, 140:160] = 0.0  # the patch, read as no return
+    dirty = lidar.clone()
+    dirty[0, :, 2:6, 140:160] = float("nan")
+    dirty[1, 0, 2:6, 140:160] = float("inf")
+    dirty[2, 1, 3, 150] = -float("inf")
+    with torch.no_grad():
+        clean, out = net.forward_aux(cams, lidar), net.forward_aux(cams, dirty)
+    assert out["nonfinite"].tolist() == [160, 80, 1] and clean["nonfinite"].tolist() == [0, 0, 0]
+    for k, v in ((k, v) for k, v in out.items() if k != "nonfinite"):  # as if they were zeros: a NaN decides no route
+        assert torch.equal(v, clean[k]) if not v.is_floating_point() else torch.allclose(v, clean[k], equal_nan=True), k
+        assert not v.is_floating_point() or bool(torch.isfinite(v[~torch.isnan(clean[k])]).all()), k

@@ -37,6 +37,17 @@ def check_inputs(cams: torch.Tensor, lidar: torch.Tensor) -> None:
         raise ValueError(f"batch sizes differ: cams has {cams.shape[0]} samples, lidar {lidar.shape[0]}")
 
 
+def read_inputs(cams: torch.Tensor, lidar: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`check_inputs`, then the LiDAR as float with every non-finite value read as "no return"
+    (0, as a disabled sensor reads; docs/design.md section 8c), and how many there were per sample
+    (``int64 [B]``, the networks' ``nonfinite`` output): a NaN never decides a route or reaches a loss.
+    Cameras are uint8 and cannot hold one."""
+    check_inputs(cams, lidar)
+    lidar = lidar.float()
+    bad = ~torch.isfinite(lidar)
+    return cams, lidar.masked_fill(bad, 0.0), bad.flatten(1).sum(1)
+
+
 def camera_input(cams: torch.Tensor, i: int) -> torch.Tensor:
     """Camera ``i`` as float in [0, 1]; a disabled camera stays exactly zero."""
     return cams[:, i].float().div_(255.0)

@@ -12,7 +12,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from mmx_bench.nets.base import FlopRow, Head, SteeringNet, check_inputs, register_network
+from mmx_bench.nets.base import FlopRow, Head, SteeringNet, read_inputs, register_network
 from mmx_bench.nets.extractors import CAMERA_EXPERT, LIDAR_EXPERT, Extractor
 from mmx_bench.nets.fusion import FEAT, N_SENSORS, NetGated, fused_dim, gated_fusion
 from mmx_bench.nets.gates import GateMLP, LidarGate, MainGate
@@ -36,12 +36,12 @@ class LidarWindowExperts(SteeringNet):
         self.head = Head(fused_dim(len(WINDOW_STARTS), self.FUSION))
 
     def forward_aux(self, cams: torch.Tensor, lidar: torch.Tensor) -> dict[str, torch.Tensor]:
-        check_inputs(cams, lidar)
-        lidar = lidar.float()
+        cams, lidar, nonfinite = read_inputs(cams, lidar)
         f = torch.stack([ex(lidar[..., s : s + WINDOW]) for ex, s in zip(self.experts, WINDOW_STARTS, strict=True)], 1)
         logits = self.gate(f.flatten(1))
         g = logits.softmax(-1)
-        return {"steer": self.head(gated_fusion(f, g, self.FUSION)), "gate": g, "gate_logits": logits}
+        steer = self.head(gated_fusion(f, g, self.FUSION))
+        return {"steer": steer, "gate": g, "gate_logits": logits, "nonfinite": nonfinite}
 
 
 @register_network("s11_concat", stage="s11")
@@ -66,11 +66,10 @@ class FixedLidarWindows(SteeringNet):
         self.heads = nn.ModuleList(Head(LIDAR_EXPERT.out_dim) for _ in WINDOW_STARTS)
 
     def forward_aux(self, cams: torch.Tensor, lidar: torch.Tensor) -> dict[str, torch.Tensor]:
-        check_inputs(cams, lidar)
-        lidar = lidar.float()
+        cams, lidar, nonfinite = read_inputs(cams, lidar)
         ws = torch.stack([h(ex(lidar[..., s : s + WINDOW]))
                           for ex, h, s in zip(self.experts, self.heads, WINDOW_STARTS, strict=True)], 1)
-        return {"steer": ws.mean(1), "window_steer": ws}
+        return {"steer": ws.mean(1), "window_steer": ws, "nonfinite": nonfinite}
 
 
 def lidar_branch(gate: LidarGate, expert: Extractor, lidar: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -91,9 +90,9 @@ class LidarGating(SteeringNet):
         self.head = Head(LIDAR_EXPERT.out_dim + 1)
 
     def forward_aux(self, cams: torch.Tensor, lidar: torch.Tensor) -> dict[str, torch.Tensor]:
-        check_inputs(cams, lidar)
-        feat, g_l = lidar_branch(self.lidar_gate, self.lidar_expert, lidar.float())
-        return {"steer": self.head(feat), "g_l": g_l}
+        cams, lidar, nonfinite = read_inputs(cams, lidar)
+        feat, g_l = lidar_branch(self.lidar_gate, self.lidar_expert, lidar)
+        return {"steer": self.head(feat), "g_l": g_l, "nonfinite": nonfinite}
 
 
 @register_network("s21", stage="s21", multimodal=True)
@@ -145,8 +144,7 @@ class MMEN(SteeringNet):
         self, cams: torch.Tensor, lidar: torch.Tensor, route: torch.Tensor | None = None
     ) -> dict[str, torch.Tensor]:
         """``route`` (``[B]`` sensor indices) overrides the main gate's choice (FLOP counting)."""
-        check_inputs(cams, lidar)
-        lidar = lidar.float()
+        cams, lidar, nonfinite = read_inputs(cams, lidar)
         gate_logits = self.main_gate(cams, lidar)  # the raw cams: each extractor converts what it reads
         if route is None:
             route = gate_logits.argmax(1)
@@ -173,7 +171,7 @@ class MMEN(SteeringNet):
             v = feats.new_empty(b, FEAT + 1).index_copy_(0, order, feats)
         onehot = nn.functional.one_hot(route, N_SENSORS).to(v.dtype)
         steer = self.head(torch.cat([v, onehot], 1))
-        return {"steer": steer, "route": route, "gate_logits": gate_logits, "g_l": g_l}
+        return {"steer": steer, "route": route, "gate_logits": gate_logits, "g_l": g_l, "nonfinite": nonfinite}
 
     def forward_soft(self, cams: torch.Tensor, lidar: torch.Tensor) -> dict[str, torch.Tensor]:
         """The relaxation that trains the main gate jointly with the experts (ablation ``mmen_e2e``).
@@ -182,13 +180,12 @@ class MMEN(SteeringNet):
         gate's softmax instead of its one-hot argmax; at g one-hot this is ``forward_aux``.
         The crop at g_L is an index, so G^L learns only through the g_L fed to the head.
         """
-        check_inputs(cams, lidar)
-        lidar = lidar.float()
+        cams, lidar, nonfinite = read_inputs(cams, lidar)
         logits = self.main_gate(cams, lidar)
         v = torch.stack([self._branch(r, cams, lidar)[0] for r in range(N_SENSORS)], 1)  # [B, 4, 513]
         g = logits.softmax(-1).to(v.dtype)
         steer = self.head(torch.cat([(v * g[:, :, None]).sum(1), g], 1))
-        return {"steer": steer, "gate": g.float(), "gate_logits": logits}
+        return {"steer": steer, "gate": g.float(), "gate_logits": logits, "nonfinite": nonfinite}
 
     def _branch(
         self, r: int, cams: torch.Tensor, lidar: torch.Tensor, idx: torch.Tensor | None = None

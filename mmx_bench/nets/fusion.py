@@ -9,7 +9,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from mmx_bench.nets.base import Head, SteeringNet, check_inputs, per_camera, register_network
+from mmx_bench.nets.base import Head, SteeringNet, per_camera, read_inputs, register_network
 from mmx_bench.nets.extractors import CAMERA_EXPERT, LIDAR_FULL, Extractor
 from mmx_bench.nets.gates import GateMLP
 from mmx_bench.sensors import N_CAMS
@@ -56,8 +56,8 @@ class Baseline(SteeringNet):
         self.head = Head(N_SENSORS * FEAT)
 
     def forward_aux(self, cams: torch.Tensor, lidar: torch.Tensor) -> dict[str, torch.Tensor]:
-        check_inputs(cams, lidar)
-        return {"steer": self.head(self.features(cams, lidar).flatten(1))}
+        cams, lidar, nonfinite = read_inputs(cams, lidar)
+        return {"steer": self.head(self.features(cams, lidar).flatten(1)), "nonfinite": nonfinite}
 
 
 @register_network("netgated", multimodal=True, paper_row="NetGated (NG)", paper_mflops=204.90)
@@ -77,11 +77,12 @@ class NetGated(SteeringNet):
         self.head = Head(fused_dim(N_SENSORS, self.FUSION))
 
     def forward_aux(self, cams: torch.Tensor, lidar: torch.Tensor) -> dict[str, torch.Tensor]:
-        check_inputs(cams, lidar)
+        cams, lidar, nonfinite = read_inputs(cams, lidar)
         f = self.features(cams, lidar)
         logits = self.gate(f.flatten(1))
         g = logits.softmax(-1)
-        return {"steer": self.head(gated_fusion(f, g, self.FUSION)), "gate": g, "gate_logits": logits}
+        steer = self.head(gated_fusion(f, g, self.FUSION))
+        return {"steer": steer, "gate": g, "gate_logits": logits, "nonfinite": nonfinite}
 
 
 @register_network("sensor_dropout", multimodal=True, paper_row="Sensor Dropout (SD)", paper_mflops=204.69)
@@ -101,9 +102,9 @@ class SensorDropout(SteeringNet):
     def forward_aux(
         self, cams: torch.Tensor, lidar: torch.Tensor, keep: torch.Tensor | None = None
     ) -> dict[str, torch.Tensor]:
-        check_inputs(cams, lidar)
+        cams, lidar, nonfinite = read_inputs(cams, lidar)
         f = self.features(cams, lidar)
-        out = {"steer_full": self.head(f.flatten(1))}
+        out = {"steer_full": self.head(f.flatten(1)), "nonfinite": nonfinite}
         if keep is None:
             out["steer"] = out["steer_full"]
         else:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from mmx_bench.nets.base import Head, SteeringNet, camera_input, check_inputs, per_camera, register_network
+from mmx_bench.nets.base import Head, SteeringNet, camera_input, per_camera, read_inputs, register_network
 from mmx_bench.nets.extractors import CAMERA_EXPERT, LIDAR_FULL, Extractor
 from mmx_bench.sensors import N_CAMS
 
@@ -22,8 +22,8 @@ class LidarOnly(SteeringNet):
         self.head = Head(LIDAR_FULL.out_dim)
 
     def forward_aux(self, cams: torch.Tensor, lidar: torch.Tensor) -> dict[str, torch.Tensor]:
-        check_inputs(cams, lidar)
-        return {"steer": self.head(self.lidar_expert(lidar.float()))}
+        cams, lidar, nonfinite = read_inputs(cams, lidar)
+        return {"steer": self.head(self.lidar_expert(lidar)), "nonfinite": nonfinite}
 
 
 @register_network("single_camera", paper_row="Single Camera", paper_mflops=50.58)
@@ -36,8 +36,8 @@ class SingleCamera(SteeringNet):
         self.head = Head(CAMERA_EXPERT.out_dim)
 
     def forward_aux(self, cams: torch.Tensor, lidar: torch.Tensor) -> dict[str, torch.Tensor]:
-        check_inputs(cams, lidar)
-        return {"steer": self.head(self.cam_expert(camera_input(cams, CENTER)))}
+        cams, lidar, nonfinite = read_inputs(cams, lidar)
+        return {"steer": self.head(self.cam_expert(camera_input(cams, CENTER))), "nonfinite": nonfinite}
 
 
 @register_network("three_cameras", paper_row="Three Cameras", paper_mflops=151.48)
@@ -50,5 +50,5 @@ class ThreeCameras(SteeringNet):
         self.head = Head(N_CAMS * CAMERA_EXPERT.out_dim)
 
     def forward_aux(self, cams: torch.Tensor, lidar: torch.Tensor) -> dict[str, torch.Tensor]:
-        check_inputs(cams, lidar)
-        return {"steer": self.head(per_camera(self.cam_experts, cams).flatten(1))}
+        cams, lidar, nonfinite = read_inputs(cams, lidar)
+        return {"steer": self.head(per_camera(self.cam_experts, cams).flatten(1)), "nonfinite": nonfinite}

@@ -250,6 +250,8 @@ def evaluate_stage(
         pred = evaluate.predict(fn, loader, case, fingerprint, "test", rt.device)
         if "pred" in pred:
             metrics[f"test_mse_case{case}"] = evaluate.mse(pred)
+        if "nonfinite" in pred and case == eval_cases[0]:  # read as "no return" (docs/design.md section 8c)
+            metrics["test_nonfinite_values"] = float(pred["nonfinite"].sum())
         if scored_by_s21(cfg) and case in FAILURE_CASES:
             t = evaluate.predict(teachers[f"s21_case{case}"], loader, case, fingerprint, "test", rt.device)
             pred.setdefault("route", pred["gate_logits"].argmax(1))
