@@ -32,6 +32,8 @@ TAG := $(PROFILE)
 DATA_FLAG :=
 endif
 DATASET := $(DATA_DIR)/manifest.json
+# a drive is redone when the profile's drive settings may have changed
+PROFILE_FILE := $(CURDIR)/experiments/profiles/$(PROFILE).yaml
 RUNS := $(MMX_RUNS_DIR)/$(TAG)
 STAGE_CMD = $(LAUNCH) $(PY) -m mmx_bench train $(1) --profile $(PROFILE) --seed $* --matrix-seeds "$(SEEDS)" $(DATA_FLAG)
 DRIVE_CMD = $(LAUNCH) $(PY) -m mmx_bench drive-net $(1) --profile $(PROFILE) --seed $* $(DATA_FLAG)

@@ -74,6 +74,12 @@ def _cmd_table(args: argparse.Namespace) -> None:
              "walltime": ("train", "ablation", "diagnosis"), "fitness": ("train", "ablation", "diagnosis"),
              "diagnose": ("train", "diagnosis"), "claims": ("train", "ablation", "drive"), "drive": ("train", "drive")}
     idx = tables.load_runs(args.profile, tag, fp, seeds, kinds=kinds.get(args.which, ("train",)))
+    if "drive" in kinds.get(args.which, ()):  # only the drives made with the profile's present settings
+        from mmx_bench.config import load_profile
+        from mmx_bench.drive.run import drive_digest
+        from mmx_bench.report.drive import keep_current
+
+        idx = keep_current(idx, drive_digest(load_profile(args.profile).drive))
     if args.which == "figures":
         paths = figures.figures(idx, out)
     elif args.which == "table-ablations":

@@ -142,6 +142,12 @@ def find_runs(c, experiment: str, filter_string: str = "", statuses: tuple[str, 
             return runs
 
 
+def download_artifact(run_id: str, path: str, dst: str) -> str:
+    """A run's artifact ``path`` into folder ``dst``; returns the local path (no progress bar per file)."""
+    os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
+    return client().download_artifacts(run_id, path, dst)
+
+
 def log_finished_run(
     experiment: str,
     run_name: str,

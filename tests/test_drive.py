@@ -96,17 +96,17 @@ def test_schedules_and_starts_are_the_same_for_every_network(maps) -> None:
 
 def test_the_same_seed_drives_the_same_way_and_the_inputs_are_masked(maps) -> None:
     torch.manual_seed(0)
-    net = create_network("baseline")
+    net = create_network("baseline").eval()
     eps = only(plan_episodes(maps, CFG), "case2")[:1]  # LiDAR off
     seen = []
 
     def spy(cams, lidar, expert):
         seen.append(float(lidar.abs().sum()))
-        return network_policy(net)(cams, lidar, expert)
+        return network_policy(net.forward_aux)(cams, lidar, expert)
 
     cfg = replace(CFG, duration_s=3.0)
     (a,), frames = run_episodes(spy, maps, eps, cfg, PROFILE.data.sim, render_seed=1, keep_frames=0)
-    (b,), _ = run_episodes(network_policy(net), maps, eps, cfg, PROFILE.data.sim, render_seed=1)
+    (b,), _ = run_episodes(network_policy(net.forward_aux), maps, eps, cfg, PROFILE.data.sim, render_seed=1)
     assert np.array_equal(a.pose, b.pose) and np.array_equal(a.command, b.command)
     assert seen and max(seen) == 0.0  # case 2: the network saw no LiDAR
     assert len(frames) == len(a.speed) and frames[0][0].dtype == np.uint8
@@ -128,25 +128,26 @@ def test_autonomy_and_per_case_measures() -> None:
     case = np.r_[np.zeros(30, np.int64), np.full(20, 2)]
     inter = np.zeros(n, bool)
     inter[[5, 40]] = True
-    log = EpisodeLog(None, np.zeros((n, 3)), np.zeros(n), np.zeros(n), np.zeros(n), np.full(n, -1), case,
-                     np.ones(n, bool), inter, np.zeros(n, bool), np.full(n, 0.1), np.full(n, 1.0))
+    log = EpisodeLog(None, np.zeros((n, 3)), np.zeros((n, 2)), np.zeros(n), np.zeros(n), np.zeros(n), np.full(n, -1),
+                     case, np.ones(n, bool), inter, np.zeros(n, bool), np.full(n, 0.1), np.full(n, 1.0))
     m = episode_metrics(log, takeover_s=2.0)
     assert m["duration_s"] == pytest.approx(10.0) and m["distance_m"] == pytest.approx(10.0)
     assert m["autonomy"] == pytest.approx(1 - 2 * 2.0 / 10.0) and m["mean_abs_offset_m"] == pytest.approx(0.1)
     s = summarise([log], 2.0)
     assert s["interventions_per_100m"] == pytest.approx(20.0)
-    assert s["autonomy_mean_case0"] == pytest.approx(1 - 2.0 / 6.0) and s["interventions_case2"] == 1
+    assert s["interventions_case0"] == 1 and s["interventions_case2"] == 1
+    assert s["interventions_per_100m_case0"] == pytest.approx(100 / 6.0) and "autonomy_mean_case0" not in s
 
 
 def test_mixed_metrics_are_named_per_case() -> None:
     n = 40
     sched = make_schedule("mixed", n, HZ, np.random.default_rng(0))
     ep = type("E", (), {"schedule": sched})()
-    log = EpisodeLog(ep, np.zeros((n, 3)), np.zeros(n), np.zeros(n), np.zeros(n), np.full(n, -1), sched.case,
-                     np.ones(n, bool), np.zeros(n, bool), np.zeros(n, bool), np.zeros(n), np.ones(n))
+    log = EpisodeLog(ep, np.zeros((n, 3)), np.zeros((n, 2)), np.zeros(n), np.zeros(n), np.zeros(n), np.full(n, -1),
+                     sched.case, np.ones(n, bool), np.zeros(n, bool), np.zeros(n, bool), np.zeros(n), np.ones(n))
     m = family_metrics([log], "mixed", 1.0)
     assert m["autonomy_mean_mixed"] == 1.0
-    assert {f"autonomy_mean_mixed_case{c}" for c in np.unique(sched.case)} <= set(m)
+    assert {f"interventions_per_100m_mixed_case{c}" for c in np.unique(sched.case)} <= set(m)
 
 
 def test_only_a_simulated_dataset_can_be_driven(tmp_path) -> None:
@@ -159,3 +160,56 @@ def test_only_a_simulated_dataset_can_be_driven(tmp_path) -> None:
 def test_every_table3_network_drives() -> None:
     assert drive_networks() == ["lidar_only", "single_camera", "three_cameras", "baseline", "netgated",
                                 "sensor_dropout", "lidar_gating", "mmen"]
+
+
+def test_a_takeover_lasts_takeover_s_and_the_policy_then_has_the_wheel_again(maps) -> None:
+    eps = only(plan_episodes(maps, CFG), "case0")[:1]
+    (g,), _ = run_episodes(constant_policy(float("nan")), maps, eps, CFG, PROFILE.data.sim)
+    steps = round(CFG.takeover_s * HZ)
+    at = np.flatnonzero(g.intervention)
+    assert len(at) > 2 and np.all(np.diff(at) == steps + 1)  # hand back, answer NaN, hand over again
+    assert np.array_equal(np.flatnonzero(g.autonomous), at)
+    m = episode_metrics(g, CFG.takeover_s)
+    assert m["autonomy"] == pytest.approx(1 - len(at) * CFG.takeover_s / m["duration_s"])
+
+
+def test_an_episode_sees_the_same_noise_whichever_episodes_drive_beside_it(maps) -> None:
+    eps = only(plan_episodes(maps, CFG), "mixed")
+    cfg = replace(CFG, duration_s=0.4)
+    _, together = run_episodes(expert_policy, maps, eps, cfg, PROFILE.data.sim, render_seed=2, keep_frames=len(eps) - 1)
+    _, alone = run_episodes(expert_policy, maps, eps[-1:], cfg, PROFILE.data.sim, render_seed=2, keep_frames=0)
+    _, other = run_episodes(expert_policy, maps, eps[-1:], cfg, PROFILE.data.sim, render_seed=3, keep_frames=0)
+    assert np.array_equal(together[0][0], alone[0][0]) and np.array_equal(together[1][0], alone[1][0])
+    assert not np.array_equal(alone[0][0], other[0][0])  # another seed, other noise
+
+
+def test_drive_cells_pool_seeds_and_rank_networks_within_a_case() -> None:
+    from types import SimpleNamespace
+
+    from mmx_bench.report import drive as report
+    from mmx_bench.report.tables import RunIndex
+
+    def run(metrics, tags=None):
+        return SimpleNamespace(data=SimpleNamespace(metrics=metrics, tags=tags or {}), info=None)
+
+    runs = {}
+    for s, (mean, std) in enumerate([(0.8, 0.1), (0.6, 0.2)]):
+        runs[("baseline@whole", s)] = run({"autonomy_mean_case0": mean, "autonomy_std_case0": std, "episodes_case0": 4,
+                                           "interventions_case0": 2 + s, "distance_m_case0": 50.0,
+                                           "collisions_case0": s, "mean_abs_offset_m_case0": 0.1},
+                                          {"mmx.drive": "abc" if s == 0 else "old"})
+    c = report.cell(RunIndex(runs), "baseline", "case0")
+    assert c["autonomy_mean"] == pytest.approx(0.7) and c["n_seeds"] == 2 and c["episodes"] == 8
+    # the std over all eight episodes, from each seed's mean and std over its four
+    assert c["autonomy_std"] == pytest.approx(np.sqrt((4 * (0.1**2 + 0.8**2) + 4 * (0.2**2 + 0.6**2)) / 8 - 0.7**2))
+    assert c["interventions_per_100m"] == pytest.approx(5.0) and c["collisions"] == 1
+    assert report.cell(RunIndex(runs), "baseline", "mixed") is None
+    assert set(report.keep_current(RunIndex(runs), "abc").runs) == {("baseline@whole", 0)}
+    # three networks whose offline order is their driving order in case 0, reversed in case 2
+    idx = {}
+    for i, n in enumerate(("lidar_only", "baseline", "mmen")):
+        idx[(n, 0)] = run({"test_mse_case0": 0.1 * (i + 1), "test_mse_case2": 0.1 * (i + 1)})
+        idx[(f"{n}@whole", 0)] = run({"autonomy_mean_case0": 1.0 - 0.1 * i, "autonomy_mean_case2": 0.5 + 0.1 * i})
+    q = report.offline_vs_closed_loop(RunIndex(idx), ["lidar_only", "baseline", "mmen"])
+    assert q.measured == pytest.approx(0.0) and q.verdict == "not resolved"  # (1 + -1) / 2, one seed
+    assert report.spearman([(1, 2), (2, 4), (3, 9)]) == pytest.approx(1.0) and report.spearman([(1, 1)] * 3) is None

@@ -163,12 +163,19 @@ def test_drive_is_tabled_from_its_runs_with_figures_and_animations(smoke) -> Non
                              "collisions", "mean_abs_offset_m", "episodes", "n_seeds"]
     assert {(r["network"], r["case"]) for r in rows} == {(n, s) for n in drive_networks() for s in SCHEDULES}
     assert all(0.0 <= float(r["autonomy_mean"]) <= 1.0 and r["n_seeds"] == "1" for r in rows)
+    md = (out / "drive.md").read_text()
+    assert "MMEN drives with the highest autonomy" in md and "offline test-MSE order" in md
     for name in ("drive_trajectories.png", "drive_mmen_gate.png"):
         assert (out / "figures" / name).stat().st_size > 10_000
     c = tracking.client(smoke["env"]["MLFLOW_TRACKING_URI"])
     runs = tracking.find_runs(c, "mmx-tiny", "tags.`mmx.kind` = 'drive'")
     assert {(r.data.tags["mmx.network"], r.data.tags["mmx.schedule"]) for r in runs} == {
         (n, f) for n in drive_networks() for f in ("whole", "mixed")}
+    by = {(r.data.tags["mmx.network"], r.data.tags["mmx.schedule"]): r for r in runs}
+    for r in rows:  # one seed: the table's cells are the runs' metrics
+        m = by[(r["network"], "mixed" if r["case"] == "mixed" else "whole")].data.metrics
+        assert float(r["autonomy_mean"]) == pytest.approx(m[f"autonomy_mean_{r['case']}"], rel=1e-5)
+        assert float(r["episodes"]) == m[f"episodes_{r['case']}"]
     mixed = next(r for r in runs if r.data.tags["mmx.schedule"] == "mixed")
     names = {a.path for a in c.list_artifacts(mixed.info.run_id)}
     assert {"episodes_mixed.npz", f"drive_{mixed.data.tags['mmx.network']}.gif"} <= names

@@ -2,7 +2,8 @@
 
 Each frame: the three (masked) cameras at half size; the LiDAR's range channel below them; a
 steering bar (white: the network's command, green: the expert's at the same state); the chosen
-sensor framed in yellow for MMEN; the failure case and an intervention written in the corner.
+sensor framed in yellow for MMEN; the time, the failure case, the gate's choice and, while the expert
+drives after an intervention, "EXPERT" written in the corner.
 """
 
 from __future__ import annotations

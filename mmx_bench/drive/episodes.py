@@ -5,12 +5,14 @@ rendered at its truck's pose, its schedule's failure masks are applied (docs/des
 and one batched forward gives every episode's command. The truck is the recording's kinematic
 bicycle with the same steering trim and pace (``mmx_bench.sim.driver``).
 
-Interventions (Bojarski et al. 2016, PilotNet): when the truck comes closer to a wall or obstacle
-than ``clearance_m``, heads more than ``heading_limit_deg`` off the path's direction, or the policy
-answers with a non-finite command, the expert takes over: the truck is put back on the reference
-path at its nearest point, heading along it, and the expert (pure pursuit, no human habits) drives
-``takeover_s`` before the policy has the wheel again. Contact with a wall (the recording's 0.12 m)
-is also counted as a collision.
+Interventions (Bojarski et al. 2016, PilotNet): after a step that brings the sensor rig or the rear
+axle closer than ``clearance_m`` to a wall or obstacle (a distance field of the map's occupancy grid,
+0.1 m cells), heads the truck more than ``heading_limit_deg`` off the path's direction, or when the
+policy answered with a non-finite command, the expert takes over: the truck is put back on the
+reference path at the rig's nearest point, heading along it, and the expert (pure pursuit, no human
+habits) drives ``round(takeover_s x 5)`` steps before the policy has the wheel again. Contact with a
+wall (the recording's 0.12 m at the rig) is also counted as a collision. The step log records where
+each command took the truck (before any reset), so an intervention is drawn where it happened.
 """
 
 from __future__ import annotations
@@ -25,9 +27,9 @@ import torch
 from mmx_bench.config import DriveConfig, SimConfig
 from mmx_bench.drive.schedules import SCHEDULES, Schedule, make_schedule
 from mmx_bench.sensors import apply_failure
-from mmx_bench.sim.driver import DT, HZ, PATH_DS, RIG_AHEAD, Route, rig, truck_speed, truck_step
+from mmx_bench.sim.driver import HZ, PATH_DS, RIG_AHEAD, Route, rig, truck_speed, truck_step
 from mmx_bench.sim.render import Renderer
-from mmx_bench.sim.world import World
+from mmx_bench.sim.world import CELL, World
 
 CONTACT_M = 0.12  # the recording's "touched something"
 HEADING_DS = 1.0  # the path's direction is taken over this far ahead (smooths the corners)
@@ -42,14 +44,27 @@ Policy = Callable[[torch.Tensor, torch.Tensor, np.ndarray], dict[str, np.ndarray
 
 @dataclass
 class DriveMap:
-    """A test map ready to drive: the world, the expert's route on it and the operator's pace (m/s)."""
+    """A test map ready to drive: the world, the expert's route on it, the operator's pace (m/s) and the
+    distance (m) from every occupancy cell to the nearest occupied one."""
 
     world: World
     speed_map: float
     route: Route = field(init=False)
+    clearance: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
+        from scipy.ndimage import distance_transform_edt
+
         self.route = Route(self.world)
+        # cell centre to the nearest occupied cell's centre, less half a cell: to its edge
+        self.clearance = distance_transform_edt(self.world.free) * CELL - CELL / 2
+
+    def clearance_at(self, x: float, y: float) -> float:
+        """Distance (m) from a point to the nearest wall or obstacle, at the grid's resolution (0 outside)."""
+        w = self.world
+        i, j = math.floor((x - float(w.origin[0])) / CELL), math.floor((y - float(w.origin[1])) / CELL)
+        gy, gx = self.clearance.shape
+        return float(self.clearance[j, i]) if 0 <= i < gx and 0 <= j < gy else 0.0
 
 
 @dataclass(frozen=True)
@@ -74,9 +89,12 @@ def plan_episodes(maps: list[DriveMap], cfg: DriveConfig) -> list[Episode]:
                 k = int(rng.integers(0, max(r.n - need, 1)))
                 lat = float(rng.uniform(-0.1, 0.1))
                 dyaw = float(rng.normal(0.0, math.radians(4.0)))
-                rx, ry = r.ref_xy[k][0] - math.sin(r.head[k]) * lat, r.ref_xy[k][1] + math.cos(r.head[k]) * lat
-                if dm.world.free_at(rx, ry, cfg.clearance_m + 0.1):
+                bx, by, yaw = _on_path(r, k, lat, dyaw)
+                if min(dm.clearance_at(*rig(bx, by, yaw)), dm.clearance_at(bx, by)) >= cfg.clearance_m + 0.1:
                     break
+            else:
+                raise ValueError(f"test map {m}: no start with {cfg.clearance_m + 0.1:.2f} m of clearance in 100 "
+                                 "draws (drive.clearance_m too large for these corridors?)")
             for code, name in enumerate(SCHEDULES):
                 srng = np.random.default_rng(np.random.SeedSequence([cfg.seed, m, s, 1000 + code]))
                 sched = make_schedule(name, n_steps, HZ, srng, (cfg.mixed_lo_s, cfg.mixed_hi_s))
@@ -86,10 +104,11 @@ def plan_episodes(maps: list[DriveMap], cfg: DriveConfig) -> list[Episode]:
 
 @dataclass
 class EpisodeLog:
-    """One episode, step by step (``T`` = steps driven); poses are where the sensors were rendered."""
+    """One episode, step by step (``T`` = steps driven)."""
 
     episode: Episode
-    pose: np.ndarray  # [T, 3] rig x, y, yaw
+    pose: np.ndarray  # [T, 3] rig x, y, yaw where the sensors were rendered
+    after: np.ndarray  # [T, 2] rig x, y where the step's command took the truck (before a reset)
     command: np.ndarray  # [T] the policy's answer (NaN allowed)
     executed: np.ndarray  # [T] what steered the truck (the policy's, clipped, or the expert's)
     expert: np.ndarray  # [T] the expert's command at the same state
@@ -98,7 +117,7 @@ class EpisodeLog:
     autonomous: np.ndarray  # [T] bool: the policy had the wheel
     intervention: np.ndarray  # [T] bool: the expert took over after this step
     collision: np.ndarray  # [T] bool
-    offset: np.ndarray  # [T] lateral offset from the reference path (m)
+    offset: np.ndarray  # [T] lateral offset from the reference path where the command took the rig (m)
     speed: np.ndarray  # [T] m/s
 
 
@@ -109,7 +128,7 @@ class _Truck:
     yaw: float
     idx: int
     u: float = 0.0  # the last executed command (the pace slows in turns)
-    takeover_left: float = 0.0
+    takeover_left: int = 0  # steps the expert still drives
     done: bool = False
     rows: list = field(default_factory=list)
 
@@ -142,11 +161,16 @@ def run_episodes(policy: Policy, maps: list[DriveMap], episodes: list[Episode], 
     """Drive every episode with ``policy``; returns their logs and, if ``keep_frames`` names an episode,
     that episode's masked inputs at each step (for the animation).
 
-    ``render_seed`` fixes the cameras' noise: the same policy, seed and episodes give the same logs.
+    ``render_seed`` fixes the cameras' noise, one stream per episode: the same policy, seed and episode
+    give the same log, whichever other episodes drive beside it.
     """
     n_steps = round(cfg.duration_s * HZ)
+    takeover_steps = max(round(cfg.takeover_s * HZ), 1)
     renderers = [Renderer(dm.world, np.random.default_rng(np.random.SeedSequence([render_seed, m])))
                  for m, dm in enumerate(maps)]
+    # one stream per episode, keyed by what the episode is (map, start, schedule), not by its place in the list
+    streams = [np.random.default_rng(np.random.SeedSequence(
+        [render_seed, ep.map_index, ep.start, SCHEDULES.index(ep.schedule.name)])) for ep in episodes]
     trucks = []
     for ep in episodes:
         r = maps[ep.map_index].route
@@ -157,15 +181,16 @@ def run_episodes(policy: Policy, maps: list[DriveMap], episodes: list[Episode], 
         live = [e for e, tr in enumerate(trucks) if not tr.done]
         if not live:
             break
-        poses, expert = [], []
+        poses, expert, rendered = [], [], []
         for e in live:
             tr, dm = trucks[e], maps[episodes[e].map_index]
             rx, ry = rig(tr.bx, tr.by, tr.yaw)
             poses.append((rx, ry, tr.yaw))
             speed = truck_speed(dm.speed_map, tr.u)
             expert.append(dm.route.pursuit(tr.idx, tr.bx, tr.by, tr.yaw, rx, ry, speed, habits))
-        rendered = [renderers[episodes[e].map_index].frame(np.array(p)) for e, p in zip(live, poses, strict=True)]
+            rendered.append(renderers[episodes[e].map_index].frame(np.array(poses[-1]), streams[e]))
         cams = torch.from_numpy(np.stack([c for c, _ in rendered]))
+        # quantised as the dataset stores the scan (float16)
         lidar = torch.from_numpy(np.stack([lv for _, lv in rendered]).astype(np.float16).astype(np.float32))
         case = torch.tensor([int(episodes[e].schedule.case[t]) for e in live])
         cam_off = torch.tensor([int(episodes[e].schedule.cam_off[t]) for e in live])
@@ -179,40 +204,49 @@ def run_episodes(policy: Policy, maps: list[DriveMap], episodes: list[Episode], 
             frames.append((cams[i].numpy(), lidar[i].numpy()))
         for i, e in enumerate(live):
             tr, dm, ep = trucks[e], maps[episodes[e].map_index], episodes[e]
-            r, w = dm.route, dm.world
-            auto = tr.takeover_left <= 0
-            bad_command = auto and not math.isfinite(command[i])
-            executed = min(max(command[i], -1.0), 1.0) if auto and not bad_command else expert_np[i]
-            speed = truck_speed(dm.speed_map, tr.u)
-            rx0, ry0 = poses[i][0], poses[i][1]
-            offset = r.offset(tr.idx, rx0, ry0)
-            tr.bx, tr.by, tr.yaw = truck_step(tr.bx, tr.by, tr.yaw, executed + habits.steer_trim, speed)
-            tr.u = executed
-            tr.idx = r.nearest(tr.idx, tr.bx, tr.by)
-            rx, ry = rig(tr.bx, tr.by, tr.yaw)
-            heading_err = heading_error(r, tr.idx, tr.yaw)
-            collision = not w.free_at(rx, ry, CONTACT_M)
-            unsafe = collision or not w.free_at(rx, ry, cfg.clearance_m) or heading_err > limit
-            intervene = auto and (unsafe or bad_command)
-            if not auto:
-                tr.takeover_left -= DT
-            if intervene or collision:  # the expert puts the truck back on its path and drives on
-                tr.bx, tr.by, tr.yaw = _on_path(r, tr.idx)
-            if intervene:
-                tr.takeover_left = cfg.takeover_s
-            tr.rows.append((*poses[i], command[i], executed, expert_np[i], route[i], int(ep.schedule.case[t]),
-                            auto, intervene, collision, offset, speed))
-            if tr.idx >= r.n - int(1.5 / PATH_DS):
+            row = _step(tr, dm, cfg, habits, command[i], expert_np[i], limit, takeover_steps)
+            tr.rows.append((*row, *poses[i], route[i], int(ep.schedule.case[t])))
+            if tr.idx >= dm.route.n - int(1.5 / PATH_DS):
                 tr.done = True  # the end of the route
         if on_step is not None:
             on_step(t + 1, n_steps)
     return [_log(ep, tr.rows) for ep, tr in zip(episodes, trucks, strict=True)], frames
 
 
+def _step(tr: _Truck, dm: DriveMap, cfg: DriveConfig, habits: SimConfig, command: float, expert: float,
+          limit: float, takeover_steps: int) -> tuple:
+    """Move one truck by one step under the policy's ``command`` (or the expert's), judge where it got
+    to, hand over if it must; the log row's first part."""
+    r, w = dm.route, dm.world
+    auto = tr.takeover_left == 0
+    bad_command = auto and not math.isfinite(command)
+    executed = min(max(command, -1.0), 1.0) if auto and not bad_command else expert
+    speed = truck_speed(dm.speed_map, tr.u)
+    tr.bx, tr.by, tr.yaw = truck_step(tr.bx, tr.by, tr.yaw, executed + habits.steer_trim, speed)
+    tr.u = executed
+    tr.idx = r.nearest(tr.idx, tr.bx, tr.by)
+    rx, ry = rig(tr.bx, tr.by, tr.yaw)
+    rig_idx = r.nearest(tr.idx, rx, ry)
+    offset = r.offset(rig_idx, rx, ry)
+    collision = not w.free_at(rx, ry, CONTACT_M)
+    near = min(dm.clearance_at(rx, ry), dm.clearance_at(tr.bx, tr.by)) < cfg.clearance_m
+    unsafe = collision or near or heading_error(r, tr.idx, tr.yaw) > limit
+    intervene = auto and (unsafe or bad_command)
+    if not auto:
+        tr.takeover_left -= 1
+    if intervene or collision:  # the expert puts the truck back on its path and drives on
+        tr.bx, tr.by, tr.yaw = _on_path(r, rig_idx)
+        tr.idx = r.nearest(tr.idx, tr.bx, tr.by)
+    if intervene:
+        tr.takeover_left = takeover_steps
+    return command, executed, expert, auto, intervene, collision, offset, speed, rx, ry
+
+
 def _log(ep: Episode, rows: list) -> EpisodeLog:
-    a = np.array(rows, dtype=np.float64).reshape(-1, 13)
-    return EpisodeLog(ep, a[:, :3], a[:, 3], a[:, 4], a[:, 5], a[:, 6].astype(np.int64), a[:, 7].astype(np.int64),
-                      a[:, 8] > 0, a[:, 9] > 0, a[:, 10] > 0, a[:, 11], a[:, 12])
+    # row: command, executed, expert, auto, intervene, collision, offset, speed, after x, y, pose x, y, yaw, route, case
+    a = np.array(rows, dtype=np.float64).reshape(-1, 15)
+    return EpisodeLog(ep, a[:, 10:13], a[:, 8:10], a[:, 0], a[:, 1], a[:, 2], a[:, 13].astype(np.int64),
+                      a[:, 14].astype(np.int64), a[:, 3] > 0, a[:, 4] > 0, a[:, 5] > 0, a[:, 6], a[:, 7])
 
 
 # --- policies -----------------------------------------------------------------------------
@@ -228,16 +262,17 @@ def constant_policy(value: float) -> Policy:
     return policy
 
 
-def network_policy(net: torch.nn.Module) -> Policy:
-    """A trained network: one batched forward per step, in eval mode; MMEN also reports its route."""
-    net.eval()
+def network_policy(outputs: Callable[[torch.Tensor, torch.Tensor], dict[str, torch.Tensor]]) -> Policy:
+    """A trained network's outputs function (``stages.network_outputs``: eval mode, the profile's precision
+    and layout, as the offline evaluation runs it): one batched forward per step; MMEN also reports its
+    route. A module's ``forward_aux`` does as well (the tests)."""
 
     @torch.inference_mode()
     def policy(cams: torch.Tensor, lidar: torch.Tensor, expert: np.ndarray) -> dict[str, np.ndarray]:
-        out = net.forward_aux(cams, lidar)
-        res = {"steer": out["steer"].float().numpy()}
+        out = outputs(cams, lidar)
+        res = {"steer": out["steer"].float().cpu().numpy()}
         if "route" in out:
-            res["route"] = out["route"].numpy()
+            res["route"] = out["route"].cpu().numpy()
         return res
 
     return policy

@@ -34,7 +34,8 @@ def episode_metrics(log: EpisodeLog, takeover_s: float, mask: np.ndarray | None 
 def summarise(logs: list[EpisodeLog], takeover_s: float) -> dict[str, float]:
     """Mean and std of autonomy over episodes, interventions per 100 m over the distance they drove
     together, the collisions they had, their mean offset; and, for schedules that mix cases, the same
-    per case (``<measure>_case<c>``) over the steps when that case held."""
+    but autonomy per case (``<measure>_case<c>``) over the steps when that case held (an intervention
+    counts for the case in which it happened)."""
     per = [episode_metrics(g, takeover_s) for g in logs]
     out = _pool(per)
     out["episodes"] = float(len(logs))
@@ -43,7 +44,8 @@ def summarise(logs: list[EpisodeLog], takeover_s: float) -> dict[str, float]:
         for c in sorted(CASES):
             part = [episode_metrics(g, takeover_s, g.case == c) for g in logs if (g.case == c).any()]
             if part:
-                out |= {f"{k}_case{c}": v for k, v in _pool(part).items()}
+                # no autonomy per case: a takeover started in one case runs on into the next
+                out |= {f"{k}_case{c}": v for k, v in _pool(part).items() if not k.startswith("autonomy")}
     return out
 
 

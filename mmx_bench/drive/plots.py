@@ -34,7 +34,8 @@ def plot_trajectory(ax, world: World, ep: dict[str, np.ndarray], title: str) -> 
         if m.any():
             ax.scatter(xy[m, 0], xy[m, 1], s=4, color=CASE_COLOURS[c], label=f"case {c}")
     k = ep["intervention"].astype(bool)
-    ax.scatter(xy[k, 0], xy[k, 1], marker="x", s=40, color="red", label="intervention", zorder=5)
+    at = ep["after"][k]  # where the command that needed the intervention took the truck
+    ax.scatter(at[:, 0], at[:, 1], marker="x", s=40, color="red", label="intervention", zorder=5)
     ax.set_xlim(lo[0], hi[0])
     ax.set_ylim(lo[1], hi[1])
     ax.set_aspect("equal")

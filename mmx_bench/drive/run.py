@@ -82,7 +82,7 @@ def family_metrics(logs: list[EpisodeLog], family: str, takeover_s: float) -> di
 
 def save_logs(path: Path, logs: list[EpisodeLog]) -> Path:
     """Every step of ``logs`` in one npz: per-step columns plus the episode each step belongs to."""
-    fields = ("pose", "command", "executed", "expert", "route", "case", "autonomous", "intervention",
+    fields = ("pose", "after", "command", "executed", "expert", "route", "case", "autonomous", "intervention",
               "collision", "offset", "speed")
     arrays = {f: np.concatenate([getattr(g, f) for g in logs]) for f in fields}
     arrays["episode"] = np.concatenate([np.full(len(g.speed), i) for i, g in enumerate(logs)])
@@ -114,7 +114,8 @@ def drive_network(network: str, profile: str, seed: int, data: Path | None = Non
           "steps each", flush=True)
     bar = tqdm(total=n_steps, unit="step", desc=f"drive {network} seed{seed}", file=sys.stderr, leave=False)
     t0 = time.perf_counter()
-    logs, frames = run_episodes(network_policy(net), maps, episodes, cfg, sim.sim, render_seed=seed,
+    policy = network_policy(stages.network_outputs(net, stages.Runtime.of(prof)))
+    logs, frames = run_episodes(policy, maps, episodes, cfg, sim.sim, render_seed=seed,
                                 on_step=lambda t, n: bar.update(1), keep_frames=first_mixed)
     wall = time.perf_counter() - t0
     bar.close()

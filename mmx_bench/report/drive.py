@@ -10,7 +10,6 @@ mixed episodes, and does the offline order (test MSE) predict the closed-loop on
 from __future__ import annotations
 
 import math
-import os
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -90,33 +89,46 @@ def most_autonomous(idx: RunIndex, networks: list[str]) -> Question:
 
 
 def offline_vs_closed_loop(idx: RunIndex, networks: list[str]) -> Question:
-    """Spearman's rho between -(offline test MSE) and whole-episode autonomy over every (network, case)
-    cell that has both, per seed; it holds when the interval over seeds lies above 0."""
+    """Within each whole-episode case, Spearman's rho between the networks' -(offline test MSE) and their
+    autonomy, averaged over the cases with at least three networks that have both (case 0: every
+    network; cases 1-5: the multimodal ones), per seed; it holds when the interval over seeds lies
+    above 0. Ranking within a case keeps the cases' own difficulty out of it."""
     qid = "offline_order_predicts_driving"
     text = "The offline test-MSE order of the networks predicts their closed-loop autonomy order"
-    rhos = {}
+    rhos: dict[int, float] = {}
     for s in sorted({s for n in networks for s in idx.seeds(f"{n}@whole")}):
-        pairs = []
-        for n in networks:
-            run, drive = idx.runs.get((n, s)), idx.runs.get((f"{n}@whole", s))
-            if run is None or drive is None:
-                continue
-            for c in range(6):
-                mse = run.data.metrics.get(f"test_mse_case{c}")
-                auto = drive.data.metrics.get(f"autonomy_mean_case{c}")
+        per_case = []
+        for c in range(6):
+            pairs = []
+            for n in networks:
+                run, drive = idx.runs.get((n, s)), idx.runs.get((f"{n}@whole", s))
+                mse = run.data.metrics.get(f"test_mse_case{c}") if run is not None else None
+                auto = drive.data.metrics.get(f"autonomy_mean_case{c}") if drive is not None else None
                 if mse is not None and auto is not None:
                     pairs.append((-mse, auto))
-        a = pd.DataFrame(pairs).rank()
-        if len(pairs) >= 3 and a[0].std() > 0 and a[1].std() > 0:  # else the order is undefined (all tied)
-            rhos[s] = float(np.corrcoef(a[0], a[1])[0, 1])
+            rho = spearman(pairs)
+            if rho is not None:
+                per_case.append(rho)
+        if per_case:
+            rhos[s] = float(np.mean(per_case))
     if not rhos:
         return Question(qid, text, math.nan, math.nan, math.nan, verdicts.NOT_RESOLVED,
-                        "no seed has training and drive runs of three (network, case) cells (make drive)")
+                        "no seed has training and drive runs of three networks in one case (make drive)")
     st = stat(list(rhos.values()))
     return Question(qid, text, st.mean, st.lo, st.hi, verdicts.at_least(st, 0.0),
-                    f"Spearman's rho between -(offline test MSE) and whole-episode autonomy over (network, case) "
-                    f"cells, {st.cell(3)} over {st.n} seed(s); per seed " + ", ".join(f"{s}: {r:.3f}"
-                                                                                  for s, r in rhos.items()))
+                    f"Spearman's rho between -(offline test MSE) and whole-episode autonomy, within each case and "
+                    f"averaged over cases: {st.cell(3)} over {st.n} seed(s); per seed "
+                    + ", ".join(f"{s}: {r:.3f}" for s, r in rhos.items()))
+
+
+def spearman(pairs: list[tuple[float, float]]) -> float | None:
+    """Spearman's rho of (a, b) pairs (average ranks for ties); None with fewer than 3 pairs or no spread."""
+    if len(pairs) < 3:
+        return None
+    r = pd.DataFrame(pairs).rank()
+    if r[0].std() == 0 or r[1].std() == 0:
+        return None
+    return float(np.corrcoef(r[0], r[1])[0, 1])
 
 
 # --- the table and figures -----------------------------------------------------------------
@@ -186,16 +198,16 @@ def _banner(missing: list[str]) -> str:
     return f"\n**Incomplete:** no finished drive run for {', '.join(missing)}.\n" if missing else ""
 
 
-def _load_npz(idx: RunIndex, network: str, seed: int) -> dict[str, np.ndarray] | None:
-    run = idx.runs.get((f"{network}@mixed", seed))
-    if run is None:
-        return None
-    c = tracking.client()
-    os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
+def _load_npz(idx: RunIndex, network: str, seed: int) -> dict[str, np.ndarray]:
     with tempfile.TemporaryDirectory() as tmp:
-        path = c.download_artifacts(run.info.run_id, "episodes_mixed.npz", tmp)
+        path = tracking.download_artifact(idx.runs[(f"{network}@mixed", seed)].info.run_id, "episodes_mixed.npz", tmp)
         with np.load(path) as z:
             return {k: z[k] for k in z.files}
+
+
+def keep_current(idx: RunIndex, digest: str) -> RunIndex:
+    """``idx`` without the drive runs made with other drive settings than ``digest`` (a changed profile)."""
+    return RunIndex({k: r for k, r in idx.runs.items() if "@" not in k[0] or r.data.tags.get("mmx.drive") == digest})
 
 
 def figures(idx: RunIndex, out: Path, world_of) -> list[Path]:
@@ -206,6 +218,7 @@ def figures(idx: RunIndex, out: Path, world_of) -> list[Path]:
     import matplotlib.pyplot as plt
 
     from mmx_bench.drive.plots import episode, plot_gate, plot_trajectory
+    from mmx_bench.report.figures import save_figure
 
     networks = [n for n in drive_networks() if idx.seeds(f"{n}@mixed")]
     seed = idx.common_seed([f"{n}@mixed" for n in networks])
@@ -226,20 +239,14 @@ def figures(idx: RunIndex, out: Path, world_of) -> list[Path]:
     axes.flat[0].legend(fontsize=6, loc="best", markerscale=2)
     fig.suptitle(f"The first mixed episode on test map 0, seed {seed} (colour: failure case)", fontsize=10)
     fig.tight_layout()
-    paths = [_save(fig, fig_dir / "drive_trajectories.png")]
+    # logged beside the runs they come from: MMEN's (else the first network's) mixed run of that seed
+    run = idx.runs[(f"{'mmen' if 'mmen' in logs else networks[0]}@mixed", seed)]
+    paths = [save_figure(fig, fig_dir / "drive_trajectories.png", run)]
     if "mmen" in logs:
         fig, (a, b) = plt.subplots(2, 1, figsize=(8, 4), sharex=True)
         plot_gate(a, b, episode(logs["mmen"], 0), f"MMEN's main gate against the failure schedule (seed {seed})")
         fig.tight_layout()
-        paths.append(_save(fig, fig_dir / "drive_mmen_gate.png"))
+        paths.append(save_figure(fig, fig_dir / "drive_mmen_gate.png", run))
     return paths
 
 
-def _save(fig, path: Path) -> Path:
-    import matplotlib.pyplot as plt
-
-    tmp = path.with_name(path.stem + ".tmp.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    tmp.replace(path)
-    return path

@@ -7,7 +7,6 @@ shows (the s13 run for Fig. 5, the s21_case5 run for Fig. 6, the s3 run for Fig.
 from __future__ import annotations
 
 import functools
-import os
 import tempfile
 from pathlib import Path
 
@@ -33,9 +32,8 @@ def predictions(run) -> pd.DataFrame:
 
 @functools.lru_cache(maxsize=64)
 def _predictions(run_id: str) -> pd.DataFrame:
-    os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")  # one bar per figure input is noise
     with tempfile.TemporaryDirectory() as d:
-        return pd.read_csv(tracking.client().download_artifacts(run_id, "predictions_test.csv", d))
+        return pd.read_csv(tracking.download_artifact(run_id, "predictions_test.csv", d))
 
 
 def save_figure(fig, path: Path, run) -> Path:

@@ -108,6 +108,11 @@ def rig(bx: float, by: float, yaw: float) -> tuple[float, float]:
     return bx + RIG_AHEAD * math.cos(yaw), by + RIG_AHEAD * math.sin(yaw)
 
 
+def draw_pace(rng: np.random.Generator) -> float:
+    """The operator's pace on a map (m/s), the first draw of its recording."""
+    return float(rng.uniform(0.9, 1.4))
+
+
 def truck_speed(speed_map: float, u: float) -> float:
     """The operator's pace on a map, slower in turns (``u`` the current command)."""
     return speed_map * (1.0 - 0.35 * abs(u))
@@ -125,7 +130,7 @@ def drive(w: World, n_frames: int, rng: np.random.Generator, habits: SimConfig |
     n_path, ref_xy, head, widths = route.n, route.ref_xy, route.head, route.widths
     habits = habits or SimConfig()
     lag = 1.0 - math.exp(-DT / habits.lag_s)  # first-order response per step
-    speed_map = rng.uniform(0.9, 1.4)  # the operator's pace on this map (m/s)
+    speed_map = draw_pace(rng)  # first: closed-loop driving draws the same pace from a fresh stream
     poses, labels, times = [], [], []
     t_clock = 0.0
     while len(labels) < n_frames:

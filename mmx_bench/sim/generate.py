@@ -25,7 +25,7 @@ from tqdm import tqdm
 from mmx_bench import sensors
 from mmx_bench.config import DataConfig
 from mmx_bench.data.format import SPLITS, DatasetError, DatasetWriter, open_dataset
-from mmx_bench.sim.driver import Drive, drive
+from mmx_bench.sim.driver import Drive, draw_pace, drive
 from mmx_bench.sim.render import Renderer, geometry
 from mmx_bench.sim.world import World, make_style, make_world
 
@@ -78,24 +78,24 @@ def route_length(frames: int) -> float:
     return float(np.clip(frames * 0.2, 40.0, 250.0))
 
 
-def _map_drive(cfg: DataConfig, split: str, map_index: int, map_frames: int, n_frames: int):
-    """The map of (split, map_index) in the dataset's one building style, and the expert's first
-    ``n_frames`` on it (a prefix of its whole drive): what rendering and ``steering_labels`` share."""
+def _map_world(cfg: DataConfig, split: str, map_index: int, map_frames: int) -> World:
+    """The map of (split, map_index) in the dataset's one building style."""
     key = (_SPLIT_CODE[split], map_index)
-    world = make_world(_seed(cfg, *key, 1), make_style(_seed(cfg, 0), cfg.sim), route_length(map_frames))
-    return world, drive(world, n_frames, _seed(cfg, *key, 2), cfg.sim)
+    return make_world(_seed(cfg, *key, 1), make_style(_seed(cfg, 0), cfg.sim), route_length(map_frames))
+
+
+def _map_drive(cfg: DataConfig, split: str, map_index: int, map_frames: int, n_frames: int):
+    """The map of (split, map_index) and the expert's first ``n_frames`` on it (a prefix of its whole
+    drive): what rendering and ``steering_labels`` share."""
+    world = _map_world(cfg, split, map_index, map_frames)
+    return world, drive(world, n_frames, _seed(cfg, _SPLIT_CODE[split], map_index, 2), cfg.sim)
 
 
 def split_maps(cfg: DataConfig, split: str) -> list[tuple[World, float]]:
-    """The maps of ``split``, each with the operator's pace on it (m/s), as :func:`_map_drive` builds them:
-    what closed-loop driving (``mmx_bench.drive``) drives on."""
+    """The maps of ``split``, each with the operator's pace on it (m/s) as its recording drew it: what
+    closed-loop driving (``mmx_bench.drive``) drives on."""
     maps = {c.map_index: c.map_frames for c in plan(cfg) if c.split == split}
-    out = []
-    for i, n in maps.items():
-        key = (_SPLIT_CODE[split], i)
-        world = make_world(_seed(cfg, *key, 1), make_style(_seed(cfg, 0), cfg.sim), route_length(n))
-        out.append((world, float(_seed(cfg, *key, 2).uniform(0.9, 1.4))))  # drive()'s first draw
-    return out
+    return [(_map_world(cfg, split, i, n), draw_pace(_seed(cfg, _SPLIT_CODE[split], i, 2))) for i, n in maps.items()]
 
 
 def render_chunks(cfg: DataConfig, chunks: list[Chunk]) -> Iterator[tuple[Chunk, dict[str, np.ndarray]]]:

@@ -269,8 +269,18 @@ class Renderer:
         self.noise = rng.standard_normal((self.n_noise, sensors.CAM_H, 3 * sensors.CAM_W), dtype=F32)
         self.noise *= 3.0
 
-    def frame(self, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Both sensors at a rig pose (x, y, yaw): cameras, then LiDAR (see :meth:`cameras`, :meth:`lidar`)."""
+    def frame(self, pose: np.ndarray, rng: np.random.Generator | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Both sensors at a rig pose (x, y, yaw): cameras, then LiDAR (see :meth:`cameras`, :meth:`lidar`).
+
+        ``rng``: take this frame's draws (exposure jitter, sensor noise) from it instead of the
+        renderer's own stream, so that several drives on one map keep apart (closed-loop episodes).
+        """
+        if rng is not None:
+            own, self.rng = self.rng, rng
+            try:
+                return self.frame(pose)
+            finally:
+                self.rng = own
         o, yaw = pose[:2].astype(np.float64), float(pose[2])
         segs = visible_segments(self.w, o, yaw)  # shared: both sensors sit on the same rig point
         dirs = _rotate(_RIG_DIRS, yaw)
