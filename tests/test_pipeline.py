@@ -344,3 +344,36 @@ def test_nan_in_the_data_stops_training_with_one_line_naming_the_samples(smoke, 
     val = subprocess.run([sys.executable, "-m", "mmx_bench", "data", "validate", str(ds)], cwd=REPO_ROOT,
                          capture_output=True, text=True, timeout=120)
     assert val.returncode == 1 and "lidar.npy" in val.stdout + val.stderr and "NaN" in val.stdout + val.stderr
+
+
+def test_a_finished_stage_whose_file_was_deleted_is_restored_not_trained_again(smoke, tmp_path) -> None:
+    # make's .DELETE_ON_ERROR removes the .pt when an interrupt comes after the run was recorded
+    from mmx_bench import tracking
+
+    runs = tmp_path / "runs"
+    first = run_stage_cmd(smoke, "lidar_only", runs)
+    assert first.returncode == 0, first.stderr[-2000:]
+    pt = runs / "tiny" / "seed0" / "lidar_only.pt"
+    run_id = torch_load_meta(pt)["run_id"]
+    pt.unlink()
+    c = tracking.client(smoke["env"]["MLFLOW_TRACKING_URI"])
+    n_runs = len(tracking.find_runs(c, "mmx-tiny", "tags.`mmx.network` = 'lidar_only'", ("FINISHED", "RUNNING")))
+    again = run_stage_cmd(smoke, "lidar_only", runs)
+    assert again.returncode == 0 and "restored" in again.stdout and "epoch" not in again.stdout
+    assert torch_load_meta(pt)["run_id"] == run_id
+    assert len(tracking.find_runs(c, "mmx-tiny", "tags.`mmx.network` = 'lidar_only'", ("FINISHED", "RUNNING"))) \
+        == n_runs
+
+
+def test_a_second_trainer_of_the_same_stage_refuses_in_one_line(smoke, tmp_path) -> None:
+    import fcntl
+
+    work = tmp_path / "runs" / "tiny" / "seed0" / "single_camera"
+    work.mkdir(parents=True)
+    with open(work / ".lock", "w") as f:  # a first trainer holds the stage
+        fcntl.flock(f, fcntl.LOCK_EX)
+        f.write("12345")
+        f.flush()
+        second = run_stage_cmd(smoke, "single_camera", tmp_path / "runs")
+    assert second.returncode == 2 and "another trainer (PID 12345) is running it" in second.stderr
+    assert len(second.stderr.strip().splitlines()) == 1 and not (work / "mlflow_run_id").exists()

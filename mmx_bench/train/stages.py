@@ -424,6 +424,10 @@ def run_stage(stage: str, profile_name: str, seed: int, data_dir: Path | None = 
     c = tracking.client(uri) if rank0 else None
     run_id = None
     if rank0:
+        lock = hold_stage_lock(work, stage, seed)  # noqa: F841 (held until this process exits)
+        if restore_finished(c, work, final, fp, net):
+            print(f"[{stage} seed {seed}] restored {final} from its FINISHED MLflow run (not trained again)")
+            return final
         exp_name = tracking.experiment_name(profile_name)
         exp_id = tracking.experiment_id(c, exp_name)
         tags = tracking.run_tags(run_kind(stage), run_stage_id(stage), run_network_id(stage, cfg), tag, seed, fp)
@@ -515,6 +519,45 @@ def _param(k: str, v: object):
     from mlflow.entities import Param
 
     return Param(k, str(v)[:6000])
+
+
+def hold_stage_lock(work: Path, stage: str, seed: int):
+    """An exclusive lock on the stage's work folder for this process's lifetime: a second trainer of the
+    same stage, seed and data refuses in one line instead of writing into the same run."""
+    import fcntl
+
+    f = open(work / ".lock", "a+")  # kept open: closing it would release the lock
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        f.seek(0)
+        holder = f.read().strip() or "?"
+        f.close()
+        raise StageError(f"stage {stage} seed {seed}: another trainer (PID {holder}) is running it ({work}/.lock); "
+                         "wait for it or stop it") from None
+    f.seek(0)
+    f.truncate()
+    f.write(str(os.getpid()))
+    f.flush()
+    return f
+
+
+def restore_finished(c, work: Path, final: Path, fingerprint: str, net: nn.Module) -> bool:
+    """If this stage's run already FINISHED (an interrupt came after it was recorded, and make then
+    deleted the ``.pt``), put its weights back from MLflow instead of training a second run."""
+    f = work / "mlflow_run_id"
+    if not f.is_file():
+        return False
+    rid = f.read_text().strip()
+    try:
+        if c.get_run(rid).info.status != "FINISHED":
+            return False
+        local = Path(tracking.download_artifact(rid, "weights.pt", str(work)))
+    except Exception:
+        return False
+    load_final(local, fingerprint, net)  # the same refusals as for the file itself
+    os.replace(local, final)
+    return True
 
 
 def resume_run_id(c, work: Path) -> str | None:
