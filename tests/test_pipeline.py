@@ -324,26 +324,35 @@ def test_bad_input_is_refused_in_one_line_before_any_work(smoke, tmp_path, env, 
     assert not runs.exists()  # nothing written
 
 
-def test_nan_in_the_data_stops_training_with_one_line_naming_the_samples(smoke, tmp_path) -> None:
+@pytest.mark.parametrize("fault", ["nan", "flipped_byte"])
+def test_training_verifies_the_data_first_and_refuses_in_one_line(smoke, tmp_path, fault: str) -> None:
     import shutil
 
     import numpy as np
 
-    ds = tmp_path / "nan_ds"
+    ds = tmp_path / "bad_ds"
     shutil.copytree(smoke["root"] / "data" / "tiny", ds)
-    lidar = np.load(ds / "train" / "lidar.npy", mmap_mode="r+")
-    lidar[:, 0, 8, 200] = np.nan  # every training sample: the first batch meets it
-    lidar.flush()
-    del lidar
+    if fault == "nan":
+        lidar = np.load(ds / "train" / "lidar.npy", mmap_mode="r+")
+        lidar[:, 0, 8, 200] = np.nan
+        lidar.flush()
+        del lidar
+        want = ["lidar.npy", "NaN or inf"]
+    else:
+        cams = np.load(ds / "train" / "cams.npy", mmap_mode="r+")
+        cams[3, 1, 0, 5, 7] ^= 0x10  # one bit of one pixel
+        cams.flush()
+        del cams
+        want = ["cams.npy", "content hash differs from the manifest"]
     proc = subprocess.run([sys.executable, "-m", "mmx_bench", "train", "lidar_only", "--profile", "tiny", "--data",
                            str(ds)], cwd=REPO_ROOT, env={**smoke["env"], "MMX_RUNS_DIR": str(tmp_path / "runs")},
                           capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 2
-    assert "non-finite training loss at epoch 0, step 0" in proc.stderr and "data validate" in proc.stderr
-    assert "Traceback" not in proc.stderr
+    assert proc.returncode == 2 and all(w in proc.stderr for w in want), proc.stderr[-2000:]
+    assert "Traceback" not in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "runs").exists()  # no run, no cache mark: nothing trained on those bytes
     val = subprocess.run([sys.executable, "-m", "mmx_bench", "data", "validate", str(ds)], cwd=REPO_ROOT,
                          capture_output=True, text=True, timeout=120)
-    assert val.returncode == 1 and "lidar.npy" in val.stdout + val.stderr and "NaN" in val.stdout + val.stderr
+    assert val.returncode != 0 and want[0] in val.stdout + val.stderr
 
 
 def test_a_finished_stage_whose_file_was_deleted_is_restored_not_trained_again(smoke, tmp_path) -> None:

@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from mmx_bench import sensors
+from mmx_bench.io import atomic_write_bytes
 
 FORMAT = "mmx-bench-dataset"
 FORMAT_VERSION = 1
@@ -198,6 +199,25 @@ def validate_dataset(path: str | Path) -> Dataset:
     if ds.fingerprint != expected:
         raise DatasetError(f"{ds.path / MANIFEST}: field 'fingerprint' is {ds.fingerprint[:12]}..., "
                            f"the content gives {expected[:12]}...")
+    return ds
+
+
+def verified_dataset(path: str | Path, cache_dir: Path) -> Dataset:
+    """:func:`validate_dataset`, remembered: a dataset whose manifest and files have the size and
+    modification time they had when it last passed is not scanned again (``cache_dir`` holds one small
+    file per fingerprint). Training calls this before it starts, so a run's fingerprint describes the
+    bytes it trains on."""
+    ds = open_dataset(path)
+    files = [ds.path / MANIFEST] + [ds.path / n / f"{f}.npy" for n in ds.splits for f in FIELDS]
+    stamp = [[str(f), f.stat().st_size, f.stat().st_mtime_ns] for f in files]
+    mark = Path(cache_dir) / f"{ds.fingerprint}.json"
+    try:
+        if json.loads(mark.read_text()) == stamp:
+            return ds
+    except (OSError, ValueError):
+        pass
+    ds = validate_dataset(path)
+    atomic_write_bytes(mark, json.dumps(stamp).encode())
     return ds
 
 

@@ -374,7 +374,7 @@ def run_stage(stage: str, profile_name: str, seed: int, data_dir: Path | None = 
     from lightning.pytorch.callbacks import ModelCheckpoint
     from lightning.pytorch.utilities import rank_zero_only
 
-    from mmx_bench.data.format import open_dataset
+    from mmx_bench.data.format import verified_dataset
     from mmx_bench.data.module import DriveDataModule
     from mmx_bench.train.progress import EpochPrinter, FaultInjection
 
@@ -388,7 +388,8 @@ def run_stage(stage: str, profile_name: str, seed: int, data_dir: Path | None = 
         return run_diagnosis(stage, cfg, profile, seed, data_dir)
     uri = tracking.check_tracking_uri()
     data_path = Path(data_dir) if data_dir is not None else default_data_dir(profile_name)
-    ds = open_dataset(data_path)  # manifest, files, dtypes and shapes; `mmx-bench data validate` scans contents
+    # manifest, files, dtypes, shapes, value ranges and content hashes (a full scan the first time only)
+    ds = verified_dataset(data_path, runs_root() / ".verified")
     fp = ds.fingerprint
     tag = profile_tag(profile_name, data_dir)
     paths = stage_paths(tag, seed)
