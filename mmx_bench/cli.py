@@ -31,13 +31,13 @@ def _cmd_bench(args: argparse.Namespace) -> None:
 
 
 def _cmd_train(args: argparse.Namespace) -> None:
-    from mmx_bench.train import matrix, stages
+    from mmx_bench.train import checkpoints, matrix, runtime, stages
 
-    stages.threads_from_env()
+    runtime.threads_from_env()
     data = Path(args.data) if args.data else None
-    tag = stages.profile_tag(args.profile, data)
+    tag = checkpoints.profile_tag(args.profile, data)
     seeds = [int(s) for s in args.matrix_seeds.split()] if args.matrix_seeds else [args.seed]
-    print(matrix.progress({s: stages.stage_paths(tag, s) for s in seeds}, args.stage, args.seed), flush=True)
+    print(matrix.progress({s: checkpoints.stage_paths(tag, s) for s in seeds}, args.stage, args.seed), flush=True)
     stages.run_stage(args.stage, args.profile, args.seed, data)
 
 
@@ -51,20 +51,20 @@ def _cmd_matrix_rules(args: argparse.Namespace) -> None:
 
 def _cmd_drive_net(args: argparse.Namespace) -> None:
     from mmx_bench.drive.run import drive_network
-    from mmx_bench.train import stages
+    from mmx_bench.train import runtime
 
-    stages.threads_from_env()
+    runtime.threads_from_env()
     print("wrote " + str(drive_network(args.network, args.profile, args.seed, Path(args.data) if args.data else None)))
 
 
 def _cmd_table(args: argparse.Namespace) -> None:
     from mmx_bench.data.format import open_dataset
     from mmx_bench.report import ablations, claims, diagnosis, figures, fitness, precision, tables
-    from mmx_bench.train import stages
+    from mmx_bench.train import checkpoints
 
     tracking_check()
-    data = Path(args.data) if args.data else stages.default_data_dir(args.profile)
-    tag = stages.profile_tag(args.profile, Path(args.data) if args.data else None)
+    data = Path(args.data) if args.data else checkpoints.default_data_dir(args.profile)
+    tag = checkpoints.profile_tag(args.profile, Path(args.data) if args.data else None)
     ds = open_dataset(data)
     fp = ds.fingerprint
     seeds = [int(s) for s in args.seeds.split()] if args.seeds else None
@@ -186,7 +186,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from mmx_bench.report.tables import IncompleteTable
     from mmx_bench.tracking import TrackingError
-    from mmx_bench.train.stages import StageError
+    from mmx_bench.train.checkpoints import StageError
 
     try:
         rc = args.func(args)

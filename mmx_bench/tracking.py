@@ -17,7 +17,7 @@ from collections.abc import Mapping
 from functools import cache
 from pathlib import Path
 
-from mmx_bench.config import REPO_ROOT
+from mmx_bench.config import REPO_ROOT, StageConfig, list_stages
 
 DEFAULT_DB = REPO_ROOT / "mlflow.db"
 FLOPS_EXPERIMENT = "mmx-flops"
@@ -178,3 +178,49 @@ def log_finished_run(
         raise
     c.set_terminated(rid, "FINISHED")
     return rid
+
+
+# --- the runs of the matrix's stages -----------------------------------------------------
+def is_matrix_stage(stage: str) -> bool:
+    return stage in list_stages("matrix")
+
+
+def run_kind(stage: str) -> str:
+    """The ``mmx.kind`` tag: ``train`` for the main matrix (what Tables I-III read), ``diagnosis`` for
+    ``make diagnose``'s stages, ``ablation`` for the ablations and checks."""
+    if is_matrix_stage(stage):
+        return "train"
+    return "diagnosis" if stage in list_stages("diagnosis") else "ablation"
+
+
+def run_stage_id(stage: str) -> str:
+    """The ``mmx.stage`` tag: s11 .. s3 for MMEN's stages, ``end_to_end`` for the other networks of
+    the matrix, the stage itself for an ablation or check."""
+    if not is_matrix_stage(stage):
+        return stage
+    return stage if stage[:1] == "s" and stage[1:2].isdigit() else "end_to_end"
+
+
+def run_network_id(stage: str, cfg: StageConfig) -> str:
+    """The ``mmx.network`` tag: the network id; the stage for the s11 / s21 networks and for
+    ablations and checks (so that they never stand in for the matrix's networks)."""
+    return stage if stage.startswith(("s11", "s21")) or not is_matrix_stage(stage) else cfg.network
+
+
+def param(k: str, v: object):
+    from mlflow.entities import Param
+
+    return Param(k, str(v)[:6000])
+
+
+def resume_run_id(c, work: Path) -> str | None:
+    """The MLflow run of an interrupted attempt at this stage, to reattach to (never a finished one)."""
+    f = work / "mlflow_run_id"
+    if not f.is_file():
+        return None
+    rid = f.read_text().strip()
+    try:
+        run = c.get_run(rid)
+    except Exception:
+        return None
+    return rid if run.info.status != "FINISHED" else None

@@ -8,23 +8,24 @@ import torch
 
 from mmx_bench import io as mio
 from mmx_bench import tracking
+from mmx_bench.config import load_stage
 from mmx_bench.report import tables
-from mmx_bench.train import stages
+from mmx_bench.train import checkpoints
 from mmx_bench.train.progress import FaultInjection
 
 
 def test_checkpoint_from_another_dataset_or_network_version_is_refused(tmp_path) -> None:
-    net = stages.build_net(stages.load_stage("lidar_only"))
+    net = checkpoints.build_net(load_stage("lidar_only"))
     path = tmp_path / "lidar_only.pt"
-    stages.save_final(path, net, {"dataset": "fpA", "arch": stages.arch_id(net), "network": "lidar_only"})
-    assert stages.load_final(path, "fpA", net)["meta"]["dataset"] == "fpA"
-    with pytest.raises(stages.StageError, match="made from dataset fpA, this run uses fpB"):
-        stages.load_final(path, "fpB", net)
-    other = stages.build_net(stages.load_stage("single_camera"))
-    with pytest.raises(stages.StageError, match="made by another version of network 'lidar_only'"):
-        stages.load_final(path, "fpA", other)
-    with pytest.raises(stages.StageError, match="missing; run its stage first"):
-        stages.load_final(tmp_path / "nope.pt", "fpA")
+    checkpoints.save_final(path, net, {"dataset": "fpA", "arch": checkpoints.arch_id(net), "network": "lidar_only"})
+    assert checkpoints.load_final(path, "fpA", net)["meta"]["dataset"] == "fpA"
+    with pytest.raises(checkpoints.StageError, match="made from dataset fpA, this run uses fpB"):
+        checkpoints.load_final(path, "fpB", net)
+    other = checkpoints.build_net(load_stage("single_camera"))
+    with pytest.raises(checkpoints.StageError, match="made by another version of network 'lidar_only'"):
+        checkpoints.load_final(path, "fpA", other)
+    with pytest.raises(checkpoints.StageError, match="missing; run its stage first"):
+        checkpoints.load_final(tmp_path / "nope.pt", "fpA")
 
 
 def test_disk_full_while_writing_keeps_the_previous_file(tmp_path, monkeypatch) -> None:
@@ -91,8 +92,8 @@ def test_frozen_parts_stay_frozen_through_fit(tiny_dataset) -> None:
     from mmx_bench.data.module import DriveDataModule
     from mmx_bench.train.modules import StageModule
 
-    cfg = stages.load_stage("s13")
-    net = stages.build_net(cfg)
+    cfg = load_stage("s13")
+    net = checkpoints.build_net(cfg)
     before = {k: v.clone() for k, v in net.lidar_gate.state_dict().items()}
     expert_before = net.lidar_expert.state_dict()["body.1.running_mean"].clone()
     fp = open_dataset(tiny_dataset).fingerprint

@@ -60,7 +60,7 @@ def drive_digest(cfg: DriveConfig) -> str:
 
 
 def target(tag: str, seed: int, network: str) -> Path:
-    from mmx_bench.train.stages import stage_paths
+    from mmx_bench.train.checkpoints import stage_paths
 
     return stage_paths(tag, seed).root / "drive" / f"{network}.json"
 
@@ -94,18 +94,18 @@ def save_logs(path: Path, logs: list[EpisodeLog]) -> Path:
 
 
 def drive_network(network: str, profile: str, seed: int, data: Path | None = None) -> Path:
-    from mmx_bench.train import stages
+    from mmx_bench.train import checkpoints, runtime
 
     if network not in drive_networks():
         raise ValueError(f"network {network!r} does not drive: expected one of {drive_networks()}")
     prof = load_profile(profile)
     cfg = prof.drive
-    ds = open_dataset(data or stages.default_data_dir(profile))
+    ds = open_dataset(data or checkpoints.default_data_dir(profile))
     sim = simulated_config(ds)
     tracking.check_tracking_uri()
-    tag = stages.profile_tag(profile, data)
+    tag = checkpoints.profile_tag(profile, data)
     spec = network_spec(network)
-    net = stages.load_stage_net(spec.stage_file, stages.stage_paths(tag, seed), ds.fingerprint)
+    net = checkpoints.load_stage_net(spec.stage_file, checkpoints.stage_paths(tag, seed), ds.fingerprint)
     maps = [DriveMap(w, pace) for w, pace in split_maps(sim, "test")]
     episodes = plan_episodes(maps, cfg)
     first_mixed = next(i for i, e in enumerate(episodes) if e.schedule.name == "mixed")
@@ -114,7 +114,7 @@ def drive_network(network: str, profile: str, seed: int, data: Path | None = Non
           "steps each", flush=True)
     bar = tqdm(total=n_steps, unit="step", desc=f"drive {network} seed{seed}", file=sys.stderr, leave=False)
     t0 = time.perf_counter()
-    policy = network_policy(stages.network_outputs(net, stages.Runtime.of(prof)))
+    policy = network_policy(runtime.network_outputs(net, runtime.Runtime.of(prof)))
     logs, frames = run_episodes(policy, maps, episodes, cfg, sim.sim, render_seed=seed,
                                 on_step=lambda t, n: bar.update(1), keep_frames=first_mixed)
     wall = time.perf_counter() - t0

@@ -72,7 +72,7 @@ class ForcedRoutes(SteeringNet):
 
 
 def _load(stage: str, paths, fingerprint: str) -> torch.nn.Module:
-    from mmx_bench.train.stages import load_stage_net
+    from mmx_bench.train.checkpoints import load_stage_net
 
     return load_stage_net(stage, paths, fingerprint).eval()
 
@@ -131,42 +131,42 @@ DIAGNOSES: dict[str, tuple[Callable[..., SteeringNet], tuple[int, ...], Callable
 def run_diagnosis(stage: str, cfg: StageConfig, profile: Profile, seed: int, data_dir: Path | None) -> Path:
     from mmx_bench.data.format import open_dataset
     from mmx_bench.data.module import DriveDataModule
-    from mmx_bench.train import stages
+    from mmx_bench.train import checkpoints, evaluation, runtime
 
     if cfg.diagnosis not in DIAGNOSES:
-        raise stages.StageError(f"stage {stage!r}: diagnosis {cfg.diagnosis!r} is not one of {sorted(DIAGNOSES)}")
+        raise checkpoints.StageError(f"stage {stage!r}: diagnosis {cfg.diagnosis!r} is not one of {sorted(DIAGNOSES)}")
     uri = tracking.check_tracking_uri()
-    data_path = Path(data_dir) if data_dir is not None else stages.default_data_dir(profile.name)
+    data_path = Path(data_dir) if data_dir is not None else checkpoints.default_data_dir(profile.name)
     fp = open_dataset(data_path).fingerprint
-    tag = stages.profile_tag(profile.name, data_dir)
-    paths = stages.stage_paths(tag, seed)
+    tag = checkpoints.profile_tag(profile.name, data_dir)
+    paths = checkpoints.stage_paths(tag, seed)
     final = paths.final(stage)
     if final.is_file():
-        stages.load_final(final, fp)
+        checkpoints.load_final(final, fp)
         print(f"[{stage} seed {seed}] already finished: {final}")
         return final
     t0 = time.time()
     build, cases, summarise = DIAGNOSES[cfg.diagnosis]
     net = build(paths, fp)  # refuses a missing or stale checkpoint before any evaluation
-    rt = stages.Runtime.of(profile, cfg)
+    rt = runtime.Runtime.of(profile, cfg)
     dm = DriveDataModule(data_path, batch_size=profile.train.batch_size, samples_per_bin=1, seed=seed,
                          eval_batch_size=profile.train.eval_batch_size)
-    fn = stages.network_outputs(net, rt)
+    fn = runtime.network_outputs(net, rt)
     preds = {c: evaluate.predict(fn, dm.test_dataloader(), c, fp, "test", rt.device) for c in cases}
     metrics = summarise(preds)
     metrics["wall_time_s"] = time.time() - t0
     work = paths.workdir(stage)
     work.mkdir(parents=True, exist_ok=True)
     pred_path = work / "predictions_test.csv"
-    atomic_write_text(pred_path, stages.predictions_csv([evaluate.flatten_for_csv(p) for p in preds.values()]))
+    atomic_write_text(pred_path, evaluation.predictions_csv([evaluate.flatten_for_csv(p) for p in preds.values()]))
     tags = tracking.run_tags("diagnosis", stage, stage, tag, seed, fp)
     params = {"stage": stage, "needs": ",".join(cfg.needs), "data_dir": str(data_path),
               **{f"cfg.{a}": v for a, v in asdict(cfg).items()}}
     run_id = tracking.log_finished_run(tracking.experiment_name(profile.name), f"{stage}-seed{seed}", tags, params,
                                        {k: v for k, v in metrics.items() if np.isfinite(v)}, (pred_path,), uri)
-    meta = {"stage": stage, "network": cfg.network, "dataset": fp, "arch": stages.arch_id(net), "seed": seed,
+    meta = {"stage": stage, "network": cfg.network, "dataset": fp, "arch": checkpoints.arch_id(net), "seed": seed,
             "profile": tag, "run_id": run_id, "metrics": metrics}
-    stages.save_final(final, net, meta)
+    checkpoints.save_final(final, net, meta)
     shown = ", ".join(f"{k} {v:.4g}" for k, v in metrics.items() if "regret" in k or "crop" in k)
     print(f"[{stage} seed {seed}] done in {metrics['wall_time_s']:.0f}s: {shown}", flush=True)
     return final

@@ -10,8 +10,8 @@ from __future__ import annotations
 import torch
 
 from mmx_bench.config import EXPERIMENTS, STAGE_DIRS, list_stages, load_stage
+from mmx_bench.train.checkpoints import StagePaths
 from mmx_bench.train.progress import fmt_s
-from mmx_bench.train.stages import StagePaths
 
 MATRIX_MK = EXPERIMENTS / "matrix.mk"
 

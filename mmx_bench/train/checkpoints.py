@@ -1,0 +1,107 @@
+"""Where a stage's files live and the checkpoints it leaves: ``runs/<tag>/seed<S>/<STAGE>.pt``.
+
+A finished stage's file holds the best weights on the val split, the dataset fingerprint and the
+network's architecture id; later stages load their inits and teachers from it, refusing one made from
+another dataset or another version of the network.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from mmx_bench.config import StageConfig, data_root, load_stage, runs_root
+from mmx_bench.io import atomic_write_bytes
+from mmx_bench.nets import create_network
+from mmx_bench.nets.gates import LidarGate, MainGate
+
+GATE_MODULES = {"lidar_gate": LidarGate, "main_gate": MainGate}
+
+
+class StageError(RuntimeError):
+    """A stage cannot run as asked (missing or mismatched checkpoint, ...)."""
+
+
+def profile_tag(profile: str, data_dir: Path | None) -> str:
+    """``<profile>``, or ``<profile>-<folder>`` when training on a user's dataset (docs/design.md section 7)."""
+    return profile if data_dir is None else f"{profile}-{Path(data_dir).resolve().name}"
+
+
+def default_data_dir(profile: str) -> Path:
+    return data_root() / profile
+
+
+@dataclass(frozen=True)
+class StagePaths:
+    root: Path  # runs/<tag>/seed<S>
+
+    def final(self, stage: str) -> Path:
+        return self.root / f"{stage}.pt"
+
+    def workdir(self, stage: str) -> Path:
+        return self.root / stage
+
+    def cache(self, name: str) -> Path:
+        return self.root / "cache" / f"{name}.pt"
+
+
+def stage_paths(tag: str, seed: int) -> StagePaths:
+    return StagePaths(runs_root() / tag / f"seed{seed}")
+
+
+def build_net(cfg: StageConfig) -> nn.Module:
+    if cfg.network in GATE_MODULES:
+        return GATE_MODULES[cfg.network]()
+    return create_network(cfg.network)
+
+
+def arch_id(net: nn.Module) -> str:
+    """A fingerprint of the architecture: module tree and parameter shapes."""
+    desc = repr(net) + json.dumps([(k, list(v.shape)) for k, v in net.state_dict().items()])
+    return hashlib.sha256(desc.encode()).hexdigest()[:16]
+
+
+def save_final(path: Path, net: nn.Module, meta: dict) -> None:
+    buf = io.BytesIO()
+    torch.save({"state_dict": net.state_dict(), "meta": meta}, buf)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def load_final(path: Path, fingerprint: str, net: nn.Module | None = None) -> dict:
+    """Load a finished stage's file, refusing one from another dataset or network version."""
+    if not path.is_file():
+        raise StageError(f"{path}: missing; run its stage first (make runs it as a dependency)")
+    ck = torch.load(path, map_location="cpu", weights_only=True)
+    meta = ck["meta"]
+    if meta["dataset"] != fingerprint:
+        raise StageError(f"{path}: made from dataset {meta['dataset']}, this run uses {fingerprint}; "
+                         "delete it (or the runs/ folder) to retrain")
+    if net is not None and meta["arch"] != arch_id(net):
+        raise StageError(f"{path}: made by another version of network {meta['network']!r} "
+                         f"(arch {meta['arch']}, now {arch_id(net)}); delete it to retrain")
+    return ck
+
+
+def load_stage_net(stage: str, paths: StagePaths, fingerprint: str) -> nn.Module:
+    """A finished stage's network with its checkpoint's weights (refusing a stale or missing file)."""
+    net = build_net(load_stage(stage))
+    net.load_state_dict(load_final(paths.final(stage), fingerprint, net)["state_dict"])
+    return net
+
+
+def init_from(net: nn.Module, cfg: StageConfig, paths: StagePaths, fingerprint: str) -> None:
+    """Copy the modules ``cfg.init`` names from earlier stages' checkpoints."""
+    for prefix, src in cfg.init.items():
+        stage, _, sub = src.partition(":")
+        src_cfg = load_stage(stage)
+        ck = load_final(paths.final(stage), fingerprint, build_net(src_cfg))
+        sd = {k.removeprefix(f"{sub}.") if sub else k: v for k, v in ck["state_dict"].items()
+              if not sub or k.startswith(f"{sub}.")}
+        target = net.get_submodule(prefix) if prefix else net
+        target.load_state_dict(sd, strict=True)

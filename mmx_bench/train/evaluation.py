@@ -1,0 +1,121 @@
+"""Evaluation after training: the test metrics of docs/design.md section 6, the per-sample predictions
+artifact and the FLOP counts of the trained network."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from mmx_bench import evaluate
+from mmx_bench.config import StageConfig
+from mmx_bench.io import atomic_write_text
+from mmx_bench.nets import network_spec
+from mmx_bench.nets.gates import window_gate_value
+from mmx_bench.sensors import FAILURE_CASES
+from mmx_bench.train.caches import scored_by_s21
+from mmx_bench.train.checkpoints import GATE_MODULES
+from mmx_bench.train.runtime import Runtime, network_outputs
+
+
+def evaluate_stage(
+    stage: str, cfg: StageConfig, net: nn.Module, dm, fingerprint: str, out_dir: Path, rt: Runtime, teachers: dict,
+) -> tuple[dict[str, float], list[Path]]:
+    """Test metrics of docs/design.md section 6 and the per-sample predictions artifact."""
+    fn = network_outputs(net, rt)
+    metrics: dict[str, float] = {}
+    tables = []
+    if cfg.network in GATE_MODULES:
+        eval_cases = [0] if cfg.objective == "distill_lidar_gate" else list(FAILURE_CASES)
+    elif network_spec(cfg.network).stage == "s21":
+        # A stage-2.1 network only ever saw its own case: elsewhere (say LiDAR on, for the one
+        # trained with LiDAR off) its BatchNorm statistics make the outputs meaningless.
+        eval_cases = list(cfg.cases)
+    else:
+        eval_cases = [0, *FAILURE_CASES] if network_spec(cfg.network).multimodal else [0]
+    loader = dm.test_dataloader()
+    for case in eval_cases:
+        pred = evaluate.predict(fn, loader, case, fingerprint, "test", rt.device)
+        if "pred" in pred:
+            metrics[f"test_mse_case{case}"] = evaluate.mse(pred)
+        if "nonfinite" in pred and case == eval_cases[0]:  # read as "no return" (docs/design.md section 8c)
+            metrics["test_nonfinite_values"] = float(pred["nonfinite"].sum())
+        if scored_by_s21(cfg) and case in FAILURE_CASES:
+            t = evaluate.predict(teachers[f"s21_case{case}"], loader, case, fingerprint, "test", rt.device)
+            pred.setdefault("route", pred["gate_logits"].argmax(1))
+            pred["teacher_route"] = t["gate_logits"].argmax(1)
+            metrics[f"gate_acc_case{case}"] = float(100 * np.mean(pred["route"] == pred["teacher_route"]))
+        if cfg.objective == "distill_lidar_gate":
+            t = evaluate.predict(teachers[cfg.needs[0]], loader, 0, fingerprint, "test", rt.device)
+            t_gl = window_gate_value(torch.from_numpy(t["gate_logits"])).numpy()
+            pred["teacher_g_l"] = t_gl
+            metrics["test_gl_mse"] = float(np.mean((pred["g_l"] - t_gl) ** 2))
+            metrics["test_window_acc"] = float(100 * np.mean(pred["gate_logits"].argmax(1) == t["gate"].argmax(1)))
+        if "route" in pred and case != 0:
+            for name, frac in evaluate.selection_fractions(pred["route"]).items():
+                metrics[f"select_case{case}_{name}"] = frac
+        if "window_steer" in pred:
+            metrics |= evaluate.window_metrics(pred)
+        g = evaluate.gate_probabilities(pred)
+        if g is not None:  # the gate's confidence and expert usage (Fig. 8)
+            metrics |= {_per_case(k, case): v for k, v in evaluate.gate_stats(g).items()}
+        tables.append(evaluate.flatten_for_csv(pred))
+    if all(f"test_mse_case{c}" in metrics for c in FAILURE_CASES):
+        metrics["test_mse_avg"] = float(np.mean([metrics[f"test_mse_case{c}"] for c in FAILURE_CASES]))
+    pred_path = out_dir / "predictions_test.csv"
+    atomic_write_text(pred_path, predictions_csv(tables))
+    return metrics, [pred_path]
+
+
+def predictions_csv(tables: list[dict[str, np.ndarray]]) -> str:
+    """Per-sample tables (one per case, flattened) as one CSV; a column a table lacks is empty there."""
+    cols = list(dict.fromkeys(k for t in tables for k in t))
+    rows = [",".join(cols)]
+    for t in tables:
+        n = len(t["index"])
+        arrs = [t.get(c, np.full(n, np.nan)) for c in cols]
+        rows += [",".join(_fmt(a[i]) for a in arrs) for i in range(n)]
+    return "\n".join(rows) + "\n"
+
+
+def _per_case(key: str, case: int) -> str:
+    """gate_max -> gate_max_case2; usage_lidar -> usage_case2_lidar (named like select_case2_lidar)."""
+    if key.startswith("usage_"):
+        return f"usage_case{case}_{key.removeprefix('usage_')}"
+    return f"{key}_case{case}"
+
+
+def _fmt(x: object) -> str:
+    if isinstance(x, float | np.floating):
+        return "" if np.isnan(x) else f"{x:.6g}"
+    return str(x)
+
+
+def flop_metrics(cfg: StageConfig, net: nn.Module, metrics: dict[str, float]) -> dict[str, float]:
+    """flops_fvcore, flops_paper and params of the trained network (MMEN: weighted by its test routes)."""
+    from mmx_bench import flops
+
+    if cfg.network in GATE_MODULES:
+        return {"params": float(sum(p.numel() for p in net.parameters()))}
+    spec = network_spec(cfg.network)
+    rows = spec.rows
+    if not rows:
+        fc = flops.count_flops(net)
+        return {"flops_fvcore": fc.fvcore, "flops_paper": fc.paper, "params": float(fc.params)}
+    counts = {r.id: flops.count_flops(flops.row_module(r, spec)) for r in rows}
+    out = {"params": float(sum(p.numel() for p in net.parameters()))}
+    if len(rows) == 1:
+        fc = counts[rows[0].id]
+        return out | {"flops_fvcore": fc.fvcore, "flops_paper": fc.paper}
+    # MMEN: each route's count, and the mean over the routes it took on the test cases 1-5.
+    lidar_share = np.mean([metrics.get(f"select_case{c}_lidar", 0.0) for c in FAILURE_CASES])
+    by_route = {("lidar" if r.route == 3 else "camera"): counts[r.id] for r in rows}
+    for k, fc in by_route.items():
+        out[f"flops_paper_{k}"] = fc.paper
+        out[f"flops_fvcore_{k}"] = fc.fvcore
+    for kind in ("paper", "fvcore"):
+        lid, cam = getattr(by_route["lidar"], kind), getattr(by_route["camera"], kind)
+        out[f"flops_{kind}"] = float(lidar_share * lid + (1 - lidar_share) * cam)
+    return out
