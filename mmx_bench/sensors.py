@@ -133,8 +133,10 @@ def train_draws(
 
 # --- LiDAR crop of G^L (docs/design.md section 3) -------------------------------------
 def crop_start(g_l: torch.Tensor) -> torch.Tensor:
-    """First column of the 150-column crop for g_L in [-1, 1]: round(150 (g_L + 1))."""
-    return torch.round(WINDOW * (g_l.detach() + 1.0)).clamp_(0, LIDAR_COLS - WINDOW).long()
+    """First column of the 150-column crop for g_L in [-1, 1]: round(150 (g_L + 1)). A g_L that is not
+    a number (a gate fed absurd values, say a scan of 3e38) crops the centre, never an index out of range."""
+    g = torch.nan_to_num(g_l.detach(), nan=0.0).clamp(-1.0, 1.0)
+    return torch.round(WINDOW * (g + 1.0)).clamp_(0, LIDAR_COLS - WINDOW).long()
 
 
 def crop_lidar(lidar: torch.Tensor, g_l: torch.Tensor) -> torch.Tensor:

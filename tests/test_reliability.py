@@ -111,3 +111,16 @@ def test_frozen_parts_stay_frozen_through_fit(tiny_dataset) -> None:
     after = net.lidar_gate.state_dict()
     assert all(torch.equal(before[k], after[k]) for k in before)  # weights and BatchNorm statistics
     assert not torch.equal(expert_before, net.lidar_expert.state_dict()["body.1.running_mean"])  # the expert trains
+
+
+def test_written_files_get_the_users_usual_mode(tmp_path) -> None:
+    import os
+
+    from mmx_bench.io import atomic_write_text
+
+    old = os.umask(0o022)
+    try:
+        atomic_write_text(tmp_path / "t.md", "x")
+    finally:
+        os.umask(old)
+    assert (tmp_path / "t.md").stat().st_mode & 0o777 == 0o644

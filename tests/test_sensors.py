@@ -75,3 +75,11 @@ def test_crop_maps_gate_values_to_the_five_windows() -> None:
     assert crop.shape == (7, 2, 16, 150)
     assert crop[:, 0, 0, 0].tolist() == [0, 75, 150, 225, 300, 0, 200]
     assert torch.equal(crop_lidar(lidar[3:4], g[3:4]), crop[3:4])  # batch-1 fast path agrees
+
+
+def test_a_gate_value_that_is_not_a_number_crops_inside_the_scan() -> None:
+    from mmx_bench.sensors import WINDOW_STARTS, crop_start
+
+    g = torch.tensor([float("nan"), float("inf"), -float("inf"), 3e38, 0.0])
+    assert crop_start(g).tolist() == [WINDOW_STARTS[2], WINDOW_STARTS[4], WINDOW_STARTS[0], WINDOW_STARTS[4],
+                                      WINDOW_STARTS[2]]
