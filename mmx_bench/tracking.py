@@ -44,6 +44,16 @@ def check_tracking_uri(uri: str | None = None, timeout_s: float = 5.0) -> str:
         folder = db.parent if str(db.parent) else Path(".")
         if not folder.is_dir() or not os.access(folder, os.W_OK):
             raise TrackingError(f"MLFLOW_TRACKING_URI={uri}: folder {folder} does not exist or is not writable")
+        if db.is_dir():
+            raise TrackingError(f"MLFLOW_TRACKING_URI={uri}: {db} is a directory, expected an SQLite file")
+        if db.is_file():
+            if not os.access(db, os.R_OK | os.W_OK):
+                raise TrackingError(f"MLFLOW_TRACKING_URI={uri}: {db} is read-only (the runs must be written)")
+            with open(db, "rb") as f:
+                head = f.read(16)
+            if head and head != b"SQLite format 3\x00":
+                raise TrackingError(f"MLFLOW_TRACKING_URI={uri}: {db} is not an SQLite database (its first bytes "
+                                    f"are {head[:8]!r})")
     elif uri.startswith(("http://", "https://")):
         try:
             with urllib.request.urlopen(uri.rstrip("/") + "/health", timeout=timeout_s) as r:

@@ -124,3 +124,15 @@ def test_written_files_get_the_users_usual_mode(tmp_path) -> None:
     finally:
         os.umask(old)
     assert (tmp_path / "t.md").stat().st_mode & 0o777 == 0o644
+
+
+def test_a_corrupt_or_directory_sqlite_store_is_refused_in_one_line(tmp_path) -> None:
+    from mmx_bench.tracking import TrackingError, check_tracking_uri
+
+    (tmp_path / "bad.db").write_bytes(b"not a database at all")
+    (tmp_path / "dir.db").mkdir()
+    with pytest.raises(TrackingError, match="bad.db is not an SQLite database"):
+        check_tracking_uri(f"sqlite:///{tmp_path}/bad.db")
+    with pytest.raises(TrackingError, match="dir.db is a directory"):
+        check_tracking_uri(f"sqlite:///{tmp_path}/dir.db")
+    assert check_tracking_uri(f"sqlite:///{tmp_path}/new.db")  # a new store is created on first use
