@@ -131,8 +131,8 @@ def test_a_corrupt_or_directory_sqlite_store_is_refused_in_one_line(tmp_path) ->
 
     (tmp_path / "bad.db").write_bytes(b"not a database at all")
     (tmp_path / "dir.db").mkdir()
-    with pytest.raises(TrackingError, match="bad.db is not an SQLite database"):
+    with pytest.raises(TrackingError, match=r"bad\.db is not an SQLite database"):
         check_tracking_uri(f"sqlite:///{tmp_path}/bad.db")
-    with pytest.raises(TrackingError, match="dir.db is a directory"):
+    with pytest.raises(TrackingError, match=r"dir\.db is a directory"):
         check_tracking_uri(f"sqlite:///{tmp_path}/dir.db")
     assert check_tracking_uri(f"sqlite:///{tmp_path}/new.db")  # a new store is created on first use
