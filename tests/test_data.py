@@ -156,9 +156,9 @@ def test_validate_cli_reports_ok_and_faults(small: Path, capsys: pytest.CaptureF
     assert cli_main(["data", "validate", str(small)]) == 0
     assert capsys.readouterr().out.startswith(f"ok: {small}")
     (small / "train/steer.npy").unlink()
-    assert cli_main(["data", "validate", str(small)]) == 1
+    assert cli_main(["data", "validate", str(small)]) == 2
     err = capsys.readouterr().err.strip()
-    assert err.startswith("error: ") and "train/steer.npy: missing file" in err and "\n" not in err
+    assert err.startswith("mmx-bench: error: ") and "train/steer.npy: missing file" in err and "\n" not in err
 
 
 # --- simulator output ---------------------------------------------------------------------

@@ -279,7 +279,7 @@ def test_malformed_inputs_name_the_topic(tmp_path, capsys):
         if topics:
             args[args.index("--lidar-topic") + 1] = topics
         rc, _, err = run_cli(args, capsys)
-        assert rc == 1 and err.startswith("error: ") and err.count("\n") == 1, err
+        assert rc == 2 and err.startswith("mmx-bench: error: ") and err.count("\n") == 1, err
         assert not (tmp_path / "never").exists()
         return err
 

@@ -85,7 +85,7 @@ def _show(args: argparse.Namespace) -> int:
 
 
 def _run(fn):
-    """One-line errors and exit code 1 for bad input, never a traceback."""
+    """One-line errors and exit code 2 for bad input (as every mmx-bench command), never a traceback."""
     def run(args: argparse.Namespace) -> int:
         from mmx_bench.config import ConfigError
         from mmx_bench.data.format import DatasetError
@@ -93,8 +93,8 @@ def _run(fn):
         try:
             return fn(args)
         except (DatasetError, ConfigError, ValueError) as e:
-            print(f"error: {e}", file=sys.stderr)
-            return 1
+            print(f"mmx-bench: error: {e}", file=sys.stderr)
+            return 2
     return run
 
 
