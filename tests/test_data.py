@@ -300,3 +300,11 @@ def test_failure_masks_on_a_batch(tiny_dataset: Path) -> None:
 def test_copy_of_dataset_elsewhere_keeps_fingerprint(tiny_dataset: Path, tmp_path: Path) -> None:
     copy = Path(shutil.copytree(tiny_dataset, tmp_path / "copy", ignore=shutil.ignore_patterns("figures")))
     assert validate_dataset(copy).fingerprint == open_dataset(tiny_dataset).fingerprint
+
+
+def test_a_file_given_as_the_dataset_folder_is_named_as_a_file(tmp_path) -> None:
+    (tmp_path / "ds.npy").write_bytes(b"x")
+    with pytest.raises(DatasetError, match="is a file, expected a dataset folder"):
+        open_dataset(tmp_path / "ds.npy")
+    with pytest.raises(DatasetError, match="no such directory"):
+        open_dataset(tmp_path / "nope")

@@ -110,6 +110,8 @@ def _load(root: Path, split: str, field: str, entry: dict) -> np.ndarray:
 
 def _read_manifest(root: Path) -> dict:
     root = Path(root)
+    if root.is_file():
+        raise DatasetError(f"{root}: is a file, expected a dataset folder (with a manifest.json)")
     if not root.is_dir():
         raise DatasetError(f"{root}: not a dataset folder (no such directory)")
     mpath = root / MANIFEST
