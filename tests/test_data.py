@@ -308,3 +308,16 @@ def test_a_file_given_as_the_dataset_folder_is_named_as_a_file(tmp_path) -> None
         open_dataset(tmp_path / "ds.npy")
     with pytest.raises(DatasetError, match="no such directory"):
         open_dataset(tmp_path / "nope")
+
+
+def test_a_shape_in_the_manifest_that_differs_from_its_file_is_noticed(small: Path, tmp_path: Path) -> None:
+    import json
+    import shutil
+
+    ds = tmp_path / "shape_copy"
+    shutil.copytree(small, ds)
+    m = json.loads((ds / "manifest.json").read_text())
+    m["splits"]["train"]["files"]["steer"]["shape"] = [7]
+    (ds / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(DatasetError, match=r"splits\.train\.files\.steer\.shape' is \[7\]"):
+        open_dataset(ds)

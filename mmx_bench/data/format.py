@@ -105,6 +105,10 @@ def _load(root: Path, split: str, field: str, entry: dict) -> np.ndarray:
         raise DatasetError(f"{path}: field {field!r} has dtype {arr.dtype}, expected {dtype}")
     if arr.shape != (n, *shape):
         raise DatasetError(f"{path}: field {field!r} has shape {list(arr.shape)}, expected {[n, *shape]}")
+    recorded = entry["files"][field].get("shape")
+    if recorded is not None and list(recorded) != list(arr.shape):
+        raise DatasetError(f"{root / MANIFEST}: field 'splits.{split}.files.{field}.shape' is {recorded}, the file "
+                           f"{rel} has {list(arr.shape)}")
     return arr
 
 
