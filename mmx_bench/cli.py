@@ -69,6 +69,7 @@ def _cmd_table(args: argparse.Namespace) -> None:
     fp = ds.fingerprint
     seeds = [int(s) for s in args.seeds.split()] if args.seeds else None
     out = results_root() / tag
+    check_writable(out)
     # The ablation and check runs are read only by the reports about them.
     kinds = {"table-ablations": ("train", "ablation"), "table-precision": ("train", "ablation"),
              "walltime": ("train", "ablation", "diagnosis"), "fitness": ("train", "ablation", "diagnosis"),
@@ -105,6 +106,19 @@ def _cmd_table(args: argparse.Namespace) -> None:
         if p.suffix == ".md":
             print(p.read_text())
     print("wrote " + ", ".join(str(p) for p in paths))
+
+
+def check_writable(folder: Path) -> None:
+    """Refuse, before any work, a results folder that cannot be created or written: try it."""
+    import tempfile
+
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=folder, prefix=".write-probe-"):
+            pass
+    except OSError as e:
+        raise ConfigError(f"results folder {folder}: cannot be written ({e.strerror}); set MMX_RESULTS_DIR to a "
+                          "folder you can write") from None
 
 
 def tracking_check() -> None:

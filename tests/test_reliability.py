@@ -136,3 +136,14 @@ def test_a_corrupt_or_directory_sqlite_store_is_refused_in_one_line(tmp_path) ->
     with pytest.raises(TrackingError, match=r"dir\.db is a directory"):
         check_tracking_uri(f"sqlite:///{tmp_path}/dir.db")
     assert check_tracking_uri(f"sqlite:///{tmp_path}/new.db")  # a new store is created on first use
+
+
+def test_an_unwritable_results_folder_is_refused_in_one_line(tmp_path) -> None:
+    from mmx_bench.cli import check_writable
+    from mmx_bench.config import ConfigError
+
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(ConfigError, match=r"results folder .*file/tiny: cannot be written"):
+        check_writable(tmp_path / "file" / "tiny")  # under a file: no folder can be made
+    check_writable(tmp_path / "ok" / "tiny")
+    assert (tmp_path / "ok" / "tiny").is_dir() and not list((tmp_path / "ok" / "tiny").iterdir())
