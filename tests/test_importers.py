@@ -379,3 +379,19 @@ def test_imported_bags_train_lidar_only(tmp_path, capsys):
                        cwd=Path(__file__).resolve().parents[1])
     assert r.returncode == 0, r.stderr[-2000:]
     assert list((tmp_path / "runs").rglob("lidar_only*.pt")), "no checkpoint written"
+
+
+def test_an_empty_bag_folder_or_a_short_pcap_is_refused_in_one_line(tmp_path, capsys):
+    (tmp_path / "empty_bag").mkdir()
+    rc, _, err = run_cli(bag_args([tmp_path / "empty_bag"], tmp_path / "never"), capsys)
+    assert rc == 2 and "empty_bag: not a readable ROS1/ROS2 bag" in err and err.count("\n") == 1, err
+    for name, data in (("zero.pcap", b""), ("short.pcap", b"x" * 18)):
+        (tmp_path / name).write_bytes(data)
+        for d in ("l", "c", "r"):
+            (tmp_path / d).mkdir(exist_ok=True)
+        (tmp_path / "steer.csv").write_text("time,steer\n")
+        rc, _, err = run_cli(["data", "import-pcap", str(tmp_path / name), "--camera-dirs", *(str(tmp_path / d)
+                              for d in ("l", "c", "r")), "--steer-csv", str(tmp_path / "steer.csv"),
+                              "--out", str(tmp_path / "never")], capsys)
+        assert rc == 2 and f"{name}: not a readable VLP16 pcap" in err and err.count("\n") == 1, err
+    assert not (tmp_path / "never").exists()

@@ -42,8 +42,9 @@ def pcap_clouds(path: str | Path, model: str = "VLP16") -> Iterator[tuple[float,
             yield float(stamp.host), {"xyz": pts[:, [f.x, f.y, f.z]].astype(np.float64),
                                       "intensity": pts[:, f.intensity].astype(np.float64),
                                       "ring": pts[:, f.ring].astype(np.int64)}
-    except (ValueError, OSError) as e:
-        raise InputError(f"{path}: not a readable {model} pcap ({str(e).splitlines()[0]})") from None
+    except Exception as e:  # OSError, ValueError, or dpkt's own (NeedData on an empty or truncated file)
+        raise InputError(f"{path}: not a readable {model} pcap ({type(e).__name__}: "
+                         f"{(str(e).splitlines() or [''])[0]})") from None
 
 
 def _image_files(folder: Path) -> tuple[np.ndarray, list[Path]]:

@@ -173,8 +173,8 @@ def _open(path: Path):
     if not path.exists():
         raise InputError(f"{path}: no such bag")
     # ROS1 bags carry their message definitions; old ROS2 bags may not: assume Humble's
-    reader = AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
-    try:
+    try:  # the constructor already reads a ROS2 bag's metadata (an empty folder fails there)
+        reader = AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
         reader.open()
     except Exception as e:  # rosbags raises several reader errors; all mean "not a readable bag"
         raise InputError(f"{path}: not a readable ROS1/ROS2 bag ({str(e).splitlines()[0]})") from None
