@@ -323,12 +323,21 @@ def load_stage(stage: str) -> StageConfig:
     return cfg
 
 
-def list_stages(which: str = "matrix") -> list[str]:
-    """Every stage of the main matrix, the ablations or the checks (``which``), per-case files expanded."""
+def list_stages(which: str = "matrix", strict: bool = True) -> list[str]:
+    """Every stage of the main matrix, the ablations or the checks (``which``), per-case files expanded.
+
+    ``strict=False`` (what a running stage asks, e.g. for its tags) lists a malformed file under its own
+    name instead of refusing, so that it breaks only the stages that read it.
+    """
     folder = STAGE_DIRS[which]
     files = _stage_files()
     out = []
     for p in sorted(folder.glob("*.yaml")):
-        per_case = bool(_stage_raw(p, files).get("per_case", False))
+        try:
+            per_case = bool(_stage_raw(p, files).get("per_case", False))
+        except ConfigError:
+            if strict:
+                raise
+            per_case = False
         out += [f"{p.stem}_case{n}" for n in range(1, 6)] if per_case else [p.stem]
     return out

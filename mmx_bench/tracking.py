@@ -192,7 +192,7 @@ def log_finished_run(
 
 # --- the runs of the matrix's stages -----------------------------------------------------
 def is_matrix_stage(stage: str) -> bool:
-    return stage in list_stages("matrix")
+    return stage in list_stages("matrix", strict=False)
 
 
 def run_kind(stage: str) -> str:
@@ -200,7 +200,7 @@ def run_kind(stage: str) -> str:
     ``make diagnose``'s stages, ``ablation`` for the ablations and checks."""
     if is_matrix_stage(stage):
         return "train"
-    return "diagnosis" if stage in list_stages("diagnosis") else "ablation"
+    return "diagnosis" if stage in list_stages("diagnosis", strict=False) else "ablation"
 
 
 def run_stage_id(stage: str) -> str:

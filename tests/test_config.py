@@ -129,3 +129,13 @@ def test_every_numeric_stage_setting_is_range_checked(tmp_path, monkeypatch, tex
     _stage_dirs(tmp_path, monkeypatch, {"x.yaml": f"network: baseline\n{text}\n"})
     with pytest.raises(ConfigError, match=message):
         config.load_stage("x")
+
+
+def test_a_malformed_stage_file_breaks_only_the_stages_that_read_it(tmp_path, monkeypatch) -> None:
+    _stage_dirs(tmp_path, monkeypatch, {"good.yaml": "network: baseline\n", "bad.yaml": "network: [\n"})
+    assert config.load_stage("good").network == "baseline"
+    assert config.list_stages("matrix", strict=False) == ["bad", "good"]
+    with pytest.raises(ConfigError, match=r"bad.yaml: malformed YAML"):
+        config.list_stages("matrix")
+    with pytest.raises(ConfigError, match=r"bad.yaml: malformed YAML"):
+        config.load_stage("bad")

@@ -53,7 +53,7 @@ def rules() -> str:
 def progress(paths_for_seed: dict[int, StagePaths], current: str, seed: int) -> str:
     """``matrix k/N done; ETA ...`` over every stage and seed of the group ``current`` belongs to
     (the main matrix, the ablations or the checks)."""
-    stages = next((g for g in map(list_stages, STAGE_DIRS) if current in g), [current])
+    stages = next((g for g in (list_stages(w, strict=False) for w in STAGE_DIRS) if current in g), [current])
     done_s, done_cost, todo_cost = 0.0, 0.0, 0.0
     n_done, n_all = 0, 0
     for paths in paths_for_seed.values():
