@@ -483,13 +483,8 @@ def run_bench(out_dir: Path, *, batches: tuple[int, ...] = (1, 256), threads: in
     return rows
 
 
-def main(args: argparse.Namespace | None = None) -> list[dict[str, object]]:
-    if args is None:  # called as a script: the one argument list is the CLI's
-        import sys
-
-        from mmx_bench.cli import build_parser
-
-        args = build_parser().parse_args(["bench", *sys.argv[1:]])
+def main(args: argparse.Namespace) -> list[dict[str, object]]:
+    """``mmx-bench bench`` (the command line parses the arguments; this module does not import it)."""
     batches = tuple(int(b) for b in args.batches.split())
     rounds, min_run_time, warmup = args.rounds, args.min_run_time, 10
     if args.quick:
