@@ -132,7 +132,7 @@ def add_data_commands(subparsers: argparse._SubParsersAction) -> None:
     show.add_argument("--frames", type=int, default=6)
     show.set_defaults(func=_run(_show))
 
-    from mmx_bench.data.importers import add_import_commands
+    from mmx_bench.data.importers.cli import add_import_commands
 
     add_import_commands(sub, wrap=_run)
 
