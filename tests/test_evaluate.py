@@ -23,7 +23,7 @@ def test_gate_stats_of_one_hot_and_uniform_gates() -> None:
 
 def test_gate_probabilities_prefer_the_soft_gate_and_else_softmax_the_logits() -> None:
     g = np.array([[0.7, 0.3]])
-    assert evaluate.gate_probabilities({"gate": g, "gate_logits": np.zeros((1, 2))}) is not None
+    np.testing.assert_allclose(evaluate.gate_probabilities({"gate": g, "gate_logits": np.zeros((1, 2))}), g)
     np.testing.assert_allclose(evaluate.gate_probabilities({"gate": g}), g)
     p = evaluate.gate_probabilities({"gate_logits": np.array([[0.0, math.log(3)]])})
     np.testing.assert_allclose(p, [[0.25, 0.75]])

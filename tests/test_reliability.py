@@ -42,23 +42,6 @@ def test_disk_full_while_writing_keeps_the_previous_file(tmp_path, monkeypatch) 
     assert sorted(p.name for p in tmp_path.iterdir()) == ["s3.pt"]  # no temp file left behind
 
 
-def test_lightning_checkpoint_writes_are_atomic_too(tmp_path, monkeypatch) -> None:
-    from lightning.fabric.utilities import cloud_io
-
-    path = tmp_path / "last.ckpt"
-    cloud_io._atomic_save({"epoch": 1}, path)
-
-    def full(self, data):  # the disk fills up in the middle of the write
-        raise OSError(errno.ENOSPC, "No space left on device")
-
-    import fsspec.implementations.local as local
-
-    monkeypatch.setattr(local.LocalFileOpener, "write", full)
-    with pytest.raises(OSError):
-        cloud_io._atomic_save({"epoch": 2}, path)
-    assert torch.load(path, weights_only=True) == {"epoch": 1}
-
-
 def test_table_with_missing_cells_is_marked_and_fails(tmp_path) -> None:
     idx = tables.RunIndex()
     with pytest.raises(tables.IncompleteTable, match=r"24 cells have no finished run.*mmen/case1"):

@@ -96,7 +96,8 @@ def test_camera_images_are_textured_and_exposed() -> None:
     assert cams.shape == sensors.CAMS_SHAPE and cams.dtype == np.uint8
     for c in range(3):
         assert 40 < cams[c].mean() < 200 and cams[c].std() > 8  # neither black, white nor flat
-    assert cams[:, :, sensors.CAM_H // 2 :].mean() != cams[:, :, : sensors.CAM_H // 2].mean()
+    # the lit ceiling (upper half) is brighter than the floor (lower half) by more than sensor noise
+    assert cams[:, :, : sensors.CAM_H // 2].mean() > cams[:, :, sensors.CAM_H // 2 :].mean() + 10
 
 
 def test_expert_steering_looks_like_the_papers() -> None:
