@@ -16,7 +16,7 @@ from conftest_data import TINY
 
 from mmx_bench import sensors
 from mmx_bench.data.cli import main as cli_main
-from mmx_bench.data.format import FIELDS, FORMAT_VERSION, DatasetError, open_dataset, validate_dataset, write_dataset
+from mmx_bench.data.format import FIELDS, FORMAT_VERSION, DatasetError, open_dataset, write_dataset
 from mmx_bench.data.module import (
     STEER_BINS,
     BalancedSampler,
@@ -25,6 +25,7 @@ from mmx_bench.data.module import (
     balanced_indices,
     steer_bin,
 )
+from mmx_bench.data.validate import validate_dataset
 from mmx_bench.sim.generate import simulate_dataset
 
 GEOM = {"max_range_m": 30.0}

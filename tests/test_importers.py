@@ -20,11 +20,11 @@ from rosbags.rosbag2 import Writer as Writer2
 from rosbags.typesys import Stores, get_typestore
 
 from mmx_bench.data.cli import main as data_main
-from mmx_bench.data.format import validate_dataset
 from mmx_bench.data.importers import depthmap
 from mmx_bench.data.importers.common import InputError, SteerSpec
 from mmx_bench.data.importers.rosbag import BagOptions, read_bag
 from mmx_bench.data.importers.sync import synchronise
+from mmx_bench.data.validate import validate_dataset
 
 TOPICS = ["/cam/left", "/cam/center", "/cam/right"]
 LIDAR, STEER = "/velodyne_points", "/steer"

@@ -61,7 +61,7 @@ def _steering(args: argparse.Namespace) -> int:
 
 
 def _validate(args: argparse.Namespace) -> int:
-    from mmx_bench.data.format import validate_dataset
+    from mmx_bench.data.validate import validate_dataset
     from mmx_bench.data.bins import bin_counts
 
     ds = validate_dataset(args.path)

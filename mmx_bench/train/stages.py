@@ -51,8 +51,8 @@ def run_stage(stage: str, profile_name: str, seed: int, data_dir: Path | None = 
     from lightning.pytorch.callbacks import ModelCheckpoint
     from lightning.pytorch.utilities import rank_zero_only
 
-    from mmx_bench.data.format import verified_dataset
     from mmx_bench.data.module import DriveDataModule
+    from mmx_bench.data.validate import verified_dataset
     from mmx_bench.train.progress import EpochPrinter, FaultInjection
 
     quiet_lightning()
