@@ -14,12 +14,12 @@ from mmx_bench.data.bins import PAPER_BIN_PERCENT
 from mmx_bench.data.cli import sim_override
 from mmx_bench.report import fitness
 from mmx_bench.report.tables import RunIndex
-from mmx_bench.sim import world
+from mmx_bench.sim import textures, world
 from mmx_bench.sim.driver import drive
 
 
 def _drive(habits: SimConfig, n: int = 600, legs: tuple[float, float] = (5.0, 16.0)):
-    style = world.make_style(np.random.default_rng(0), dataclasses.replace(habits, leg_lo=legs[0], leg_hi=legs[1]))
+    style = textures.make_style(np.random.default_rng(0), dataclasses.replace(habits, leg_lo=legs[0], leg_hi=legs[1]))
     return [drive(world.make_world(np.random.default_rng(m), style, 120.0), n, np.random.default_rng(m), habits)
             for m in range(3)]
 
@@ -31,7 +31,7 @@ def _lateral_offsets(rec, w) -> np.ndarray:
 
 
 def test_swerves_off_keeps_the_truck_closer_to_its_path() -> None:
-    style = world.make_style(np.random.default_rng(0))
+    style = textures.make_style(np.random.default_rng(0))
     w = world.make_world(np.random.default_rng(3), style, 120.0)
     with_sw = drive(w, 600, np.random.default_rng(3), SimConfig(swerve_every_s=2.0))
     without = drive(w, 600, np.random.default_rng(3), SimConfig(swerve_every_s=0.0))

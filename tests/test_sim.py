@@ -12,7 +12,7 @@ from conftest_data import TINY
 
 from mmx_bench import sensors
 from mmx_bench.data.bins import bin_counts
-from mmx_bench.sim import render, world
+from mmx_bench.sim import render, textures, world
 from mmx_bench.sim.driver import drive
 from mmx_bench.sim.generate import plan, simulate_dataset
 
@@ -21,7 +21,7 @@ tiny_dataset = conftest_data.tiny_dataset  # the session fixture (tests/conftest
 
 def _world_from_grid(free: np.ndarray, origin: np.ndarray) -> world.World:
     """A map's materials and lighting with the walls of ``free`` and no obstacles."""
-    w = world.make_world(np.random.default_rng(0), world.make_style(np.random.default_rng(0)), 40.0)
+    w = world.make_world(np.random.default_rng(0), textures.make_style(np.random.default_rng(0)), 40.0)
     p0, p1, n = world._wall_segments(free, origin)
     tdir = (p1 - p0) / np.linalg.norm(p1 - p0, axis=1, keepdims=True)
     return dataclasses.replace(w, p0=p0, p1=p1, normal=n, height=np.full(len(p0), w.style.ceiling_h),
@@ -89,7 +89,7 @@ def test_left_turn_ahead_shows_on_the_left_in_lidar_and_cameras() -> None:
 
 
 def test_camera_images_are_textured_and_exposed() -> None:
-    w = world.make_world(np.random.default_rng(1), world.make_style(np.random.default_rng(0)), 60.0)
+    w = world.make_world(np.random.default_rng(1), textures.make_style(np.random.default_rng(0)), 60.0)
     r = render.Renderer(w, np.random.default_rng(0))
     d = w.path[10] - w.path[0]
     cams = r.cameras(np.array([*w.path[0], np.arctan2(d[1], d[0])]))
@@ -101,7 +101,7 @@ def test_camera_images_are_textured_and_exposed() -> None:
 
 
 def test_expert_steering_looks_like_the_papers() -> None:
-    style = world.make_style(np.random.default_rng(0))
+    style = textures.make_style(np.random.default_rng(0))
     steer = np.concatenate([drive(world.make_world(np.random.default_rng(m), style, 120.0), 500,
                                   np.random.default_rng(m)).steer for m in range(4)])
     assert steer.min() >= -1 and steer.max() <= 1
@@ -112,7 +112,7 @@ def test_expert_steering_looks_like_the_papers() -> None:
 
 
 def test_expert_stays_in_free_space() -> None:
-    style = world.make_style(np.random.default_rng(0))
+    style = textures.make_style(np.random.default_rng(0))
     w = world.make_world(np.random.default_rng(5), style, 120.0)
     rec = drive(w, 800, np.random.default_rng(5))
     assert w.is_free(rec.pose[:, :2]).mean() > 0.99

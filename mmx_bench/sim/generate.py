@@ -27,7 +27,8 @@ from mmx_bench.config import DataConfig
 from mmx_bench.data.format import SPLITS, DatasetError, DatasetWriter, open_dataset
 from mmx_bench.sim.driver import Drive, draw_pace, drive
 from mmx_bench.sim.render import Renderer, geometry
-from mmx_bench.sim.world import World, make_style, make_world
+from mmx_bench.sim.textures import make_style
+from mmx_bench.sim.world import World, make_world
 
 SIM_VERSION = 3  # bump when the simulator's output changes for the same config
 CHUNK = 128  # frames per work item

@@ -25,7 +25,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from mmx_bench import sensors
-from mmx_bench.sim.world import FAMILY_WALL, N_VARIANTS, TEX_H, TEX_W, WALL_PERIOD, World
+from mmx_bench.sim.textures import FAMILY_WALL, N_VARIANTS, TEX_H, TEX_W, WALL_PERIOD
+from mmx_bench.sim.world import World
 
 CAM_HEIGHT = 0.30  # m above the floor, on the 1/6-scale truck's rack
 LIDAR_HEIGHT = 0.45  # the VLP-16 sits on top
