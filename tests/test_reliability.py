@@ -96,17 +96,32 @@ def test_frozen_parts_stay_frozen_through_fit(tiny_dataset) -> None:
     assert not torch.equal(expert_before, net.lidar_expert.state_dict()["body.1.running_mean"])  # the expert trains
 
 
-def test_written_files_get_the_users_usual_mode(tmp_path) -> None:
-    import os
+def test_written_files_get_the_users_usual_mode(tmp_path, monkeypatch) -> None:
+    from mmx_bench import io as mio
 
-    from mmx_bench.io import atomic_write_text
+    monkeypatch.setattr(mio, "_UMASK", 0o027)  # the umask read when the suite started
+    mio.atomic_write_text(tmp_path / "t.md", "x")
+    assert (tmp_path / "t.md").stat().st_mode & 0o777 == 0o640  # not mkstemp's 0600
 
-    old = os.umask(0o022)
-    try:
-        atomic_write_text(tmp_path / "t.md", "x")
-    finally:
-        os.umask(old)
-    assert (tmp_path / "t.md").stat().st_mode & 0o777 == 0o644
+
+def test_a_table_writes_all_its_files_or_none(tmp_path, monkeypatch) -> None:
+    from mmx_bench import io as mio
+
+    mio.write_all({tmp_path / "t.csv": "old csv", tmp_path / "t.md": "old md"})
+    real = os.fsync
+    calls = []
+
+    def second_fails(fd: int) -> None:
+        calls.append(fd)
+        if len(calls) == 2:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        real(fd)
+
+    monkeypatch.setattr(os, "fsync", second_fails)
+    with pytest.raises(OSError):
+        mio.write_all({tmp_path / "t.csv": "new csv", tmp_path / "t.md": "new md"})
+    assert (tmp_path / "t.csv").read_text() == "old csv" and (tmp_path / "t.md").read_text() == "old md"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["t.csv", "t.md"]
 
 
 def test_a_corrupt_or_directory_sqlite_store_is_refused_in_one_line(tmp_path) -> None:

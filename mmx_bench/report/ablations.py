@@ -28,7 +28,7 @@ import numpy as np
 import pandas as pd
 
 from mmx_bench import evaluate
-from mmx_bench.io import atomic_write_text, markdown_table
+from mmx_bench.io import markdown_table, write_all
 from mmx_bench.report.figures import N_FRAMES, SENSOR_COLORS, predictions, save_figure
 from mmx_bench.report.tables import IncompleteTable, RunIndex, Stat, csv_text, provenance, stat
 from mmx_bench.sensors import FAILURE_CASES, SENSOR_NAMES, WINDOW_NAMES
@@ -165,8 +165,10 @@ def ablation_tables(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str
               + "\nWith several seeds a claim holds when the 95% interval of its paired difference excludes 0 on the "
                 "claimed side; with one seed only the direction is reported (`SEEDS=\"0 1 2\"` for intervals).\n")
     paths = [out / "ablations.csv", out / "ablations.md"]
-    atomic_write_text(paths[0], csv_text(["part", "stage", "case", "metric", "mean", "std", "n_seeds"], rows))
-    atomic_write_text(paths[1], "".join(md))
+    texts: dict[int, str] = {}
+    texts[0] = csv_text(["part", "stage", "case", "metric", "mean", "std", "n_seeds"], rows)
+    texts[1] = "".join(md)
+    write_all({paths[k]: t for k, t in texts.items()})  # all or none
     if missing:
         raise IncompleteTable(f"no finished run for {', '.join(missing)} (written as 'missing' in "
                               f"{', '.join(map(str, paths))})")

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mmx_bench.io import atomic_write_text, markdown_table
+from mmx_bench.io import markdown_table, write_all
 from mmx_bench.report import verdicts
 from mmx_bench.report.ablations import S21_PAIRS, cell
 from mmx_bench.report.tables import IncompleteTable, RunIndex, csv_text, provenance, stat
@@ -161,7 +161,8 @@ def _flops_claim(idx: RunIndex) -> Claim:
 def claims_table(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str) -> list[Path]:
     claims = build_claims(idx)
     paths = [out / "claims.csv", out / "claims.md"]
-    atomic_write_text(paths[0], csv_text(["claim", "paper", "measured", "interval_low", "interval_high", "verdict"],
+    texts: dict[int, str] = {}
+    texts[0] = (csv_text(["claim", "paper", "measured", "interval_low", "interval_high", "verdict"],
                                          [[c.id, c.paper, c.measured, c.low, c.high, c.verdict]
                                           for c in claims]))
     n_seeds = max((len(idx.seeds(n)) for n in PAPER_AVG), default=0)
@@ -174,7 +175,8 @@ def claims_table(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str) -
                            [(c.text, c.paper, _fmt(c.measured), f"[{_fmt(c.low)}, {_fmt(c.high)}]", f"**{c.verdict}**")
                             for c in claims], "llrrl")
           + "\n## The numbers behind each verdict\n\n" + "".join(f"- {c.text}: {c.detail}\n" for c in claims))
-    atomic_write_text(paths[1], md)
+    texts[1] = md
+    write_all({paths[k]: t for k, t in texts.items()})  # all or none
     missing = [n for n in (*PAPER_AVG, "main_gate") if not idx.seeds(n)]
     if missing:
         raise IncompleteTable(f"claims: no finished run for {', '.join(missing)} (written to {paths[1]})")

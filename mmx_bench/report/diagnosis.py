@@ -13,7 +13,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from mmx_bench.data.bins import STEER_BINS
-from mmx_bench.io import atomic_write_text, markdown_table
+from mmx_bench.io import markdown_table, write_all
 from mmx_bench.report.tables import IncompleteTable, RunIndex, csv_text, provenance, stat
 from mmx_bench.sensors import FAILURE_CASES, SENSOR_NAMES, WINDOW_NAMES, WINDOW_R
 
@@ -87,9 +87,11 @@ def diagnosis_table(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str
                               "disabled columns", "LiDAR MSE on those frames", "LiDAR MSE, all frames"), t, "lrrrrr"))
 
     paths = [out / "diagnosis.csv", out / "diagnosis.md"]
-    atomic_write_text(paths[0], csv_text(["part", "network", "case", "metric", "mean", "std", "ci95_low", "ci95_high",
+    texts: dict[int, str] = {}
+    texts[0] = (csv_text(["part", "network", "case", "metric", "mean", "std", "ci95_low", "ci95_high",
                                           "n_seeds"], rows))
-    atomic_write_text(paths[1], "".join(md))
+    texts[1] = "".join(md)
+    write_all({paths[k]: t for k, t in texts.items()})  # all or none
     if missing:
         raise IncompleteTable(f"diagnosis: no finished run for {', '.join(missing)} (written to {paths[1]})")
     return paths

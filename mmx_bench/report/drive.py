@@ -20,7 +20,7 @@ import pandas as pd
 from mmx_bench import tracking
 from mmx_bench.drive.run import drive_networks
 from mmx_bench.drive.schedules import SCHEDULES
-from mmx_bench.io import atomic_write_text, markdown_table
+from mmx_bench.io import markdown_table, write_all
 from mmx_bench.nets import network_spec
 from mmx_bench.report import verdicts
 from mmx_bench.report.tables import IncompleteTable, RunIndex, csv_text, provenance, stat
@@ -144,7 +144,8 @@ def drive_table(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str, wo
                 c = dict.fromkeys(COLUMNS[2:], math.nan)
             rows.append([n, sch, *(c[k] for k in COLUMNS[2:])])
     paths = [out / "drive.csv", out / "drive.md"]
-    atomic_write_text(paths[0], csv_text(COLUMNS, rows))
+    texts: dict[int, str] = {}
+    texts[0] = csv_text(COLUMNS, rows)
     table = pd.DataFrame(rows, columns=COLUMNS)
     wide = []
     for n in networks:
@@ -179,7 +180,8 @@ def drive_table(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str, wo
           + "\n## Two questions\n\n"
           + markdown_table(("question", "verdict", "numbers"), [(q.text, f"**{q.verdict}**", q.detail)
                                                                for q in questions], "lll"))
-    atomic_write_text(paths[1], md)
+    texts[1] = md
+    write_all({paths[k]: t for k, t in texts.items()})  # all or none
     paths += figures(idx, out, world_of)
     if missing:
         raise IncompleteTable(f"drive: no finished drive run for {', '.join(missing)} (written to {paths[1]})")

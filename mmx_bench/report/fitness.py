@@ -18,7 +18,7 @@ import numpy as np
 
 from mmx_bench.data.bins import PAPER_BIN_PERCENT, STEER_BINS, bin_counts, distance_from_paper
 from mmx_bench.data.format import Dataset
-from mmx_bench.io import atomic_write_text, markdown_table
+from mmx_bench.io import markdown_table, write_all
 from mmx_bench.report import verdicts
 from mmx_bench.report.tables import IncompleteTable, RunIndex, csv_text, provenance, stat
 from mmx_bench.sensors import FAILURE_CASES
@@ -114,7 +114,8 @@ def fitness_table(idx: RunIndex, ds: Dataset, out: Path, profile_tag: str) -> li
     """``<out>/fitness.{csv,md}``; raises :class:`IncompleteTable` (after writing) if a cell has no run."""
     rows = fitness_rows(idx, ds)
     paths = [out / "fitness.csv", out / "fitness.md"]
-    atomic_write_text(paths[0], csv_text(
+    texts: dict[int, str] = {}
+    texts[0] = (csv_text(
         ["property", "paper", "band_low", "band_high", "measured", "ok", "n_seeds"],
         [[r.id, r.paper, float(r.low), float(r.high), r.measured, r.ok, r.n_seeds] for r in rows]))
     missing = [r.property for r in rows if r.ok == "missing"]
@@ -132,7 +133,8 @@ def fitness_table(idx: RunIndex, ds: Dataset, out: Path, profile_tag: str) -> li
           + markdown_table(("property", "paper", "band", "measured", "ok", "seeds", "note"),
                            [(r.property, _fmt(r.paper), f"{_fmt(r.low)} - {_fmt(r.high)}", _fmt(r.measured), r.ok,
                              r.n_seeds or "-", r.note) for r in rows], "lrcrccl"))
-    atomic_write_text(paths[1], md)
+    texts[1] = md
+    write_all({paths[k]: t for k, t in texts.items()})  # all or none
     if missing:
         raise IncompleteTable(f"fitness: no finished run for {'; '.join(missing)} (written to {paths[1]})")
     return paths

@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-from mmx_bench.io import atomic_write_text, markdown_table
+from mmx_bench.io import markdown_table, write_all
 from mmx_bench.report.tables import IncompleteTable, RunIndex, csv_text, provenance, stat
 from mmx_bench.sensors import FAILURE_CASES
 
@@ -51,7 +51,9 @@ def precision_table(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str
           + f"\nAverage test MSE: {verdict}. Stage wall time (training + evaluation) {wall[1]:.0f} s vs "
             f"{wall[3]:.0f} s: {wall[3] / wall[1]:.2f}x faster.\n")
     paths = [out / "precision.csv", out / "precision.md"]
-    atomic_write_text(paths[0], csv_text(["metric", "fast_mean", "fast_std", "fp32_mean", "fp32_std", "diff_mean",
+    texts: dict[int, str] = {}
+    texts[0] = (csv_text(["metric", "fast_mean", "fast_std", "fp32_mean", "fp32_std", "diff_mean",
                                       "diff_ci95_low", "diff_ci95_high", "n_seeds"], rows))
-    atomic_write_text(paths[1], md)
+    texts[1] = md
+    write_all({paths[k]: t for k, t in texts.items()})  # all or none
     return paths

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from mmx_bench import tracking
-from mmx_bench.io import atomic_write_text, markdown_table
+from mmx_bench.io import markdown_table, write_all
 from mmx_bench.nets import flop_rows
 from mmx_bench.sensors import FAILURE_CASES
 
@@ -141,10 +141,12 @@ def table1(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str) -> list
         rows.append([c, s.mean, s.std, s.n])
         md_rows.append((f"({c})", s.cell(2)))
     paths = [out / "table1.csv", out / "table1.md"]
-    atomic_write_text(paths[0], csv_text(["case", "gate_acc_mean", "gate_acc_std", "n_seeds"], rows))
-    atomic_write_text(paths[1], "# Table I: accuracy of the Main Gating Network (`make table1`)\n\n"
+    texts: dict[int, str] = {}
+    texts[0] = csv_text(["case", "gate_acc_mean", "gate_acc_std", "n_seeds"], rows)
+    texts[1] = ("# Table I: accuracy of the Main Gating Network (`make table1`)\n\n"
                       + provenance(idx, profile_tag, fingerprint) + _banner(missing) + "\n"
                       + markdown_table(("Case", "Accuracy (%)"), md_rows, "cr"))
+    write_all({paths[k]: t for k, t in texts.items()})  # all or none
     return _finish(missing, paths)
 
 
@@ -161,7 +163,8 @@ def table2(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str) -> list
                 missing.append(f"{net}/case{k}")
             rows.append([k, net, s.mean, s.std, s.lo, s.hi, s.n])
     paths = [out / "table2.csv", out / "table2.md", out / "table2.tex"]
-    atomic_write_text(paths[0], csv_text(["case", "network", "mse_mean", "mse_std", "ci95_low", "ci95_high", "n_seeds"],
+    texts: dict[int, str] = {}
+    texts[0] = (csv_text(["case", "network", "mse_mean", "mse_std", "ci95_low", "ci95_high", "n_seeds"],
                                      rows))
     label = {k: f"({k})" if k != "avg" else "Avg." for k in keys}
     md_rows = [(label[k], " / ".join(cells[(k, n)].cell() for n in TABLE2_NETWORKS)) for k in keys]
@@ -171,12 +174,13 @@ def table2(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str) -> list
           + (f"\nMean ± sample std over {n_seeds} seeds; 95% intervals in table2.csv.\n" if n_seeds > 1 else "")
           + "\n" + markdown_table(("Case", "Test MSE (" + "/".join(TABLE2_LABELS) + ")"), md_rows, "cc"))
     md += paired_comparison(idx, metric)
-    atomic_write_text(paths[1], md)
+    texts[1] = md
     tex_rows = " \\\\ \\hline\n".join(f"{label[k]} & " + "/ ".join(cells[(k, n)].cell() for n in TABLE2_NETWORKS)
                                       for k in keys)
     tex = ("\\begin{tabular}{|c|c|}\n\\hline\nCase & Test MSE loss (" + "/".join(TABLE2_LABELS) + ") \\\\\n"
            "\\hline\\hline\n" + tex_rows.replace("±", "$\\pm$") + " \\\\ \\hline\n\\end{tabular}\n")
-    atomic_write_text(paths[2], tex)
+    texts[2] = tex
+    write_all({paths[k]: t for k, t in texts.items()})  # all or none
     return _finish(missing, paths)
 
 
@@ -214,12 +218,14 @@ def table3(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str) -> list
         md_rows.append((row.paper_row, row.id, s.cell(), "missing" if math.isnan(mflops) else f"{mflops:.2f}M",
                         f"{row.paper_mflops:.2f}M"))
     paths = [out / "table3.csv", out / "table3.md"]
-    atomic_write_text(paths[0], csv_text(["network", "mse_mean", "mse_std", "mflops", "paper_mflops"], rows))
-    atomic_write_text(paths[1], "# Table III: test MSE and FLOPs (`make table3`)\n\n"
+    texts: dict[int, str] = {}
+    texts[0] = csv_text(["network", "mse_mean", "mse_std", "mflops", "paper_mflops"], rows)
+    texts[1] = ("# Table III: test MSE and FLOPs (`make table3`)\n\n"
                       + provenance(idx, profile_tag, fingerprint) + _banner(missing)
                       + "\nReferences and LiDAR with gating: clean inputs (case 0); multi-modal networks: the mean "
                         "over cases 1-5. FLOPs in the paper's convention (2 x MACs), batch 1.\n\n"
                       + markdown_table(("Network", "id", "Test MSE", "FLOPs", "paper FLOPs"), md_rows, "llrrr"))
+    write_all({paths[k]: t for k, t in texts.items()})  # all or none
     return _finish(missing, paths)
 
 
@@ -238,15 +244,17 @@ def walltime(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str) -> li
     md_rows = [(net, stage, kind, seed, f"{t / 60:.1f}", f"{100 * t / total[kind]:.0f}%")
                for kind, stage, net, seed, t in rows]
     paths = [out / "walltime.csv", out / "walltime.md"]
-    atomic_write_text(paths[0], csv_text(["kind", "stage", "network", "seed", "wall_time_s"], rows))
+    texts: dict[int, str] = {}
+    texts[0] = csv_text(["kind", "stage", "network", "seed", "wall_time_s"], rows)
     totals = ", ".join(f"{k} {v / 60:.1f} min" for k, v in total.items())
-    atomic_write_text(paths[1], "# Wall time per stage (`make walltime`)\n\n"
+    texts[1] = ("# Wall time per stage (`make walltime`)\n\n"
                       + provenance(idx, profile_tag, fingerprint)
                       + "\nAs recorded by each stage run (`wall_time_s`: training, evaluation, FLOP counting and "
                         f"logging; not the dataset). Totals: {totals} of stage time; `make -j2` runs two stages at "
                         "a time.\n\n"
                       + markdown_table(("network", "stage", "kind", "seed", "minutes", "share of its kind"), md_rows,
                                        "lllrrr"))
+    write_all({paths[k]: t for k, t in texts.items()})  # all or none
     return paths
 
 
