@@ -10,7 +10,7 @@ from __future__ import annotations
 import os
 import sys
 import time
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
@@ -18,11 +18,12 @@ from lightning.pytorch.loggers import MLFlowLogger
 from torch import nn
 
 from mmx_bench import tracking
-from mmx_bench.config import load_profile, load_stage, runs_root
+from mmx_bench.config import Profile, StageConfig, load_profile, load_stage, runs_root
 from mmx_bench.io import atomic_write_text
 from mmx_bench.train.caches import load_teachers, teacher_cache
 from mmx_bench.train.checkpoints import (
     StageError,
+    StagePaths,
     arch_id,
     build_net,
     default_data_dir,
@@ -47,16 +48,12 @@ class StageLogger(MLFlowLogger):
 
 
 def run_stage(stage: str, profile_name: str, seed: int, data_dir: Path | None = None) -> Path:
-    import lightning as L
-    from lightning.pytorch.callbacks import ModelCheckpoint
+    """Open (check everything, before any long work), fit, record; returns the stage's finished file."""
     from lightning.pytorch.utilities import rank_zero_only
 
-    from mmx_bench.data.module import DriveDataModule
     from mmx_bench.data.validate import verified_dataset
-    from mmx_bench.train.progress import EpochPrinter, FaultInjection
 
     quiet_lightning()
-    # Everything that can be refused is checked before any long work.
     profile = load_profile(profile_name)
     cfg = load_stage(stage)
     if cfg.objective == "diagnose":  # evaluation only: nothing to train
@@ -66,20 +63,65 @@ def run_stage(stage: str, profile_name: str, seed: int, data_dir: Path | None = 
     uri = tracking.check_tracking_uri()
     data_path = Path(data_dir) if data_dir is not None else default_data_dir(profile_name)
     # manifest, files, dtypes, shapes, value ranges and content hashes (a full scan the first time only)
-    ds = verified_dataset(data_path, runs_root() / ".verified")
-    fp = ds.fingerprint
+    fp = verified_dataset(data_path, runs_root() / ".verified").fingerprint
     tag = profile_tag(profile_name, data_dir)
     paths = stage_paths(tag, seed)
     final = paths.final(stage)
-    net = build_net(cfg)
     if final.is_file():
-        load_final(final, fp, net)  # refuses a stale file instead of silently keeping it
+        load_final(final, fp, build_net(cfg))  # refuses a stale file instead of silently keeping it
         print(f"[{stage} seed {seed}] already finished: {final}")
         return final
     for need in cfg.needs:
         load_final(paths.final(need), fp, build_net(load_stage(need)))
+    work = paths.workdir(stage)
+    work.mkdir(parents=True, exist_ok=True)
+    # Only rank 0 talks to MLflow and evaluates; DDP's other ranks train and leave (Lightning logs on rank 0).
+    rank0 = rank_zero_only.rank == 0
+    c = tracking.client(uri) if rank0 else None
+    if rank0:
+        lock = hold_stage_lock(work, stage, seed)  # noqa: F841 (held until this process exits)
+        if restore_finished(c, work, final, fp, build_net(cfg)):
+            print(f"[{stage} seed {seed}] restored {final} from its FINISHED MLflow run (not trained again)")
+            return final
 
     t0 = time.time()
+    setup = _setup(stage, cfg, profile, seed, data_path, paths, fp)
+    run_id = _open_run(c, work, stage, cfg, tag, seed, fp, profile_name, setup.params) if rank0 else None
+    try:
+        net, best_score = _fit(setup, work, stage, seed, profile, uri, run_id, rank0)
+        if net is None:  # a DDP rank other than 0: its part is done
+            return final
+        metrics = _record(c, run_id, setup, net, best_score, work, stage, seed, tag, fp, final, t0)
+    except BaseException:
+        if rank0:
+            c.set_terminated(run_id, "FAILED")
+        raise
+    summary = ", ".join(f"{a} {v:.4g}" for a, v in metrics.items()
+                        if a.startswith(("test_mse", "gate_acc")) and "_bin" not in a)
+    print(f"[{stage} seed {seed}] done in {metrics['wall_time_s']:.0f}s: {summary}", flush=True)
+    return final
+
+
+@dataclass
+class _Setup:
+    """What a stage trains with: its settings, runtime, network, data, teachers and module."""
+
+    cfg: StageConfig
+    rt: Runtime
+    net: nn.Module
+    dm: object
+    teachers: dict
+    module: StageModule
+    epochs: int
+    params: dict
+
+
+def _setup(stage: str, cfg: StageConfig, profile: Profile, seed: int, data_path: Path, paths: StagePaths,
+           fp: str) -> _Setup:
+    import lightning as L
+
+    from mmx_bench.data.module import DriveDataModule
+
     L.seed_everything(seed, workers=True, verbose=False)
     rt = Runtime.of(profile, cfg)
     net = build_net(cfg)  # initialised after seeding
@@ -94,78 +136,85 @@ def run_stage(stage: str, profile_name: str, seed: int, data_dir: Path | None = 
     if cfg.objective != "regress":
         teacher = {s: teacher_cache(cfg, paths, dm, fp, s, rt, teachers) for s in ("train", "val")}
     module = StageModule(net, cfg, seed, fp, teacher, channels_last=rt.channels_last)
-
-    work = paths.workdir(stage)
-    work.mkdir(parents=True, exist_ok=True)
-    # Only rank 0 talks to MLflow and evaluates; DDP's other ranks train and leave (Lightning logs on rank 0).
-    rank0 = rank_zero_only.rank == 0
-    c = tracking.client(uri) if rank0 else None
-    run_id = None
-    if rank0:
-        lock = hold_stage_lock(work, stage, seed)  # noqa: F841 (held until this process exits)
-        if restore_finished(c, work, final, fp, net):
-            print(f"[{stage} seed {seed}] restored {final} from its FINISHED MLflow run (not trained again)")
-            return final
-        exp_name = tracking.experiment_name(profile_name)
-        exp_id = tracking.experiment_id(c, exp_name)
-        tags = tracking.run_tags(tracking.run_kind(stage), tracking.run_stage_id(stage),
-                                 tracking.run_network_id(stage, cfg), tag, seed, fp)
-        run_id = tracking.resume_run_id(c, work)
-        if run_id is None:
-            run_id = c.create_run(exp_id, run_name=f"{stage}-seed{seed}", tags=tags).info.run_id
-            atomic_write_text(work / "mlflow_run_id", run_id)
-        else:
-            c.update_run(run_id, status="RUNNING")
-            print(f"[{stage} seed {seed}] resuming MLflow run {run_id}")
-    logger = StageLogger(experiment_name=exp_name, tracking_uri=uri, run_id=run_id, log_model=False) if rank0 \
-        else False
     params = {"stage": stage, "train_cases": ",".join(map(str, cfg.cases)), "epochs": epochs, "samples_per_bin": k,
               "data_dir": str(data_path), **{f"cfg.{a}": v for a, v in asdict(cfg).items()},
               **{f"train.{a}": v for a, v in asdict(tp).items()}}
-    try:
-        if rank0:
-            existing = c.get_run(run_id).data.params
-            c.log_batch(run_id, params=[tracking.param(a, v) for a, v in params.items() if a not in existing])
-        ckpt_cb = ModelCheckpoint(dirpath=work / "checkpoints", filename="best", monitor="val_loss", mode="min",
-                                  save_last=True)
-        callbacks = [ckpt_cb, EpochPrinter(stage, seed)]
-        if os.environ.get("MMX_FAULT"):
-            callbacks.append(FaultInjection(os.environ["MMX_FAULT"]))
-        trainer = L.Trainer(max_epochs=epochs, logger=logger, callbacks=callbacks,
-                            deterministic=True, num_sanity_val_steps=0, enable_model_summary=False,
-                            enable_progress_bar=sys.stderr.isatty(), default_root_dir=work, log_every_n_steps=5,
-                            **trainer_kwargs(profile, rt))
-        last = work / "checkpoints" / "last.ckpt"
-        trainer.fit(module, datamodule=dm, ckpt_path=str(last) if last.is_file() else None)
-        if trainer.global_rank != 0:
-            return final
-        best = torch.load(ckpt_cb.best_model_path, map_location="cpu", weights_only=False)["state_dict"]
-        net.load_state_dict({k.removeprefix("net."): v for k, v in best.items() if k.startswith("net.")})
-        net = net.float().cpu().to(memory_format=torch.contiguous_format)
-        metrics, artifacts = evaluate_stage(stage, cfg, net, dm, fp, work, rt, teachers)
-        metrics |= flop_metrics(cfg, net, metrics)
-        metrics["val_mse" if cfg.objective == "regress" else "val_loss"] = float(ckpt_cb.best_model_score)
-        metrics["wall_time_s"] = time.time() - t0
-        from mlflow.entities import Metric
+    return _Setup(cfg, rt, net, dm, teachers, module, epochs, params)
 
-        now = int(time.time() * 1000)
-        c.log_batch(run_id, metrics=[Metric(a, float(v), now, 0) for a, v in metrics.items()])
-        meta = {"stage": stage, "network": cfg.network, "dataset": fp, "arch": arch_id(net), "seed": seed,
-                "profile": tag, "run_id": run_id, "metrics": metrics}
-        weights = work / "weights.pt"
-        save_final(weights, net, meta)
-        for a in [*artifacts, weights]:
-            c.log_artifact(run_id, str(a))
-        c.set_terminated(run_id, "FINISHED")
-        os.replace(weights, final)  # last: the make target exists only for a finished, recorded stage
+
+def _open_run(c, work: Path, stage: str, cfg: StageConfig, tag: str, seed: int, fp: str, profile_name: str,
+              params: dict) -> str:
+    """The stage's MLflow run: an interrupted attempt's (reattached) or a new one, with its params."""
+    exp_id = tracking.experiment_id(c, tracking.experiment_name(profile_name))
+    tags = tracking.run_tags(tracking.run_kind(stage), tracking.run_stage_id(stage),
+                             tracking.run_network_id(stage, cfg), tag, seed, fp)
+    run_id = tracking.resume_run_id(c, work)
+    if run_id is None:
+        run_id = c.create_run(exp_id, run_name=f"{stage}-seed{seed}", tags=tags).info.run_id
+        atomic_write_text(work / "mlflow_run_id", run_id)
+    else:
+        c.update_run(run_id, status="RUNNING")
+        print(f"[{stage} seed {seed}] resuming MLflow run {run_id}")
+    try:
+        existing = c.get_run(run_id).data.params
+        c.log_batch(run_id, params=[tracking.param(a, v) for a, v in params.items() if a not in existing])
     except BaseException:
-        if rank0:
-            c.set_terminated(run_id, "FAILED")
+        c.set_terminated(run_id, "FAILED")
         raise
-    summary = ", ".join(f"{a} {v:.4g}" for a, v in metrics.items()
-                        if a.startswith(("test_mse", "gate_acc")) and "_bin" not in a)
-    print(f"[{stage} seed {seed}] done in {metrics['wall_time_s']:.0f}s: {summary}", flush=True)
-    return final
+    return run_id
+
+
+def _fit(setup: _Setup, work: Path, stage: str, seed: int, profile: Profile, uri: str, run_id: str | None,
+         rank0: bool) -> tuple[nn.Module | None, float]:
+    """Train (resuming from the last Lightning checkpoint if one is there); rank 0 gets the best-on-val
+    network back, in fp32 and the default memory layout, with its val score."""
+    import lightning as L
+    from lightning.pytorch.callbacks import ModelCheckpoint
+
+    from mmx_bench.train.progress import EpochPrinter, FaultInjection
+
+    logger = StageLogger(experiment_name=tracking.experiment_name(profile.name), tracking_uri=uri, run_id=run_id,
+                         log_model=False) if rank0 else False
+    ckpt_cb = ModelCheckpoint(dirpath=work / "checkpoints", filename="best", monitor="val_loss", mode="min",
+                              save_last=True)
+    callbacks = [ckpt_cb, EpochPrinter(stage, seed)]
+    if os.environ.get("MMX_FAULT"):
+        callbacks.append(FaultInjection(os.environ["MMX_FAULT"]))
+    trainer = L.Trainer(max_epochs=setup.epochs, logger=logger, callbacks=callbacks,
+                        deterministic=True, num_sanity_val_steps=0, enable_model_summary=False,
+                        enable_progress_bar=sys.stderr.isatty(), default_root_dir=work, log_every_n_steps=5,
+                        **trainer_kwargs(profile, setup.rt))
+    last = work / "checkpoints" / "last.ckpt"
+    trainer.fit(setup.module, datamodule=setup.dm, ckpt_path=str(last) if last.is_file() else None)
+    if trainer.global_rank != 0:
+        return None, float("nan")
+    best = torch.load(ckpt_cb.best_model_path, map_location="cpu", weights_only=False)["state_dict"]
+    net = setup.net
+    net.load_state_dict({k.removeprefix("net."): v for k, v in best.items() if k.startswith("net.")})
+    return net.float().cpu().to(memory_format=torch.contiguous_format), float(ckpt_cb.best_model_score)
+
+
+def _record(c, run_id: str, setup: _Setup, net: nn.Module, best_score: float, work: Path, stage: str, seed: int,
+            tag: str, fp: str, final: Path, t0: float) -> dict[str, float]:
+    """Evaluate on test, log metrics and artifacts, mark the run FINISHED, and only then make the file."""
+    from mlflow.entities import Metric
+
+    cfg = setup.cfg
+    metrics, artifacts = evaluate_stage(stage, cfg, net, setup.dm, fp, work, setup.rt, setup.teachers)
+    metrics |= flop_metrics(cfg, net, metrics)
+    metrics["val_mse" if cfg.objective == "regress" else "val_loss"] = best_score
+    metrics["wall_time_s"] = time.time() - t0
+    now = int(time.time() * 1000)
+    c.log_batch(run_id, metrics=[Metric(a, float(v), now, 0) for a, v in metrics.items()])
+    meta = {"stage": stage, "network": cfg.network, "dataset": fp, "arch": arch_id(net), "seed": seed,
+            "profile": tag, "run_id": run_id, "metrics": metrics}
+    weights = work / "weights.pt"
+    save_final(weights, net, meta)
+    for a in [*artifacts, weights]:
+        c.log_artifact(run_id, str(a))
+    c.set_terminated(run_id, "FINISHED")
+    os.replace(weights, final)  # last: the make target exists only for a finished, recorded stage
+    return metrics
 
 
 def hold_stage_lock(work: Path, stage: str, seed: int):
