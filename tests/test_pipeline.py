@@ -225,9 +225,14 @@ def test_ui_serves_the_runs_metrics_and_artifacts(smoke) -> None:
         exp = api("experiments/get-by-name?experiment_name=mmx-tiny")["experiment"]
         runs = api("runs/search", {"experiment_ids": [exp["experiment_id"]], "max_results": 100})["runs"]
         from mmx_bench.config import STAGE_DIRS, list_stages
+        from mmx_bench.drive.run import drive_networks
 
-        assert len(runs) == sum(len(list_stages(w)) for w in STAGE_DIRS)  # the matrix, ablations and checks
-        mmen = next(r for r in runs if {"key": "mmx.network", "value": "mmen"} in r["data"]["tags"])
+        kinds = [next(t["value"] for t in r["data"]["tags"] if t["key"] == "mmx.kind") for r in runs]
+        # one run per stage (the matrix, ablations, checks, diagnoses), and two per network and seed that drive
+        assert kinds.count("drive") == 2 * len(drive_networks())
+        assert len(runs) - kinds.count("drive") == sum(len(list_stages(w)) for w in STAGE_DIRS)
+        mmen = next(r for r in runs if {"key": "mmx.network", "value": "mmen"} in r["data"]["tags"]
+                    and {"key": "mmx.kind", "value": "train"} in r["data"]["tags"])
         assert any(m["key"] == "test_mse_avg" for m in mmen["data"]["metrics"])
         files = api(f"artifacts/list?run_id={mmen['info']['run_id']}")["files"]
         assert {"predictions_test.csv", "weights.pt"} <= {f["path"] for f in files}
