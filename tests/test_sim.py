@@ -118,6 +118,26 @@ def test_expert_stays_in_free_space() -> None:
     assert w.is_free(rec.pose[:, :2]).mean() > 0.99
 
 
+def test_a_changed_habit_leaves_the_episode_starts_alone() -> None:
+    # separate random streams: a probe that changes the swerve rate changes only the swerves
+    from mmx_bench.config import SimConfig
+
+    style = textures.make_style(np.random.default_rng(0))
+    w = world.make_world(np.random.default_rng(2), style, 40.0)
+
+    def starts(swerve_every_s: float) -> np.ndarray:
+        rec = drive(w, 1500, np.random.default_rng(7), SimConfig(swerve_every_s=swerve_every_s))
+        first = np.r_[0, np.flatnonzero(np.diff(rec.time) > 1.0) + 1]  # episodes are 10 s apart on the clock
+        return rec.pose[first]
+
+    a, b = starts(20.0), starts(4.0)
+    n = min(len(a), len(b))
+    assert n >= 3, (len(a), len(b))
+    assert not np.array_equal(drive(w, 1500, np.random.default_rng(7), SimConfig(swerve_every_s=4.0)).steer,
+                              drive(w, 1500, np.random.default_rng(7), SimConfig(swerve_every_s=20.0)).steer)
+    np.testing.assert_array_equal(a[:n], b[:n])
+
+
 def test_chunk_plan_covers_every_frame_once() -> None:
     chunks = plan(TINY)
     for split in ("train", "val", "test"):

@@ -125,20 +125,23 @@ def drive(w: World, n_frames: int, rng: np.random.Generator, habits: SimConfig |
     stick goes to its stop and the steering trim (corridor widths and legs are the world's).
 
     The recording of ``n`` frames is a prefix of the recording of more frames (same ``rng``).
+    The episode starts, the hand's noise and the swerves draw from three separate streams, so two
+    recordings that differ in one habit (say the swerve rate) start their episodes at the same poses.
     """
     route = Route(w)
     n_path, ref_xy, head, widths = route.n, route.ref_xy, route.head, route.widths
     habits = habits or SimConfig()
     lag = 1.0 - math.exp(-DT / habits.lag_s)  # first-order response per step
     speed_map = draw_pace(rng)  # first: closed-loop driving draws the same pace from a fresh stream
+    starts, hand, swerves = rng.spawn(3)
     poses, labels, times = [], [], []
     t_clock = 0.0
     while len(labels) < n_frames:
         # a new episode: somewhere on the route, off-centre and mis-aligned
-        k = int(rng.integers(0, max(n_path - int(8.0 / PATH_DS), 1)))
+        k = int(starts.integers(0, max(n_path - int(8.0 / PATH_DS), 1)))
         width = widths[k]
-        lat = rng.uniform(-0.3, 0.3) * (width - 0.6)
-        yaw = float(head[k] + rng.normal(0.0, np.radians(12.0)))
+        lat = starts.uniform(-0.3, 0.3) * (width - 0.6)
+        yaw = float(head[k] + starts.normal(0.0, np.radians(12.0)))
         rx, ry = ref_xy[k][0] - math.sin(head[k]) * lat, ref_xy[k][1] + math.cos(head[k]) * lat  # the rig
         bx, by = rx - RIG_AHEAD * math.cos(yaw), ry - RIG_AHEAD * math.sin(yaw)  # the rear axle
         if not w.free_at(rx, ry, 0.2):
@@ -164,17 +167,16 @@ def drive(w: World, n_frames: int, rng: np.random.Generator, habits: SimConfig |
             elif abs(demand) > habits.saturate_above and abs(u) > 0.8 * habits.saturate_above:
                 label = math.copysign(1.0, demand)  # pushed to the stop
             else:
-                label = min(max(u + rng.normal(0.0, 0.02), -1.0), 1.0)
+                label = min(max(u + hand.normal(0.0, 0.02), -1.0), 1.0)
             poses.append((rx, ry, yaw))
             labels.append(label)
             times.append(t_clock)
             t_clock += DT
             # --- perturbations (recovery data): the truck swerves, the label corrects ----
-            # drawn whether or not swerves are on; a swerve that fires draws three more values, and the hand
-            # noise is drawn only on analog frames, so other settings still shift the later draws
-            swerve = rng.uniform()
+            # drawn whether or not swerves are on, from the swerves' own stream
+            swerve = swerves.uniform()
             if perturb_left <= 0 and habits.swerve_every_s > 0 and swerve < DT / habits.swerve_every_s:
-                perturb, perturb_left = rng.choice([-1.0, 1.0]) * rng.uniform(0.4, 0.9), rng.uniform(0.6, 1.4)
+                perturb, perturb_left = swerves.choice([-1.0, 1.0]) * swerves.uniform(0.4, 0.9), swerves.uniform(0.6, 1.4)
             if abs(route.offset(idx, rx, ry)) > 0.3 * widths[idx]:
                 perturb_left = 0.0  # never swerve into the wall
             # the truck's steering trim pulls it to one side; the person corrects only what the drift causes
