@@ -142,6 +142,10 @@ def crop_start(g_l: torch.Tensor) -> torch.Tensor:
 def crop_lidar(lidar: torch.Tensor, g_l: torch.Tensor) -> torch.Tensor:
     """Columns [s, s + 150) of each sample, ``[B, 2, 16, 450] -> [B, 2, 16, 150]``."""
     start = crop_start(g_l)
+    if torch.compiler.is_exporting():
+        # an exported graph (ONNX) slices by values it reads at run time: gather each sample's columns
+        cols = start[:, None] + torch.arange(WINDOW, device=lidar.device)
+        return lidar.gather(3, cols[:, None, None, :].expand(-1, lidar.shape[1], lidar.shape[2], -1))
     if lidar.shape[0] == 1:  # the robot's batch-1 case: a view, no gather
         return lidar[..., int(start[0]) : int(start[0]) + WINDOW]
     windows = lidar.unfold(3, WINDOW, 1)  # [B, 2, 16, 301, 150], a view

@@ -8,7 +8,9 @@ import csv
 import pytest
 import torch
 
-from mmx_bench import bench, tracking
+from mmx_bench import tracking
+from mmx_bench.bench import inference as bench
+from mmx_bench.bench import report
 from mmx_bench.nets import create_network, flop_rows
 from mmx_bench.sensors import LIDAR
 
@@ -23,7 +25,7 @@ def quick_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[list[dict[str, 
     mp = pytest.MonkeyPatch()
     mp.setenv("MMX_RUNS_DIR", str(out / "no-runs"))  # no checkpoint: the forced mix
     rows = bench.run_bench(out, batches=(1, 4), rounds=2, min_run_time=1e-4, warmup=1, uri=uri, mflops=MFLOPS,
-                          training=False)
+                          training=False, onnx=False)
     mp.undo()
     return rows, out, uri
 
@@ -59,7 +61,7 @@ def test_tables_have_the_design_columns_first_and_say_where_the_mix_came_from(qu
     rows, out, _ = quick_run
     with open(out / "bench.csv") as f:
         read = list(csv.DictReader(f))
-    assert tuple(read[0])[: len(bench.COLUMNS)] == bench.COLUMNS
+    assert tuple(read[0])[: len(report.COLUMNS)] == report.COLUMNS
     assert len(read) == len(rows)
     md = (out / "bench.md").read_text()
     assert "## eager" in md and "## optimized" in md
@@ -117,7 +119,7 @@ def test_mixed_batch_uses_a_trained_gate_when_it_mixes_and_forces_the_mix_when_i
 
 def test_the_parts_table_gives_each_route_its_80_percent_budget_and_gflops_per_variant() -> None:
     """Budget = baseline latency / (0.8 x FLOP ratio), per variant; GFLOP/s = MFLOPs / ms."""
-    parts = [bench.Case("main gate (every sample)", "-", 1, v, "s3", lambda: None, 8.0, [t])
+    parts = [bench.Timing("main gate (every sample)", "-", 1, v, "s3", lambda: None, 8.0, [t])
              for v, t in (("optimized", 1e-3), ("fast", 4e-4))]
     rows = [{"network": n, "variant": v, "batch": 1, "median_ms": ms, "flop_ratio_vs_baseline": 200.0 / m,
              "mflops": m}
@@ -125,9 +127,37 @@ def test_the_parts_table_gives_each_route_its_80_percent_budget_and_gflops_per_v
                               ("mmen_lidar", 40.0, {"optimized": 2.0, "fast": 1.0}),
                               ("mmen_camera", 80.0, {"optimized": 1.5, "fast": 0.8}))
             for v, ms in per.items()]
-    md = bench.parts_markdown(parts, rows)
+    md = report.parts_markdown(parts, rows)
     assert "| part | MFLOPs | optimized ms | GFLOP/s | fast ms | GFLOP/s |" in md
     assert "| main gate (every sample) | 8.00 | 1.000 | 8 | 0.400 | 20 |" in md
     assert "| whole route: baseline | 200.00 | 4.000 | 50 | 2.000 | 100 |" in md
     assert "| 80% target: mmen_lidar at most |  | 1.000 |  | 0.500 |  |" in md  # 4 / (0.8 x 5), 2 / (0.8 x 5)
     assert "| 80% target: mmen_camera at most |  | 2.000 |  | 1.000 |  |" in md
+
+
+def _route_rows(pcts: dict[tuple[str, str, int], float]) -> list[dict[str, object]]:
+    """Rows whose % of FLOP ratio is given; median_ms falls with the percentage so the fastest is the best."""
+    return [{"network": n, "route": "lidar" if n == "mmen_lidar" else "camera", "batch": b, "variant": v,
+             "pct_of_flop_ratio": p, "median_ms": 100.0 / p, "speedup_vs_baseline": p / 20,
+             "flop_ratio_vs_baseline": 5.0} for (n, v, b), p in pcts.items()]
+
+
+def test_targets_are_judged_at_batch_1_on_the_fastest_variant_and_at_large_batches_on_every_variant() -> None:
+    rows = _route_rows({("mmen_lidar", "eager", 1): 40.0, ("mmen_lidar", "onnxruntime", 1): 65.0,
+                        ("mmen_lidar", "eager", 16): 85.0, ("mmen_lidar", "eager", 256): 79.0,
+                        ("mmen_lidar", "onnxruntime", 16): 90.0, ("mmen_lidar", "eager", 8): 10.0,
+                        ("mmen_camera", "eager", 1): 59.0, ("mmen_camera", "eager", 32): 81.0})
+    md = report.targets_markdown(rows)
+    assert "| mmen_lidar | batch 1, fastest variant | onnxruntime | 65% | >= 60% | met |" in md
+    # batch 8 is below the large-batch range; the worst of 16 and 256 decides
+    assert "| mmen_lidar | every batch >= 16 (worst: 256) | eager | 79% | >= 80% | missed |" in md
+    assert "| mmen_lidar | every batch >= 16 (worst: 16) | onnxruntime | 90% | >= 80% | met |" in md
+    assert "| mmen_camera | batch 1, fastest variant | eager | 59% | >= 60% | missed |" in md
+    assert report.targets_markdown([{"network": "baseline"}]) == ""
+
+
+def test_the_batch_figure_is_drawn_when_there_is_a_curve(tmp_path) -> None:
+    rows = _route_rows({("mmen_lidar", "eager", b): 50.0 + b for b in (1, 2, 4)})
+    path = report.batch_figure(rows, tmp_path / "bench_batch.png")
+    assert path is not None and path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert report.batch_figure(rows[:1], tmp_path / "one.png") is None

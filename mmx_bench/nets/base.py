@@ -43,9 +43,15 @@ def read_inputs(cams: torch.Tensor, lidar: torch.Tensor) -> tuple[torch.Tensor, 
     (``int64 [B]``, the networks' ``nonfinite`` output): a NaN never decides a route or reaches a loss.
     Cameras are uint8 and cannot hold one."""
     check_inputs(cams, lidar)
+    lidar, nonfinite = finite_lidar(lidar)
+    return cams, lidar, nonfinite
+
+
+def finite_lidar(lidar: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The scan as float with non-finite values read as 0, and their count per sample (``int64 [B]``)."""
     lidar = lidar.float()
     bad = ~torch.isfinite(lidar)
-    return cams, lidar.masked_fill(bad, 0.0), bad.flatten(1).sum(1)
+    return lidar.masked_fill(bad, 0.0), bad.flatten(1).sum(1)
 
 
 def camera_input(cams: torch.Tensor, i: int) -> torch.Tensor:

@@ -169,8 +169,7 @@ class MMEN(SteeringNet):
                     g_l = g_l.index_copy(0, idx, g.to(g_l.dtype))
             feats = torch.cat(parts)  # under autocast the experts' dtype, not the input's
             v = feats.new_empty(b, FEAT + 1).index_copy_(0, order, feats)
-        onehot = nn.functional.one_hot(route, N_SENSORS).to(v.dtype)
-        steer = self.head(torch.cat([v, onehot], 1))
+        steer = self.route_head(v, route)
         return {"steer": steer, "route": route, "gate_logits": gate_logits, "g_l": g_l, "nonfinite": nonfinite}
 
     def forward_soft(self, cams: torch.Tensor, lidar: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -195,8 +194,18 @@ class MMEN(SteeringNet):
         Only the input that sensor's expert reads is gathered (one camera, or the LiDAR scan).
         """
         if r == LIDAR:
-            x4 = lidar if idx is None else lidar.index_select(0, idx)
-            return lidar_branch(self.lidar_gate, self.lidar_expert, x4)
-        x = cams[:, r] if idx is None else cams[:, r].index_select(0, idx)
-        e = self.cam_experts[r](x.float().div_(255.0))  # = camera_input(cams, r)[idx]
-        return torch.cat([e, e.new_zeros(e.shape[0], 1)], 1), None
+            return self.lidar_feature(lidar if idx is None else lidar.index_select(0, idx))
+        return self.camera_feature(r, cams[:, r] if idx is None else cams[:, r].index_select(0, idx)), None
+
+    def lidar_feature(self, lidar: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """v_4 = [E4(x4 cropped at g_L), g_L] and g_L, from the (finite) scan."""
+        return lidar_branch(self.lidar_gate, self.lidar_expert, lidar)
+
+    def camera_feature(self, r: int, cam: torch.Tensor) -> torch.Tensor:
+        """v_r = [E_r(camera r), 0] from that camera's raw ``uint8 [B, 3, H, W]`` image."""
+        e = self.cam_experts[r](cam.float().div_(255.0))  # = camera_input(cams, r)
+        return torch.cat([e, e.new_zeros(e.shape[0], 1)], 1)
+
+    def route_head(self, v: torch.Tensor, route: torch.Tensor) -> torch.Tensor:
+        """The head on [v, one-hot(route)] (517 values): the steering of routed samples."""
+        return self.head(torch.cat([v, nn.functional.one_hot(route, N_SENSORS).to(v.dtype)], 1))

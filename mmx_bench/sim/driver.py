@@ -176,7 +176,8 @@ def drive(w: World, n_frames: int, rng: np.random.Generator, habits: SimConfig |
             # drawn whether or not swerves are on, from the swerves' own stream
             swerve = swerves.uniform()
             if perturb_left <= 0 and habits.swerve_every_s > 0 and swerve < DT / habits.swerve_every_s:
-                perturb, perturb_left = swerves.choice([-1.0, 1.0]) * swerves.uniform(0.4, 0.9), swerves.uniform(0.6, 1.4)
+                perturb = swerves.choice([-1.0, 1.0]) * swerves.uniform(0.4, 0.9)
+                perturb_left = swerves.uniform(0.6, 1.4)
             if abs(route.offset(idx, rx, ry)) > 0.3 * widths[idx]:
                 perturb_left = 0.0  # never swerve into the wall
             # the truck's steering trim pulls it to one side; the person corrects only what the drift causes

@@ -131,9 +131,11 @@ def run_training_bench(threads: int = 2, rounds: int = 3, batch: int = 64, steps
     torch.set_num_threads(threads)
     if quick:
         rounds, steps, skip, train_frames, batch = 1, 4, 1, 96, 8
-    cases = [TrainCase("baseline", "32-true", False, "memory"), TrainCase("baseline", "bf16-mixed", True, "memory"),
-             TrainCase("baseline", "bf16-mixed", True, "loader"), TrainCase("s3", "bf16-mixed", True, "memory"),
-             TrainCase("s3", "bf16-mixed", True, "loader")]
+    # fp32 + channels_last is what the cpu profile trains; bf16 beside it on the baseline (a CPU with AMX / AVX-512
+    # BF16 trains it about 2.2x as fast, one without emulates it, slower than fp32)
+    cases = [TrainCase("baseline", "32-true", True, "memory"), TrainCase("baseline", "32-true", True, "loader"),
+             TrainCase("baseline", "bf16-mixed", True, "memory"), TrainCase("s3", "32-true", True, "memory"),
+             TrainCase("s3", "32-true", True, "loader")]
     with tempfile.TemporaryDirectory(prefix="mmx-bench-") as tmp:
         print(f"bench: simulating {train_frames} frames for the training runs", flush=True)
         data, fps = simulate_bench_data(Path(tmp), train_frames, workers=min(threads, 2))
@@ -175,8 +177,8 @@ def training_markdown(rows: list[dict[str, object]], fps: float, peaks: dict[str
             f"train on.\n"
             f"Matmul peak (2048 x 2048, {threads} threads): fp32 {peaks['32-true']:.0f} GFLOP/s, bf16 "
             f"{peaks['bf16-mixed']:.0f} GFLOP/s.\n"
-            f"bf16 autocast + channels_last trains the baseline {bf16 / fp32:.2f}x as fast as fp32 "
-            f"({bf16:.0f} vs {fp32:.0f} samples/s).\n"
+            f"bf16 autocast trains the baseline {bf16 / fp32:.2f}x as fast as fp32 (both channels_last: "
+            f"{bf16:.0f} vs {fp32:.0f} samples/s).\n"
             f"Data path cost = samples/s with one batch in memory / samples/s with the real DataModule - 1 "
             f"(DataLoader workers: {workers}); the training draws and masks, inside every step, take "
             + ", ".join(f"{ms:.1f} ms per batch for {s}" for s, ms in mask_ms.items()) + ".\n\n" + table)
