@@ -9,8 +9,8 @@ import pytest
 import torch
 
 from mmx_bench import tracking
-from mmx_bench.bench import inference as bench
-from mmx_bench.bench import report
+from mmx_bench.bench import inference, inputs, report
+from mmx_bench.bench.timing import Timing
 from mmx_bench.nets import create_network, flop_rows
 from mmx_bench.sensors import LIDAR
 
@@ -24,7 +24,7 @@ def quick_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[list[dict[str, 
     uri = f"sqlite:///{out}/mlflow.db"
     mp = pytest.MonkeyPatch()
     mp.setenv("MMX_RUNS_DIR", str(out / "no-runs"))  # no checkpoint: the forced mix
-    rows = bench.run_bench(out, batches=(1, 4), rounds=2, min_run_time=1e-4, warmup=1, uri=uri, mflops=MFLOPS,
+    rows = inference.run_bench(out, batches=(1, 4), rounds=2, min_run_time=1e-4, warmup=1, uri=uri, mflops=MFLOPS,
                           training=False, onnx=False)
     mp.undo()
     return rows, out, uri
@@ -87,10 +87,10 @@ def test_runs_are_logged_to_the_bench_experiment_with_the_design_tags(quick_run)
 
 
 def test_paper_route_mix_is_lidar_when_lidar_is_on_and_a_camera_in_case_2() -> None:
-    case, route = bench.paper_route_mix(20)
+    case, route = inputs.paper_route_mix(20)
     assert ((case == 2) == (route != LIDAR)).all()
     assert route[case == 2].tolist() == [0, 1, 2, 0]  # the three cameras in turn
-    assert bench.route_fractions(route) == (0.8, pytest.approx(0.2))
+    assert inputs.route_fractions(route) == (0.8, pytest.approx(0.2))
 
 
 def test_mixed_batch_uses_a_trained_gate_when_it_mixes_and_forces_the_mix_when_it_does_not(
@@ -104,7 +104,7 @@ def test_mixed_batch_uses_a_trained_gate_when_it_mixes_and_forces_the_mix_when_i
         net.main_gate.fc.weight.zero_()
         net.main_gate.fc.bias.copy_(torch.tensor([0.0, 5.0, 0.0, 0.0]))  # always the center camera
     torch.save({"state_dict": net.state_dict(), "meta": {}}, tmp_path / "runs" / prof / "seed0" / "s3.pt")
-    mixed, _ = bench.mixed_batch(10, prof)
+    mixed, _ = inputs.mixed_batch(10, prof)
     assert mixed.route is not None and mixed.route.unique().numel() > 1 and "routes forced" in mixed.source
     assert mixed.cams.dtype == torch.uint8 and mixed.lidar.dtype == torch.float32 and len(mixed.lidar) == 10
     # Case 2 (sample 1, 6) has its whole LiDAR off, as at evaluation.
@@ -113,13 +113,13 @@ def test_mixed_batch_uses_a_trained_gate_when_it_mixes_and_forces_the_mix_when_i
     # A gate that mixes (here: LiDAR unless the LiDAR is off, as the paper's) is used as it is.
     real = torch.tensor([1 if i % 5 == 1 else LIDAR for i in range(10)])
     monkeypatch.setattr(type(net), "forward_aux", lambda self, cams, lidar, route=None: {"route": real})
-    mixed, _ = bench.mixed_batch(10, prof)
+    mixed, _ = inputs.mixed_batch(10, prof)
     assert mixed.route is None and mixed.source.startswith("trained MMEN") and "lidar 80%" in mixed.source
 
 
 def test_the_parts_table_gives_each_route_its_80_percent_budget_and_gflops_per_variant() -> None:
     """Budget = baseline latency / (0.8 x FLOP ratio), per variant; GFLOP/s = MFLOPs / ms."""
-    parts = [bench.Timing("main gate (every sample)", "-", 1, v, "s3", lambda: None, 8.0, [t])
+    parts = [Timing("main gate (every sample)", "-", 1, v, "s3", lambda: None, 8.0, [t])
              for v, t in (("optimized", 1e-3), ("fast", 4e-4))]
     rows = [{"network": n, "variant": v, "batch": 1, "median_ms": ms, "flop_ratio_vs_baseline": 200.0 / m,
              "mflops": m}

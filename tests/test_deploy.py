@@ -10,7 +10,8 @@ import torch
 from torch import nn
 
 from mmx_bench import deploy
-from mmx_bench.bench.inference import check_export, random_batch
+from mmx_bench.bench.inputs import random_batch
+from mmx_bench.bench.runners import check_export
 from mmx_bench.nets import create_network
 from mmx_bench.sensors import LIDAR, LIDAR_COLS, WINDOW, crop_lidar, crop_start
 

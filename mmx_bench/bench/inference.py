@@ -21,25 +21,22 @@ from __future__ import annotations
 
 import argparse
 import logging
-import math
-import statistics
 import tempfile
-from collections.abc import Callable
-from dataclasses import dataclass, field, replace
-from functools import cache, partial
 from pathlib import Path
 
-import numpy as np
 import torch
-from torch.utils import benchmark
 
 from mmx_bench import tracking
 from mmx_bench.bench import report
-from mmx_bench.config import data_root, results_root, runs_root
+from mmx_bench.bench.inputs import MixedBatch, gate_routes, mixed_batch, random_batch, route_fractions
+from mmx_bench.bench.parts import mmen_part_timings, onnx_part_timings
+from mmx_bench.bench.runners import OnnxRunners, TorchRunners
+from mmx_bench.bench.timing import Timing, measure, result_rows
+from mmx_bench.config import results_root
 from mmx_bench.io import atomic_write_text
-from mmx_bench.nets import create_network, flop_rows
-from mmx_bench.nets.inference import InferenceOptions, optimize_for_inference
-from mmx_bench.sensors import CAMS_SHAPE, LIDAR, LIDAR_SHAPE, N_CAMS, SENSOR_NAMES
+from mmx_bench.nets import flop_rows
+from mmx_bench.nets.inference import InferenceOptions
+from mmx_bench.sensors import LIDAR
 
 # Variants: None = the network as written (or, for onnxruntime, exported); otherwise the rewrite options.
 ONNXRUNTIME = "onnxruntime"
@@ -61,104 +58,8 @@ PART_VARIANTS = ("optimized", "fold_bn+presample+group+compile+cpp_wrapper")
 ABLATION_ROWS = ("baseline", "mmen_lidar", "mmen_camera")
 CURVE_ROWS = ABLATION_ROWS  # timed at every batch size of the curve (and MMEN's mixed batch)
 CURVE_BATCHES = (1, 2, 4, 8, 16, 32, 64, 128, 256)
-ONNX_TOLERANCE = 1e-4  # largest |steering| difference allowed between an exported graph and its eager network
-CAMERA_ROUTE = 1  # the center camera, as flops.py counts mmen_camera
 
 
-@dataclass
-class Timing:
-    """One thing to time: a Table III row (or an MMEN part) at one batch size under one variant."""
-
-    network: str  # Table III row id (mmen_lidar, mmen_camera) or mmen for the mixed batch
-    route: str  # lidar | camera | mixed for MMEN, - otherwise
-    batch: int
-    variant: str
-    stage: str
-    fn: Callable[[], object]
-    mflops: float  # per sample, paper convention, eager model
-    times: list[float] = field(default_factory=list)  # per round: the median seconds per call
-
-
-# --- inputs ------------------------------------------------------------------------------
-def random_batch(batch: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
-    """Raw inputs of the right shapes; the reference networks' cost does not depend on values."""
-    g = torch.Generator().manual_seed(seed)
-    cams = torch.randint(0, 256, (batch, *CAMS_SHAPE), dtype=torch.uint8, generator=g)
-    return cams, torch.rand(batch, *LIDAR_SHAPE, generator=g)
-
-
-def paper_route_mix(batch: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """The failure case of sample i is 1 + i % 5 and its route the paper's choice for that case.
-
-    The paper (Sec. IV, Fig. 7): with LiDAR enabled (cases 1, 3, 4, 5) the gate picks LiDAR;
-    with LiDAR off (case 2) a camera, here the three in turn.
-    """
-    i = torch.arange(batch)
-    case = 1 + i % 5
-    route = torch.where(case == 2, (i // 5) % N_CAMS, torch.full_like(i, LIDAR))
-    return case, route
-
-
-@dataclass
-class MixedBatch:
-    cams: torch.Tensor
-    lidar: torch.Tensor
-    route: torch.Tensor | None  # None: the trained main gate decides; else forced
-    source: str  # one line for the tables
-
-
-def mixed_batch(batch: int, profile: str | None) -> tuple[MixedBatch, torch.nn.Module]:
-    """A real test batch under failure cases 1-5 and the trained MMEN, else a forced mix.
-
-    With a trained ``runs/<profile>/seed0/s3.pt`` and its dataset, the first ``batch`` test
-    samples get case 1 + i % 5 (case 1's camera as at evaluation) and the trained main gate
-    routes them. If no checkpoint exists, or its gate sends the whole batch one way (so the
-    batch is not mixed), the routes are forced to :func:`paper_route_mix`.
-    """
-    from mmx_bench.data.format import open_dataset
-    from mmx_bench.sensors import apply_failure, eval_camera_choice
-
-    net = create_network("mmen").eval()
-    case, forced = paper_route_mix(batch)
-    for prof in [profile] if profile else ["paper", "cpu", "tiny"]:
-        ckpt = runs_root() / prof / "seed0" / "s3.pt"
-        data = data_root() / prof
-        if not (ckpt.is_file() and (data / "manifest.json").is_file()):
-            continue
-        state = torch.load(ckpt, map_location="cpu", weights_only=False)
-        net.load_state_dict(state["state_dict"])
-        ds = open_dataset(data)
-        test = ds.split("test")
-        n = min(batch, len(test))
-        idx = torch.arange(batch) % n  # a test split smaller than the batch is repeated
-        cams = torch.from_numpy(test.cams[:n].copy())[idx]
-        lidar = torch.from_numpy(test.lidar[:n].astype("float32"))[idx]
-        cams, lidar = apply_failure(cams, lidar, case, eval_camera_choice(ds.fingerprint, "test", idx))
-        with torch.inference_mode():
-            route = net.forward_aux(cams, lidar)["route"]
-        if route.unique().numel() > 1:
-            return MixedBatch(cams, lidar, None, f"trained MMEN ({prof}/seed0/s3.pt) on {batch} test samples, "
-                                                 f"cases 1-5 in turn: {_mix_text(route)}"), net
-        return MixedBatch(cams, lidar, forced, f"{prof}/seed0/s3.pt routes every test sample to "
-                                               f"{SENSOR_NAMES[int(route[0])]}; routes forced to the paper's mix "
-                                               f"on its test inputs: {_mix_text(forced)}"), net
-    cams, lidar = random_batch(batch, seed=1)
-    return MixedBatch(cams, lidar, forced, f"no trained MMEN: random inputs, routes forced to the paper's mix: "
-                                           f"{_mix_text(forced)}"), net
-
-
-def _mix_text(route: torch.Tensor) -> str:
-    counts = torch.bincount(route, minlength=len(SENSOR_NAMES)).tolist()
-    return ", ".join(f"{SENSOR_NAMES[i]} {100 * c / len(route):.0f}%" for i, c in enumerate(counts))
-
-
-def route_fractions(route: torch.Tensor) -> tuple[float, float]:
-    """(LiDAR, camera) fractions of a batch's routes."""
-    lidar = float((route == LIDAR).double().mean())
-    return lidar, 1.0 - lidar
-
-
-# --- what to time ---------------------------------------------------------------------------------
 def build_timings(batches: tuple[int, ...], variants: tuple[str, ...], mixed: MixedBatch, mixed_net: torch.nn.Module,
                   mflops: dict[str, float], ablation_rows: tuple[str, ...] = ABLATION_ROWS,
                   onnx: OnnxRunners | None = None, rows: tuple[str, ...] | None = None) -> list[Timing]:
@@ -189,7 +90,7 @@ def build_timings(batches: tuple[int, ...], variants: tuple[str, ...], mixed: Mi
                 timings.append(Timing(row.id, label, b, variant, spec.stage, fn, mflops[row.id]))
         if main and max(batches) > 1:
             # The mixed batch: not at batch 1 (there every sample takes one route).
-            route = mixed.route if mixed.route is not None else _routes(mixed_net, mixed)
+            route = mixed.route if mixed.route is not None else gate_routes(mixed_net, mixed)
             lid, cam = route_fractions(route)
             m = lid * mflops["mmen_lidar"] + cam * mflops["mmen_camera"]
             for b in batches:
@@ -203,180 +104,6 @@ def build_timings(batches: tuple[int, ...], variants: tuple[str, ...], mixed: Mi
     return timings
 
 
-class TorchRunners:
-    """The networks as written or rewritten (``opts``), one instance per network id; MMEN's mixed batch runs
-    the (trained) ``mixed_net``."""
-
-    def __init__(self, opts: InferenceOptions | None, mixed_net: torch.nn.Module) -> None:
-        self.prepare = (lambda m: m.eval()) if opts is None else (lambda m: optimize_for_inference(m, opts))
-        self.nets: dict[str, torch.nn.Module] = {}
-        self.trained = self.prepare(mixed_net)
-
-    def call(self, network: str, cams: torch.Tensor, lidar: torch.Tensor, route: torch.Tensor | None,
-             trained: bool = False) -> Callable[[], object]:
-        if trained:
-            net = self.trained
-        else:
-            net = self.nets.get(network) or self.nets.setdefault(network, self.prepare(create_network(network)))
-        return _call(net, cams, lidar, route)
-
-
-class OnnxRunners:
-    """The networks exported to ``folder`` and run on ONNX Runtime (2 intra-op threads unless set otherwise).
-
-    Each export is checked against its eager network on a random batch before it is timed: a graph whose
-    steering differs by more than ``ONNX_TOLERANCE`` is refused, so a wrong export never shows up as fast.
-    """
-
-    def __init__(self, folder: Path, mixed_net: torch.nn.Module, threads: int | None = None) -> None:
-        self.folder, self.threads = folder, threads or torch.get_num_threads()
-        self.runners: dict[str, object] = {}
-        self.trained = self._export("mmen-trained", mixed_net.eval())
-
-    def _export(self, name: str, net: torch.nn.Module) -> object:
-        from mmx_bench import deploy
-
-        print(f"bench: exporting {name} to ONNX", flush=True)
-        paths = deploy.export_network(net, self.folder, name)
-        runner = deploy.OrtMMEN(paths, self.threads) if len(paths) > 1 else deploy.OrtNetwork(paths[name], self.threads)
-        check_export(name, net, runner)
-        return runner
-
-    def call(self, network: str, cams: torch.Tensor, lidar: torch.Tensor, route: torch.Tensor | None,
-             trained: bool = False) -> Callable[[], object]:
-        if trained or network == "mmen":  # a route costs the same whatever the weights: one export of MMEN
-            runner = self.trained
-        else:
-            if network not in self.runners:
-                self.runners[network] = self._export(network, create_network(network).eval())
-            runner = self.runners[network]
-        c, x = cams.numpy(), lidar.numpy()
-        if route is None:
-            return lambda: runner(c, x)
-        r = route.numpy()
-        return lambda: runner(c, x, r)
-
-
-def check_export(name: str, net: torch.nn.Module, runner: object, batch: int = 8) -> float:
-    """The largest steering difference between ``runner`` (ONNX Runtime) and ``net`` (eager) on a random batch,
-    on every route for MMEN; raises ``RuntimeError`` above ``ONNX_TOLERANCE``."""
-    from mmx_bench.deploy import OrtMMEN
-
-    cams, lidar = random_batch(batch, seed=2)
-    worst = 0.0
-    with torch.inference_mode():
-        if isinstance(runner, OrtMMEN):
-            routes = [None, *(torch.full((batch,), r, dtype=torch.long) for r in range(len(SENSOR_NAMES)))]
-            for route in routes:
-                want = net.forward_aux(cams, lidar, route=route)["steer"].numpy()
-                got = runner(cams.numpy(), lidar.numpy(), None if route is None else route.numpy())["steer"]
-                worst = max(worst, float(abs(got.reshape(-1) - want.reshape(-1)).max()))
-        else:
-            want = net(cams, lidar).numpy()
-            worst = float(abs(runner(cams.numpy(), lidar.numpy()).reshape(-1) - want.reshape(-1)).max())
-    if not worst <= ONNX_TOLERANCE:
-        raise RuntimeError(f"bench: {name} on ONNX Runtime differs from eager by {worst:.3g} (> {ONNX_TOLERANCE})")
-    return worst
-
-
-def mmen_parts(net: torch.nn.Module, wrap: Callable[[Callable[..., object]], Callable[..., object]] = lambda f: f,
-               ) -> dict[str, tuple[Callable[..., object], tuple[torch.Tensor, ...]]]:
-    """MMEN's parts at batch 1, each as (callable, inputs): what each route is made of."""
-    from mmx_bench.nets.experts import lidar_branch
-    from mmx_bench.sensors import crop_lidar
-
-    cams, lidar = random_batch(1)
-    g_l = torch.zeros(1)
-    return {
-        "main gate (every sample)": (wrap(net.main_gate), (cams, lidar)),
-        "G^L": (wrap(net.lidar_gate), (lidar,)),
-        "crop at g_L": (wrap(crop_lidar), (lidar, g_l)),
-        "LiDAR expert (on the crop)": (wrap(net.lidar_expert), (crop_lidar(lidar, g_l),)),
-        "G^L + crop + LiDAR expert": (wrap(partial(lidar_branch, net.lidar_gate, net.lidar_expert)), (lidar,)),
-        "camera expert (center)": (wrap(net.cam_experts[CAMERA_ROUTE]),
-                                   (cams[:, CAMERA_ROUTE].float().div_(255.0),)),
-        "head": (wrap(net.head), (torch.zeros(1, net.head.net[0].in_features),)),
-    }
-
-
-@cache
-def part_mflops() -> dict[str, float]:
-    """Each part's MFLOPs (paper convention), counted with fvcore on the eager network."""
-    from mmx_bench.flops import count_flops
-
-    out = {}
-    for name, (fn, args) in mmen_parts(create_network("mmen").eval()).items():
-        out[name] = count_flops(fn, args).paper / 1e6 if isinstance(fn, torch.nn.Module) else math.nan
-    return out
-
-
-def mmen_part_timings(variant: str = "optimized") -> list[Timing]:
-    """MMEN's parts at batch 1 under one variant: where the time of each route goes.
-
-    The main gate runs on every sample whatever the route, so its time is a floor under both
-    routes' latency; the LiDAR route adds G^L, the crop and the LiDAR expert, the camera route
-    one camera expert. Under a compiled variant each part is compiled on its own.
-    """
-    from mmx_bench.nets.inference import Compiled
-
-    opts = VARIANTS[variant]
-    if opts is None:
-        raise ValueError(f"bench parts: {variant!r} is not a rewrite variant")
-    net = optimize_for_inference(create_network("mmen"), replace(opts, compile=False, cpp_wrapper=False))
-    wrap = (lambda f: Compiled(f, cpp_wrapper=opts.cpp_wrapper)) if opts.compile else (lambda f: f)
-    mflops = part_mflops()
-    return [Timing(name, "-", 1, variant, "s3", partial(fn, *args), mflops.get(name, math.nan))
-            for name, (fn, args) in mmen_parts(net, wrap).items()]
-
-
-def _routes(net: torch.nn.Module, mixed: MixedBatch) -> torch.Tensor:
-    with torch.inference_mode():
-        return net.forward_aux(mixed.cams, mixed.lidar)["route"]
-
-
-def _call(net: torch.nn.Module, cams: torch.Tensor, lidar: torch.Tensor,
-          route: torch.Tensor | None = None) -> Callable[[], object]:
-    if route is None:
-        return lambda: net(cams, lidar)
-    return lambda: net.forward_aux(cams, lidar, route=route)
-
-
-# --- measuring -------------------------------------------------------------------------------
-def measure(timings: list[Timing], threads: int, rounds: int, min_run_time: float, warmup: int,
-            log: Callable[[str], None] = print) -> None:
-    """Warm every timing up, then time them all once per round (interleaved), in inference mode."""
-    torch.set_num_threads(threads)
-    with torch.inference_mode():
-        for c in timings:
-            for _ in range(warmup if c.batch == 1 else max(1, warmup // 5)):
-                c.fn()
-        for r in range(rounds):
-            # Rotate the order each round so no timing always follows the same neighbour.
-            order = timings[r % len(timings):] + timings[: r % len(timings)]
-            for c in order:
-                t = benchmark.Timer("fn()", globals={"fn": c.fn}, num_threads=threads)
-                c.times.append(t.blocked_autorange(min_run_time=min_run_time).median)
-            log(f"bench: round {r + 1}/{rounds} done")
-
-
-def result_rows(timings: list[Timing], baseline_mflops: float, threads: int) -> list[dict[str, object]]:
-    base = {(c.batch, c.variant): statistics.median(c.times) for c in timings if c.network == "baseline"}
-    rows = []
-    for c in timings:
-        med = statistics.median(c.times)
-        q = statistics.quantiles(c.times, n=4) if len(c.times) > 1 else [med, med, med]
-        speedup = base[(c.batch, c.variant)] / med if (c.batch, c.variant) in base else float("nan")
-        flop_ratio = baseline_mflops / c.mflops
-        rows.append({
-            "network": c.network, "route": c.route, "batch": c.batch, "median_ms": round(1e3 * med, 4),
-            "throughput_sps": round(c.batch / med, 2), "speedup_vs_baseline": round(speedup, 4),
-            "flop_ratio_vs_baseline": round(flop_ratio, 4), "variant": c.variant,
-            "pct_of_flop_ratio": round(100 * speedup / flop_ratio, 1), "iqr_ms": round(1e3 * (q[2] - q[0]), 4),
-            "rounds": len(c.times), "threads": threads, "mflops": c.mflops,
-        })
-    return rows
-
-
 def _load() -> str:
     try:
         return Path("/proc/loadavg").read_text().split()[0]
@@ -384,17 +111,21 @@ def _load() -> str:
         return "?"
 
 
-def onnx_part_timings(runners: OnnxRunners) -> list[Timing]:
-    """MMEN's exported parts at batch 1 on ONNX Runtime, named as :func:`mmen_parts` names them (each route's
-    graph includes the head, a 517 -> 64 -> 1 MLP)."""
-    mmen = runners.trained
-    cams, lidar = (t.numpy() for t in random_batch(1))
-    cam = np.ascontiguousarray(cams[:, CAMERA_ROUTE])
-    mflops = part_mflops()
-    fns = {"main gate (every sample)": partial(mmen.gate.run, None, {"cams": cams, "lidar": lidar}),
-           "G^L + crop + LiDAR expert": partial(mmen.routes[LIDAR].run, None, {"lidar": lidar}),
-           "camera expert (center)": partial(mmen.routes[CAMERA_ROUTE].run, None, {"cam": cam})}
-    return [Timing(name, "-", 1, ONNXRUNTIME, "s3", fn, mflops.get(name, math.nan)) for name, fn in fns.items()]
+def part_timings(variants: tuple[str, ...], runners: OnnxRunners | None) -> list[Timing]:
+    """MMEN's parts at batch 1 under each part variant timed, and on ONNX Runtime."""
+    parts = [t for v in PART_VARIANTS if v in variants for t in mmen_part_timings(v, VARIANTS[v])]
+    return parts + (onnx_part_timings(runners) if runners is not None else [])
+
+
+def training_half(out_dir: Path, threads: int, baseline_mflops: float, min_run_time: float,
+                  ) -> tuple[list[dict[str, object]], str, list[Path]]:
+    """The training bench: its rows, its section of bench.md, and ``bench_train.csv``."""
+    from mmx_bench.bench import training
+
+    rows, md = training.run_training_bench(threads, baseline_mflops=baseline_mflops, quick=min_run_time < 0.1)
+    path = out_dir / "bench_train.csv"
+    atomic_write_text(path, report.rows_csv(list(dict.fromkeys(k for r in rows for k in r)), rows))
+    return rows, md, [path]
 
 
 def run_bench(out_dir: Path, *, batches: tuple[int, ...] = CURVE_BATCHES, threads: int = 2, rounds: int = 5,
@@ -410,7 +141,6 @@ def run_bench(out_dir: Path, *, batches: tuple[int, ...] = CURVE_BATCHES, thread
     ``rows`` times only those Table III rows (and the baseline).
     """
     from mmx_bench import flops
-    from mmx_bench.bench import training as training_bench
 
     if log:
         tracking.check_tracking_uri(uri)
@@ -426,22 +156,14 @@ def run_bench(out_dir: Path, *, batches: tuple[int, ...] = CURVE_BATCHES, thread
         onnx_dir = Path(onnx_tmp)
         runners = OnnxRunners(onnx_dir, mixed_net, threads) if onnx else None
         timings = build_timings(batches, variants, mixed, mixed_net, mflops, onnx=runners, rows=rows)
-        parts = [t for v in PART_VARIANTS if v in variants for t in mmen_part_timings(v)] if 1 in batches else []
-        if runners is not None and 1 in batches:
-            parts += onnx_part_timings(runners)
+        parts = part_timings(variants, runners) if 1 in batches else []
         timings += parts
         load_before = _load()
         print(f"bench: {len(timings)} timings, {rounds} rounds, {threads} threads (load {load_before})", flush=True)
         measure(timings, threads, rounds, min_run_time, warmup)
         result = result_rows(timings[: len(timings) - len(parts)], mflops["baseline"], threads)
-        train_rows, training_md, artifacts = [], "", []
-        if training:
-            train_rows, training_md = training_bench.run_training_bench(
-                threads, baseline_mflops=mflops["baseline"], quick=min_run_time < 0.1)
-            train_csv = out_dir / "bench_train.csv"
-            atomic_write_text(train_csv, report.rows_csv(list(dict.fromkeys(k for r in train_rows for k in r)),
-                                                         train_rows))
-            artifacts.append(train_csv)
+        train_rows, training_md, artifacts = training_half(out_dir, threads, mflops["baseline"], min_run_time) \
+            if training else ([], "", [])
         figure = report.batch_figure(result, out_dir / "bench_batch.png")
         if figure is not None:
             artifacts.append(figure)

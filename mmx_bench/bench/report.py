@@ -14,7 +14,7 @@ from mmx_bench import tracking
 from mmx_bench.io import atomic_write_bytes, atomic_write_text, markdown_table
 
 if TYPE_CHECKING:
-    from mmx_bench.bench.inference import Timing
+    from mmx_bench.bench.timing import Timing
 
 COLUMNS = ("network", "route", "batch", "median_ms", "throughput_sps", "speedup_vs_baseline",
            "flop_ratio_vs_baseline")
