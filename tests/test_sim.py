@@ -12,7 +12,7 @@ from conftest_data import TINY
 
 from mmx_bench import sensors
 from mmx_bench.data.bins import bin_counts
-from mmx_bench.sim import render, textures, world
+from mmx_bench.sim import layout, render, textures, world
 from mmx_bench.sim.driver import drive
 from mmx_bench.sim.generate import plan, simulate_dataset
 
@@ -22,7 +22,7 @@ tiny_dataset = conftest_data.tiny_dataset  # the session fixture (tests/conftest
 def _world_from_grid(free: np.ndarray, origin: np.ndarray) -> world.World:
     """A map's materials and lighting with the walls of ``free`` and no obstacles."""
     w = world.make_world(np.random.default_rng(0), textures.make_style(np.random.default_rng(0)), 40.0)
-    p0, p1, n = world._wall_segments(free, origin)
+    p0, p1, n = layout.wall_segments(free, origin)
     tdir = (p1 - p0) / np.linalg.norm(p1 - p0, axis=1, keepdims=True)
     return dataclasses.replace(w, p0=p0, p1=p1, normal=n, height=np.full(len(p0), w.style.ceiling_h),
                                family=np.zeros(len(p0), dtype=np.int64), u0=(p0 * tdir).sum(1), free=free,
@@ -33,7 +33,7 @@ def _grid(rects: list[tuple[float, float, float, float]]) -> tuple[np.ndarray, n
     origin = np.array([-20.0, -20.0])
     free = np.zeros((400, 400), dtype=bool)
     for x0, y0, x1, y1 in rects:
-        world._carve(free, origin, np.array([x0, y0]), np.array([x1, y1]))
+        layout.carve(free, origin, np.array([x0, y0]), np.array([x1, y1]))
     return free, origin
 
 
