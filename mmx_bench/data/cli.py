@@ -7,7 +7,8 @@ import dataclasses
 import sys
 from pathlib import Path
 
-from mmx_bench.config import ConfigError, DataConfig, SimConfig, check_ranges, data_root, load_profile
+from mmx_bench.config import ConfigError, DataConfig, SimConfig, data_root, load_profile
+from mmx_bench.typed import check_ranges
 
 
 def _simulate(args: argparse.Namespace) -> int:
@@ -61,8 +62,8 @@ def _steering(args: argparse.Namespace) -> int:
 
 
 def _validate(args: argparse.Namespace) -> int:
-    from mmx_bench.data.validate import validate_dataset
     from mmx_bench.data.bins import bin_counts
+    from mmx_bench.data.validate import validate_dataset
 
     ds = validate_dataset(args.path)
     sizes = ", ".join(f"{s} {len(ds.split(s))}" for s in ds.splits)
