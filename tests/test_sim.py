@@ -12,7 +12,7 @@ from conftest_data import TINY
 
 from mmx_bench import sensors
 from mmx_bench.data.bins import bin_counts
-from mmx_bench.sim import layout, render, textures, world
+from mmx_bench.sim import layout, rays, render, textures, world
 from mmx_bench.sim.driver import drive
 from mmx_bench.sim.generate import plan, simulate_dataset
 
@@ -76,9 +76,9 @@ def test_left_turn_ahead_shows_on_the_left_in_lidar_and_cameras() -> None:
     left, right = rng_m[ring, 75:150], rng_m[ring, 300:375]
     assert np.median(left) > 2.0 * np.median(right)
     # the cameras' ray depths: the left camera looks into the side corridor
-    dirs = render._rotate(render.CAM_DIRS, 0.0).reshape(-1, 2)
+    dirs = rays.rotate(render.CAM_DIRS, 0.0).reshape(-1, 2)
     s = render.surfaces(w, pose[:2], dirs, render.CAM_RISE, render.CAM_HEIGHT,
-                        render.visible_segments(w, pose[:2], 0.0), r.cam_falloff)
+                        rays.visible_segments(w, pose[:2], 0.0, render.MAX_RANGE_M), r.cam_falloff)
     depth = s.t[sensors.CAM_H // 2 - 10].reshape(3, sensors.CAM_W)  # a row above the horizon
     half = sensors.CAM_W // 2  # the left camera's right half looks at +30..+60 deg
     assert np.median(depth[0, half:]) > 2.0 * np.median(depth[2, :half])
