@@ -34,9 +34,12 @@ endif
 DATASET := $(DATA_DIR)/manifest.json
 # a drive is redone when the profile's drive settings may have changed
 PROFILE_FILE := $(CURDIR)/experiments/profiles/$(PROFILE).yaml
+# robustness is measured again when the corruptions change
+CORRUPTIONS_FILE := $(CURDIR)/mmx_bench/robust/corruptions.py
 RUNS := $(MMX_RUNS_DIR)/$(TAG)
 STAGE_CMD = $(LAUNCH) $(PY) -m mmx_bench train $(1) --profile $(PROFILE) --seed $* --matrix-seeds "$(SEEDS)" $(DATA_FLAG)
 DRIVE_CMD = $(LAUNCH) $(PY) -m mmx_bench drive-net $(1) --profile $(PROFILE) --seed $* $(DATA_FLAG)
+ROBUSTNESS_CMD = $(LAUNCH) $(PY) -m mmx_bench robustness-net $(1) --profile $(PROFILE) --seed $* $(DATA_FLAG)
 TABLE_CMD = $(PY) -m mmx_bench $(1) --profile $(PROFILE) --seeds "$(SEEDS)" $(DATA_FLAG)
 
 export PYTHONHASHSEED := 0
@@ -44,7 +47,7 @@ export MMX_THREADS
 
 .DEFAULT_GOAL := help
 .PHONY: help setup test test-fast check lint flops bench data matrix table1 table2 table3 figures smoke ui matrix-rules \
-	ablations table-ablations table-precision walltime fitness diagnose claims drive
+	ablations table-ablations table-precision walltime fitness diagnose claims drive robustness
 .DELETE_ON_ERROR:
 # Finished stages and the dataset are never remade as intermediates.
 .SECONDARY:
@@ -76,7 +79,7 @@ check: lint test ## ruff and the tests
 flops: $(STAMP) ## Table III FLOPs with fvcore -> results/flops.{csv,md}, runs in MLflow mmx-flops
 	$(PY) -m mmx_bench flops
 
-bench: $(STAMP) ## latency (batch 1) and throughput (batch 256) of every network, eager and optimized -> results/bench.*
+bench: $(STAMP) ## latency and throughput by batch size: eager, optimized, ONNX Runtime -> results/bench.*, bench_batch.png
 	$(PY) -m mmx_bench bench $(BENCH_ARGS)
 
 data: $(DATASET) ## simulate the PROFILE's dataset into data/PROFILE
@@ -132,11 +135,15 @@ claims: $(call stages_for,$(MATRIX_STAGES) $(ABLATIONS_STAGES)) ## each of the p
 drive: $(foreach s,$(SEEDS),$(foreach n,$(DRIVE_NETWORKS),$(RUNS)/seed$(s)/drive/$(n).json)) ## closed-loop driving under sensor failures, every network -> results/PROFILE/drive.* and figures/drive_*
 	$(call TABLE_CMD,drive)
 
+robustness: $(foreach s,$(SEEDS),$(foreach n,$(ROBUSTNESS_NETWORKS),$(RUNS)/seed$(s)/robustness/$(n).json)) ## every network under camera and LiDAR corruptions at severities 1-5 -> results/PROFILE/robustness.* and figures/robustness.png
+	$(call TABLE_CMD,robustness)
+
 walltime: $(DATASET) | $(STAMP) ## per-stage wall time of every finished stage run, from MLflow -> results/PROFILE/walltime.*
 	$(call TABLE_CMD,walltime)
 
 smoke: ## the whole matrix, the ablations and every table and figure on PROFILE=tiny
-	$(MAKE) PROFILE=tiny SEEDS=0 table1 table2 table3 figures table-ablations table-precision fitness diagnose drive claims
+	$(MAKE) PROFILE=tiny SEEDS=0 table1 table2 table3 figures table-ablations table-precision \
+		fitness diagnose drive robustness claims
 	$(MAKE) PROFILE=tiny SEEDS=0 walltime
 
 ui: $(STAMP) ## the MLflow UI on 127.0.0.1:PORT over the same store, with links to the runs tables

@@ -57,6 +57,15 @@ def _cmd_drive_net(args: argparse.Namespace) -> None:
     print("wrote " + str(drive_network(args.network, args.profile, args.seed, Path(args.data) if args.data else None)))
 
 
+def _cmd_robustness_net(args: argparse.Namespace) -> None:
+    from mmx_bench.robust.run import robustness_network
+    from mmx_bench.train import runtime
+
+    runtime.threads_from_env()
+    print("wrote " + str(robustness_network(args.network, args.profile, args.seed,
+                                            Path(args.data) if args.data else None, args.test_samples)))
+
+
 def _cmd_table(args: argparse.Namespace) -> None:
     from mmx_bench.data.format import open_dataset
     from mmx_bench.report import ablations, claims, diagnosis, figures, fitness, precision, tables
@@ -73,7 +82,8 @@ def _cmd_table(args: argparse.Namespace) -> None:
     # The ablation and check runs are read only by the reports about them.
     kinds = {"table-ablations": ("train", "ablation"), "table-precision": ("train", "ablation"),
              "walltime": ("train", "ablation", "diagnosis"), "fitness": ("train", "ablation", "diagnosis"),
-             "diagnose": ("train", "diagnosis"), "claims": ("train", "ablation", "drive"), "drive": ("train", "drive")}
+             "diagnose": ("train", "diagnosis"), "claims": ("train", "ablation", "drive"), "drive": ("train", "drive"),
+             "robustness": ("robustness",)}
     idx = tables.load_runs(args.profile, tag, fp, seeds, kinds=kinds.get(args.which, ("train",)))
     if "drive" in kinds.get(args.which, ()):  # only the drives made with the profile's present settings
         from mmx_bench.config import load_profile
@@ -81,6 +91,11 @@ def _cmd_table(args: argparse.Namespace) -> None:
         from mmx_bench.report.drive import keep_current
 
         idx = keep_current(idx, drive_digest(load_profile(args.profile).drive))
+    if args.which == "robustness":  # only the runs of the present corruptions
+        from mmx_bench.report import robustness
+        from mmx_bench.robust.corruptions import digest
+
+        idx = robustness.keep_current(idx, digest())
     if args.which == "figures":
         paths = figures.figures(idx, out)
     elif args.which == "table-ablations":
@@ -96,6 +111,8 @@ def _cmd_table(args: argparse.Namespace) -> None:
 
         maps = split_maps(simulated_config(ds), "test")
         paths = drive.drive_table(idx, out, tag, fp, lambda m: maps[m][0])
+    elif args.which == "robustness":
+        paths = robustness.robustness_table(idx, out, tag, fp)
     elif args.which == "claims":
         paths = claims.claims_table(idx, out, tag, fp)
     elif args.which == "table-precision":
@@ -145,11 +162,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--no-mlflow", action="store_true", help="do not record runs in MLflow")
     s.set_defaults(func=_cmd_flops)
 
-    s = sub.add_parser("bench", help="batch-1 latency and batch-256 throughput of every network, eager and "
-                       "optimized; results/bench.{csv,md}; MLflow mmx-bench")
+    s = sub.add_parser("bench", help="latency and throughput of every network by batch size: eager, optimized and "
+                       "on ONNX Runtime; results/bench.{csv,md}, bench_batch.png; MLflow mmx-bench")
     s.add_argument("--out", default=None, help="default: results/ (MMX_RESULTS_DIR)")
     s.add_argument("--threads", type=int, default=2)
-    s.add_argument("--batches", default="1 256", help="batch sizes (default: '1 256')")
+    s.add_argument("--batches", default="", help="batch sizes (default: 1 2 4 ... 256; the networks other than "
+                   "the baseline and MMEN at the smallest and largest)")
+    s.add_argument("--no-onnx", action="store_true", help="leave out the onnxruntime variant (no ONNX export)")
     s.add_argument("--rounds", type=int, default=5, help="interleaved measurement rounds")
     s.add_argument("--min-run-time", type=float, default=0.5, help="seconds per blocked_autorange")
     s.add_argument("--ablation", action="store_true", help="also time each rewrite alone (batch 1, 3 rows)")
@@ -175,8 +194,19 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--data", help="a simulated dataset folder instead of data/<profile>")
     s.set_defaults(func=_cmd_drive_net)
 
+    s = sub.add_parser("robustness-net", help="evaluate one trained network of one seed under every corruption and "
+                       "severity (docs/design.md section 8c); a run in MLflow (mmx.kind robustness)")
+    s.add_argument("network")
+    s.add_argument("--profile", default="cpu")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--data", help="a dataset folder instead of data/<profile>")
+    s.add_argument("--test-samples", type=int, default=None,
+                   help="this many test samples, spread evenly over the split (default: the profile's "
+                   "robustness.test_samples, else all)")
+    s.set_defaults(func=_cmd_robustness_net)
+
     for which in ("table1", "table2", "table3", "figures", "table-ablations", "table-precision", "walltime",
-                  "fitness", "diagnose", "claims", "drive"):
+                  "fitness", "diagnose", "claims", "drive", "robustness"):
         s = sub.add_parser(which, help=f"build {which} from MLflow into results/<profile>/")
         s.add_argument("--profile", default="cpu")
         s.add_argument("--data")

@@ -131,12 +131,20 @@ class DriveConfig:
 
 
 @dataclass
+class RobustnessConfig:
+    """Corruptions beyond zeroing (``make robustness``, docs/design.md section 8c)."""
+
+    test_samples: int | None = None  # measure on this many test samples spread evenly over the split; None: all
+
+
+@dataclass
 class Profile:
     name: str = "tiny"
     seeds: list[int] = field(default_factory=lambda: [0])
     data: DataConfig = field(default_factory=DataConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     drive: DriveConfig = field(default_factory=DriveConfig)
+    robustness: RobustnessConfig = field(default_factory=RobustnessConfig)
 
 
 STAGES_DIR = EXPERIMENTS / "stages"  # the main matrix

@@ -181,6 +181,40 @@ def test_drive_is_tabled_from_its_runs_with_figures_and_animations(smoke) -> Non
     assert {"episodes_mixed.npz", f"drive_{mixed.data.tags['mmx.network']}.gif"} <= names
 
 
+def test_robustness_is_tabled_from_its_runs_for_every_network_corruption_and_severity(smoke) -> None:
+    from mmx_bench import tracking
+    from mmx_bench.robust.corruptions import CORRUPTIONS, SEVERITIES, digest, sensor
+    from mmx_bench.robust.run import robustness_networks
+
+    out = smoke["root"] / "results/tiny"
+    rows = read_csv(out / "robustness.csv")
+    assert list(rows[0]) == ["network", "corruption", "severity", "mse", "ra", "rra"]
+    assert [(r["network"], r["corruption"], r["severity"]) for r in rows] == [
+        (n, c, str(s)) for n in robustness_networks() for c in CORRUPTIONS for s in SEVERITIES]
+    c = tracking.client(smoke["env"]["MLFLOW_TRACKING_URI"])
+    runs = {}
+    for r in tracking.find_runs(c, "mmx-tiny", "tags.`mmx.kind` = 'robustness'"):  # newest first
+        runs.setdefault(r.data.tags["mmx.network"], r)
+    assert set(runs) == set(robustness_networks()) and {r.data.tags["mmx.robustness"] for r in runs.values()} == {
+        digest()}
+    for r in rows:  # one seed: the table's cells are the runs' metrics
+        m = runs[r["network"]].data.metrics
+        assert float(r["mse"]) == pytest.approx(m[f"mse_{r['corruption']}_s{r['severity']}"], rel=1e-5)
+        assert float(r["ra"]) == pytest.approx(m["mse_clean"] / float(r["mse"]), rel=1e-4)
+        # a network that does not read the degraded sensor predicts exactly as on clean inputs
+        blind = {"lidar_only": "camera", "lidar_gating": "camera", "single_camera": "lidar", "three_cameras": "lidar"}
+        if blind.get(r["network"]) == sensor(r["corruption"]):
+            assert float(r["ra"]) == pytest.approx(1.0, abs=1e-5), r
+    assert all(float(r["rra"]) == pytest.approx(0.0, abs=1e-5) for r in rows if r["network"] == "baseline")
+    mmen = runs["mmen"].data.metrics
+    assert all(sum(mmen[f"select_{c}_s{s}_{x}"] for x in ("left", "center", "right", "lidar")) == pytest.approx(1.0)
+               for c in CORRUPTIONS for s in SEVERITIES)
+    assert mmen["nonfinite_lidar_nonfinite_s5"] > mmen["nonfinite_lidar_nonfinite_s1"] > 0 == mmen["nonfinite_clean"]
+    md = (out / "robustness.md").read_text()
+    assert "mRA" in md and "mRRA" in md and "MMEN's routes" in md and "missing" not in md
+    assert (out / "figures" / "robustness.png").stat().st_size > 10_000
+
+
 def test_a_finished_matrix_is_not_rerun(smoke) -> None:
     proc = subprocess.run(["make", "-n", "matrix", "PROFILE=tiny"], cwd=REPO_ROOT, env=smoke["env"],
                           capture_output=True, text=True, timeout=60)
@@ -228,9 +262,14 @@ def test_ui_serves_the_runs_metrics_and_artifacts(smoke) -> None:
         from mmx_bench.drive.run import drive_networks
 
         kinds = [next(t["value"] for t in r["data"]["tags"] if t["key"] == "mmx.kind") for r in runs]
-        # one run per stage (the matrix, ablations, checks, diagnoses), and two per network and seed that drive
+        from mmx_bench.robust.run import robustness_networks
+
+        # one run per stage (the matrix, ablations, checks, diagnoses), two per network and seed that drive,
+        # and one per network and seed measured under the corruptions
         assert kinds.count("drive") == 2 * len(drive_networks())
-        assert len(runs) - kinds.count("drive") == sum(len(list_stages(w)) for w in STAGE_DIRS)
+        assert kinds.count("robustness") == len(robustness_networks())
+        assert len(runs) - kinds.count("drive") - kinds.count("robustness") == sum(len(list_stages(w))
+                                                                                 for w in STAGE_DIRS)
         mmen = next(r for r in runs if {"key": "mmx.network", "value": "mmen"} in r["data"]["tags"]
                     and {"key": "mmx.kind", "value": "train"} in r["data"]["tags"])
         assert any(m["key"] == "test_mse_avg" for m in mmen["data"]["metrics"])

@@ -5,3 +5,4 @@
 seeds: [0]
 data: {train: 8000, val: 600, test: 1500, seed: 0, maps_train: 16, maps_val: 3, maps_test: 4}
 train: {batch_size: 64, epochs: 16, samples_per_bin: 500, precision: 32-true, channels_last: true}
+robustness: {test_samples: 500}  # of 1500: 56 evaluations per network (clean, 11 corruptions x 5 severities)

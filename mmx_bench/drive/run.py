@@ -120,7 +120,7 @@ def drive_network(network: str, profile: str, seed: int, data: Path | None = Non
     wall = time.perf_counter() - t0
     bar.close()
     frames_driven = sum(len(g.speed) for g in logs)
-    tags = tracking.run_tags("drive", spec.stage, network, profile, seed, ds.fingerprint) | {
+    tags = tracking.run_tags("drive", spec.stage, network, tag, seed, ds.fingerprint) | {
         "mmx.drive": drive_digest(cfg)}
     params = {f"drive.{k}": v for k, v in dataclasses.asdict(cfg).items()}
     run_ids = {}
