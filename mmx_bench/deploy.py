@@ -126,11 +126,17 @@ def export_network(net: nn.Module, folder: Path, name: str) -> dict[str, Path]:
 
 # --- running them ----------------------------------------------------------------------------
 def ort_session(path: Path, threads: int = 2):  # -> onnxruntime.InferenceSession
-    """A CPU execution provider session with ``threads`` intra-op threads (one inter-op)."""
+    """A CPU execution provider session with ``threads`` intra-op threads (one inter-op), not spinning.
+
+    ONNX Runtime's intra-op threads spin for a while after each run by default. MMEN runs two sessions
+    back to back (the main gate, then a route), and the first one's spinning threads took the cores from
+    the second: the LiDAR route at batch 1 took twice as long (6.6-7.5 ms vs 3.1-3.3 ms, seen on 2 cores).
+    Every session is made the same way, so the benchmark's ratios compare like with like."""
     import onnxruntime as ort
 
     so = ort.SessionOptions()
     so.intra_op_num_threads, so.inter_op_num_threads = threads, 1
+    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
     so.log_severity_level = 3  # errors only
     return ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
 

@@ -163,6 +163,8 @@ def run_training_bench(threads: int = 2, rounds: int = 3, batch: int = 64, steps
 
 def training_markdown(rows: list[dict[str, object]], fps: float, peaks: dict[str, float], batch: int, threads: int,
                       workers: int, mask_ms: dict[str, float], rate: dict[tuple[str, str, str], float]) -> str:
+    from mmx_bench.train.runtime import cpu_has_native_bf16
+
     table = markdown_table(
         ("stage", "precision", "data", "samples/s", "data path cost", "GFLOP/s (3 x fwd)", "matmul peak"),
         [(r["stage"], r["precision"], "real DataModule" if r["source"] == "loader" else "one batch in memory",
@@ -177,8 +179,10 @@ def training_markdown(rows: list[dict[str, object]], fps: float, peaks: dict[str
             f"train on.\n"
             f"Matmul peak (2048 x 2048, {threads} threads): fp32 {peaks['32-true']:.0f} GFLOP/s, bf16 "
             f"{peaks['bf16-mixed']:.0f} GFLOP/s.\n"
-            f"bf16 autocast trains the baseline {bf16 / fp32:.2f}x as fast as fp32 (both channels_last: "
-            f"{bf16:.0f} vs {fp32:.0f} samples/s).\n"
+            + (f"bf16 autocast trains the baseline {bf16 / fp32:.2f}x as fast as fp32 (both channels_last: "
+               f"{bf16:.0f} vs {fp32:.0f} samples/s).\n" if cpu_has_native_bf16() else
+               "This CPU has no native bf16 (AVX-512 BF16 / AMX): the bf16 row trained in fp32, the suite's "
+               "fallback, so it measures nothing of bf16.\n") +
             f"Data path cost = samples/s with one batch in memory / samples/s with the real DataModule - 1 "
             f"(DataLoader workers: {workers}); the training draws and masks, inside every step, take "
             + ", ".join(f"{ms:.1f} ms per batch for {s}" for s, ms in mask_ms.items()) + ".\n\n" + table)
