@@ -150,6 +150,18 @@ def _cmd_ui(args: argparse.Namespace) -> None:
     ui.serve(args.port)
 
 
+def _network_command(sub: argparse._SubParsersAction, name: str, help: str, func, data_help: str,
+                     ) -> argparse.ArgumentParser:
+    """A subcommand on one trained network of one seed (``NETWORK --profile --seed --data``)."""
+    s = sub.add_parser(name, help=help)
+    s.add_argument("network")
+    s.add_argument("--profile", default="cpu")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--data", help=data_help)
+    s.set_defaults(func=func)
+    return s
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="mmx-bench", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -186,24 +198,15 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--matrix-seeds", default="", help="the matrix's seeds, for the progress line")
     s.set_defaults(func=_cmd_train)
 
-    s = sub.add_parser("drive-net", help="drive one trained network of one seed through the closed-loop episodes "
-                       "(docs/design.md section 8b); runs in MLflow (mmx.kind drive)")
-    s.add_argument("network")
-    s.add_argument("--profile", default="cpu")
-    s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--data", help="a simulated dataset folder instead of data/<profile>")
-    s.set_defaults(func=_cmd_drive_net)
-
-    s = sub.add_parser("robustness-net", help="evaluate one trained network of one seed under every corruption and "
-                       "severity (docs/design.md section 8c); a run in MLflow (mmx.kind robustness)")
-    s.add_argument("network")
-    s.add_argument("--profile", default="cpu")
-    s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--data", help="a dataset folder instead of data/<profile>")
+    _network_command(sub, "drive-net", "drive one trained network of one seed through the closed-loop episodes "
+                     "(docs/design.md section 8b); runs in MLflow (mmx.kind drive)", _cmd_drive_net,
+                     "a simulated dataset folder instead of data/<profile>")
+    s = _network_command(sub, "robustness-net", "evaluate one trained network of one seed under every corruption "
+                         "and severity (docs/design.md section 8c); a run in MLflow (mmx.kind robustness)",
+                         _cmd_robustness_net, "a dataset folder instead of data/<profile>")
     s.add_argument("--test-samples", type=int, default=None,
                    help="this many test samples, spread evenly over the split (default: the profile's "
                    "robustness.test_samples, else all)")
-    s.set_defaults(func=_cmd_robustness_net)
 
     for which in ("table1", "table2", "table3", "figures", "table-ablations", "table-precision", "walltime",
                   "fitness", "diagnose", "claims", "drive", "robustness"):

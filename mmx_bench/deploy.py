@@ -36,17 +36,6 @@ MAX_BATCH = 4096
 
 
 # --- the exported graphs -------------------------------------------------------------------
-class _Whole(nn.Module):
-    """A network as one graph: raw batch -> steering ``[B]``."""
-
-    def __init__(self, net: nn.Module) -> None:
-        super().__init__()
-        self.net = net
-
-    def forward(self, cams: torch.Tensor, lidar: torch.Tensor) -> torch.Tensor:
-        return self.net(cams, lidar)
-
-
 class _MainGate(nn.Module):
     def __init__(self, mmen: nn.Module) -> None:
         super().__init__()
@@ -111,8 +100,7 @@ def export_network(net: nn.Module, folder: Path, name: str) -> dict[str, Path]:
     lidar = torch.rand(2, *LIDAR_SHAPE)
     net = net.eval()
     if not isinstance(net, MMEN):
-        return {name: export_graph(_Whole(net), (cams, lidar), folder / f"{name}.onnx", ("cams", "lidar"),
-                                   ("steer",))}
+        return {name: export_graph(net, (cams, lidar), folder / f"{name}.onnx", ("cams", "lidar"), ("steer",))}
     out = {"main_gate": export_graph(_MainGate(net), (cams, lidar), folder / f"{name}.main_gate.onnx",
                                      ("cams", "lidar"), ("logits",)),
            "route_lidar": export_graph(_LidarRoute(net), (lidar,), folder / f"{name}.route_lidar.onnx",

@@ -17,7 +17,7 @@ ONNX_TOLERANCE = 1e-4  # largest |steering| difference allowed between an export
 
 
 def call(net: torch.nn.Module, cams: torch.Tensor, lidar: torch.Tensor,
-          route: torch.Tensor | None = None) -> Callable[[], object]:
+         route: torch.Tensor | None = None) -> Callable[[], object]:
     if route is None:
         return lambda: net(cams, lidar)
     return lambda: net.forward_aux(cams, lidar, route=route)
@@ -34,11 +34,9 @@ class TorchRunners:
 
     def call(self, network: str, cams: torch.Tensor, lidar: torch.Tensor, route: torch.Tensor | None,
              trained: bool = False) -> Callable[[], object]:
-        if trained:
-            net = self.trained
-        else:
-            net = self.nets.get(network) or self.nets.setdefault(network, self.prepare(create_network(network)))
-        return call(net, cams, lidar, route)
+        if not trained and network not in self.nets:
+            self.nets[network] = self.prepare(create_network(network))
+        return call(self.trained if trained else self.nets[network], cams, lidar, route)
 
 
 class OnnxRunners:

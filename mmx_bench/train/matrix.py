@@ -36,30 +36,13 @@ def rules() -> str:
         lines.append(f"$(RUNS)/seed%/{s}.pt: {needs + ' ' if needs else ''}$(DATASET) | $(STAMP)")
         lines.append(f"\t$(call STAGE_CMD,{s})")
         lines.append("")
-    # closed-loop driving (make drive): one target per network that drives and seed
+    # closed-loop driving (make drive) and corruptions (make robustness): one target per network and seed
     from mmx_bench.drive.run import drive_networks
-    from mmx_bench.nets import network_spec
-
-    nets = drive_networks()
-    lines.append(f"DRIVE_NETWORKS := {' '.join(nets)}")
-    lines.append("")
-    for n in nets:
-        stage = network_spec(n).stage_file
-        lines.append(f"$(RUNS)/seed%/drive/{n}.json: $(RUNS)/seed%/{stage}.pt $(DATASET) $(PROFILE_FILE) | $(STAMP)")
-        lines.append(f"\t$(call DRIVE_CMD,{n})")
-        lines.append("")
-    # corruptions (make robustness): one target per network measured and seed
     from mmx_bench.robust.run import robustness_networks
 
-    nets = robustness_networks()
-    lines.append(f"ROBUSTNESS_NETWORKS := {' '.join(nets)}")
-    lines.append("")
-    for n in nets:
-        stage = network_spec(n).stage_file
-        lines.append(f"$(RUNS)/seed%/robustness/{n}.json: $(RUNS)/seed%/{stage}.pt $(DATASET) $(CORRUPTIONS_FILE) "
-                     "$(PROFILE_FILE) | $(STAMP)")
-        lines.append(f"\t$(call ROBUSTNESS_CMD,{n})")
-        lines.append("")
+    lines += _network_rules("drive", "DRIVE", drive_networks(), "$(DATASET) $(PROFILE_FILE)")
+    lines += _network_rules("robustness", "ROBUSTNESS", robustness_networks(),
+                            "$(DATASET) $(CORRUPTIONS_FILE) $(PROFILE_FILE)")
     return "\n".join(lines)
 
 
@@ -83,3 +66,16 @@ def progress(paths_for_seed: dict[int, StagePaths], current: str, seed: int) -> 
                 todo_cost += cost
     eta = f", ETA {fmt_s(done_s / done_cost * todo_cost)} (estimate)" if done_cost > 0 else ""
     return f"[matrix] starting {current} seed {seed}: {n_done}/{n_all} stages done{eta}"
+
+
+def _network_rules(folder: str, var: str, nets: list[str], deps: str) -> list[str]:
+    """``<VAR>_NETWORKS`` and a rule per network: ``$(RUNS)/seed%/<folder>/<net>.json`` after the network's final
+    stage and ``deps``, made by ``<VAR>_CMD``."""
+    from mmx_bench.nets import network_spec
+
+    lines = [f"{var}_NETWORKS := {' '.join(nets)}", ""]
+    for n in nets:
+        stage = network_spec(n).stage_file
+        lines += [f"$(RUNS)/seed%/{folder}/{n}.json: $(RUNS)/seed%/{stage}.pt {deps} | $(STAMP)",
+                  f"\t$(call {var}_CMD,{n})", ""]
+    return lines
