@@ -3,7 +3,7 @@
 # ROBUSTNESS_CMD come from the Makefile;
 # % is the seed.
 
-MATRIX_STAGES := baseline lidar_only netgated s11 s12 s13 s21_case1 s21_case2 s21_case3 s21_case4 s21_case5 s22 s3 sensor_dropout single_camera three_cameras
+MATRIX_STAGES := baseline lidar_only netgated s11 s12 s13 s21_case1 s21_case2 s21_case3 s21_case4 s21_case5 s22 s3 s3_top2 sensor_dropout single_camera three_cameras
 ABLATIONS_STAGES := mmen_e2e s11_concat s11_noentropy s11_noreg s11_nosparsity s21_concat_case1 s21_concat_case2 s21_concat_case3 s21_concat_case4 s21_concat_case5 s21_noreg_case1 s21_noreg_case2 s21_noreg_case3 s21_noreg_case4 s21_noreg_case5
 CHECKS_STAGES := baseline_clean baseline_fp32 lidar_only_2x single_camera_2x three_cameras_2x windows_2x
 DIAGNOSIS_STAGES := mmen_routes teacher_crop windows
@@ -46,6 +46,9 @@ $(RUNS)/seed%/s22.pt: $(RUNS)/seed%/s21_case1.pt $(RUNS)/seed%/s21_case2.pt $(RU
 
 $(RUNS)/seed%/s3.pt: $(RUNS)/seed%/s13.pt $(RUNS)/seed%/s21_case2.pt $(RUNS)/seed%/s22.pt $(DATASET) | $(STAMP)
 	$(call STAGE_CMD,s3)
+
+$(RUNS)/seed%/s3_top2.pt: $(RUNS)/seed%/s13.pt $(RUNS)/seed%/s21_case2.pt $(RUNS)/seed%/s22.pt $(DATASET) | $(STAMP)
+	$(call STAGE_CMD,s3_top2)
 
 $(RUNS)/seed%/sensor_dropout.pt: $(DATASET) | $(STAMP)
 	$(call STAGE_CMD,sensor_dropout)
@@ -128,7 +131,7 @@ $(RUNS)/seed%/teacher_crop.pt: $(RUNS)/seed%/s11.pt $(RUNS)/seed%/s13.pt $(DATAS
 $(RUNS)/seed%/windows.pt: $(DATASET) | $(STAMP)
 	$(call STAGE_CMD,windows)
 
-DRIVE_NETWORKS := lidar_only single_camera three_cameras baseline netgated sensor_dropout lidar_gating mmen
+DRIVE_NETWORKS := lidar_only single_camera three_cameras baseline netgated sensor_dropout lidar_gating mmen mmen_top2
 
 $(RUNS)/seed%/drive/lidar_only.json: $(RUNS)/seed%/lidar_only.pt $(DATASET) $(PROFILE_FILE) | $(STAMP)
 	$(call DRIVE_CMD,lidar_only)
@@ -154,7 +157,10 @@ $(RUNS)/seed%/drive/lidar_gating.json: $(RUNS)/seed%/s13.pt $(DATASET) $(PROFILE
 $(RUNS)/seed%/drive/mmen.json: $(RUNS)/seed%/s3.pt $(DATASET) $(PROFILE_FILE) | $(STAMP)
 	$(call DRIVE_CMD,mmen)
 
-ROBUSTNESS_NETWORKS := lidar_only single_camera three_cameras baseline netgated sensor_dropout lidar_gating mmen
+$(RUNS)/seed%/drive/mmen_top2.json: $(RUNS)/seed%/s3_top2.pt $(DATASET) $(PROFILE_FILE) | $(STAMP)
+	$(call DRIVE_CMD,mmen_top2)
+
+ROBUSTNESS_NETWORKS := lidar_only single_camera three_cameras baseline netgated sensor_dropout lidar_gating mmen mmen_top2
 
 $(RUNS)/seed%/robustness/lidar_only.json: $(RUNS)/seed%/lidar_only.pt $(DATASET) $(CORRUPTIONS_FILE) $(PROFILE_FILE) | $(STAMP)
 	$(call ROBUSTNESS_CMD,lidar_only)
@@ -179,3 +185,6 @@ $(RUNS)/seed%/robustness/lidar_gating.json: $(RUNS)/seed%/s13.pt $(DATASET) $(CO
 
 $(RUNS)/seed%/robustness/mmen.json: $(RUNS)/seed%/s3.pt $(DATASET) $(CORRUPTIONS_FILE) $(PROFILE_FILE) | $(STAMP)
 	$(call ROBUSTNESS_CMD,mmen)
+
+$(RUNS)/seed%/robustness/mmen_top2.json: $(RUNS)/seed%/s3_top2.pt $(DATASET) $(CORRUPTIONS_FILE) $(PROFILE_FILE) | $(STAMP)
+	$(call ROBUSTNESS_CMD,mmen_top2)

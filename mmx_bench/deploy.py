@@ -92,10 +92,23 @@ def mmen_part_names() -> tuple[str, ...]:
     return ("main_gate", "route_lidar", *(f"route_{SENSOR_NAMES[r]}" for r in range(N_CAMS)))
 
 
+# Not exported: top-2 mixes two experts' features before the head, so its routes are not MMEN's
+# self-contained parts (route -> steering); running it in Python between sessions is not built.
+NOT_EXPORTED = {"mmen_top2": "top-2 mixes two experts' features before the head (no per-route parts)"}
+
+
+def exports(network: str) -> bool:
+    """Whether :func:`export_network` exports the registered network ``network``."""
+    return network not in NOT_EXPORTED
+
+
 def export_network(net: nn.Module, folder: Path, name: str) -> dict[str, Path]:
     """Export a network into ``folder``: ``<name>.onnx``, or MMEN's parts ``<name>.<part>.onnx``."""
     from mmx_bench.nets.experts import MMEN
+    from mmx_bench.nets.topk import MMENTop2
 
+    if isinstance(net, MMENTop2):
+        raise NotImplementedError(f"{name}: no ONNX export: {NOT_EXPORTED['mmen_top2']}")
     cams = torch.randint(0, 256, (2, *CAMS_SHAPE), dtype=torch.uint8)
     lidar = torch.rand(2, *LIDAR_SHAPE)
     net = net.eval()

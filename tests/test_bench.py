@@ -14,8 +14,11 @@ from mmx_bench.bench.timing import Timing
 from mmx_bench.nets import create_network, flop_rows
 from mmx_bench.sensors import LIDAR
 
-# The paper's counts stand in for fvcore's (tested in test_flops.py) to keep this fast.
-MFLOPS = {row.id: row.paper_mflops for row, _ in flop_rows()}
+# The paper's counts stand in for fvcore's (tested in test_flops.py) to keep this fast; a top-2 pair is
+# MMEN's route plus one camera expert (as test_flops.py checks).
+MFLOPS = {row.id: row.paper_mflops for row, _ in flop_rows() if row.paper_mflops is not None}
+MFLOPS |= {"mmen_top2_lidar_camera": MFLOPS["mmen_lidar"] + MFLOPS["single_camera"],
+           "mmen_top2_cameras": MFLOPS["mmen_camera"] + MFLOPS["single_camera"]}
 
 
 @pytest.fixture(scope="module")
@@ -35,7 +38,7 @@ def test_every_table3_row_at_each_batch_in_both_variants_plus_the_mixed_batch(qu
     got = {(r["network"], r["route"], r["batch"], r["variant"]) for r in rows}
     for variant in ("eager", "optimized"):
         for row, _ in flop_rows():
-            route = "-" if row.route is None else ("lidar" if row.route == LIDAR else "camera")
+            route = row.key or "-"
             assert {(row.id, route, 1, variant), (row.id, route, 4, variant)} <= got
         assert ("mmen", "mixed", 4, variant) in got and ("mmen", "mixed", 1, variant) not in got
     assert len(rows) == 2 * (2 * len(flop_rows()) + 1)

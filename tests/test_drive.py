@@ -159,7 +159,7 @@ def test_only_a_simulated_dataset_can_be_driven(tmp_path) -> None:
 
 def test_every_table3_network_drives() -> None:
     assert drive_networks() == ["lidar_only", "single_camera", "three_cameras", "baseline", "netgated",
-                                "sensor_dropout", "lidar_gating", "mmen"]
+                                "sensor_dropout", "lidar_gating", "mmen", "mmen_top2"]
 
 
 def test_a_takeover_lasts_takeover_s_and_the_policy_then_has_the_wheel_again(maps) -> None:

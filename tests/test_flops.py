@@ -10,6 +10,7 @@ from mmx_bench import flops, tracking
 from mmx_bench.nets import flop_rows
 
 ROWS = flop_rows()
+PAPER_ROWS = [(r, s) for r, s in ROWS if r.paper_mflops is not None]
 
 
 @pytest.fixture(scope="module")
@@ -17,16 +18,17 @@ def counted() -> list[dict[str, object]]:
     return flops.flops_rows()
 
 
-def test_nine_rows_in_the_papers_order(counted: list[dict[str, object]]) -> None:
+def test_the_papers_nine_rows_in_its_order_then_the_rows_beyond_it(counted: list[dict[str, object]]) -> None:
     assert [r["network"] for r in counted] == [
         "lidar_only", "single_camera", "three_cameras", "baseline", "netgated", "sensor_dropout",
-        "lidar_gating", "mmen_lidar", "mmen_camera",
+        "lidar_gating", "mmen_lidar", "mmen_camera", "mmen_top2_lidar_camera", "mmen_top2_cameras",
     ]
+    assert [r["_row"].paper_mflops is None for r in counted] == [False] * 9 + [True] * 2
 
 
-@pytest.mark.parametrize("i", range(len(ROWS)), ids=[r.id for r, _ in ROWS])
+@pytest.mark.parametrize("i", range(len(PAPER_ROWS)), ids=[r.id for r, _ in PAPER_ROWS])
 def test_within_two_percent_of_the_paper(counted: list[dict[str, object]], i: int) -> None:
-    assert abs(counted[i]["rel_err"]) <= 0.02
+    assert counted[i]["network"] == PAPER_ROWS[i][0].id and abs(counted[i]["rel_err"]) <= 0.02
 
 
 @pytest.mark.parametrize(("row", "spec"), ROWS, ids=[r.id for r, _ in ROWS])
@@ -47,6 +49,9 @@ def test_mmen_routes_cost_the_gate_plus_one_branch() -> None:
     assert paper["mmen_lidar"] - paper["lidar_gating"] == pytest.approx(paper["mmen_camera"] - paper["single_camera"],
                                                                          rel=0.01)
     assert paper["baseline"] / paper["mmen_lidar"] > 5.5 and paper["baseline"] / paper["mmen_camera"] > 3.4
+    # Top-2 runs one camera expert more than MMEN's route (single_camera: a camera expert and a tiny head).
+    assert paper["mmen_top2_lidar_camera"] == pytest.approx(paper["mmen_lidar"] + paper["single_camera"], rel=0.01)
+    assert paper["mmen_top2_cameras"] == pytest.approx(paper["mmen_camera"] + paper["single_camera"], rel=0.01)
 
 
 def test_flops_writes_tables_and_logs_runs(tmp_path, monkeypatch, counted) -> None:
@@ -55,15 +60,18 @@ def test_flops_writes_tables_and_logs_runs(tmp_path, monkeypatch, counted) -> No
     csv_path, md_path = flops.write_flops(counted, tmp_path)
     with open(csv_path) as f:
         rows = list(csv.DictReader(f))
-    assert list(rows[0]) == list(flops.COLUMNS) and len(rows) == 9
-    for r in rows:
+    assert list(rows[0]) == list(flops.COLUMNS) and len(rows) == len(ROWS)
+    for r in rows[:9]:
         assert float(r["rel_err"]) == pytest.approx(float(r["mflops"]) / float(r["paper_mflops"]) - 1, abs=1e-5)
-    assert "| mmen_lidar | Ours, chosen sensor LiDAR | 35.71 |" in md_path.read_text()
+    assert all(r["paper_mflops"] == r["rel_err"] == "" and float(r["mflops"]) > 0 for r in rows[9:])
+    md = md_path.read_text()
+    assert "| mmen_lidar | Ours, chosen sensor LiDAR | 35.71 |" in md
+    assert "| mmen_top2_cameras | Ours top-2 (beyond the paper), two cameras | - |" in md
 
     flops.log_flops(counted, uri=uri)
     c = tracking.client(uri)
     runs = c.search_runs([c.get_experiment_by_name("mmx-flops").experiment_id], max_results=50)
-    assert len(runs) == 9 and all(r.info.status == "FINISHED" for r in runs)
+    assert len(runs) == len(ROWS) and all(r.info.status == "FINISHED" for r in runs)
     by_net = {r.data.tags["mmx.network"]: r for r in runs}
     lidar = by_net["mmen_lidar"]
     assert lidar.data.tags["mmx.kind"] == "flops" and lidar.data.tags["mmx.stage"] == "s3"

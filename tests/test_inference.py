@@ -138,8 +138,9 @@ def test_the_onednn_option_runs_fused_conv_relu_calls_and_no_separate_relu() -> 
 
 @pytest.mark.slow
 def test_the_compiled_copy_matches_eager_on_both_mmen_routes() -> None:
+    # Inductor's Python wrapper here; its C++ wrapper (minutes of g++ on MMEN's graphs) on a small network below.
     net = trained_like("mmen")
-    fast = optimize_for_inference(net, InferenceOptions(onednn=False, compile=True, cpp_wrapper=True))
+    fast = optimize_for_inference(net, InferenceOptions(onednn=False, compile=True))
     cams, lidar = batch(1)
     for route in (1, LIDAR):
         r = torch.full((1,), route)
@@ -149,13 +150,14 @@ def test_the_compiled_copy_matches_eager_on_both_mmen_routes() -> None:
 
 
 @pytest.mark.slow
-def test_the_compiled_copy_really_freezes_its_weights() -> None:
+@pytest.mark.parametrize("cpp_wrapper", [False, True])
+def test_the_compiled_copy_really_freezes_its_weights(cpp_wrapper: bool) -> None:
     """Frozen, Inductor runs the convs as prepacked oneDNN calls; unfrozen it would call aten convolution."""
     import torch._inductor.config as inductor_config
     from torch.profiler import ProfilerActivity, profile
 
     net = trained_like("lidar_only")
-    fast = optimize_for_inference(net, InferenceOptions(onednn=False, compile=True))
+    fast = optimize_for_inference(net, InferenceOptions(onednn=False, compile=True, cpp_wrapper=cpp_wrapper))
     cams, lidar = batch(1)
     with torch.inference_mode():
         want = net(cams, lidar)
@@ -163,8 +165,10 @@ def test_the_compiled_copy_really_freezes_its_weights() -> None:
         with profile(activities=[ProfilerActivity.CPU]) as prof:
             got = fast(cams, lidar)
     ops = {e.key for e in prof.key_averages()}
-    assert "mkldnn::_convolution_pointwise" in ops and "aten::convolution" not in ops, sorted(ops)
-    assert inductor_config.freezing is False  # set only while the copy compiles
+    assert "aten::convolution" not in ops, sorted(ops)
+    if not cpp_wrapper:  # the C++ wrapper calls the prepacked kernels directly: the profiler does not name them
+        assert "mkldnn::_convolution_pointwise" in ops, sorted(ops)
+    assert inductor_config.freezing is False and inductor_config.cpp_wrapper is False  # set only while compiling
     torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-5)
 
 

@@ -28,9 +28,9 @@ def test_training_step_reaches_every_trainable_parameter(nid: str) -> None:
     torch.manual_seed(0)
     net = create_network(nid).train()
     net(*batch(4)).pow(2).sum().backward()
-    # MMEN trains only the experts its gate routes to; everyone else trains every parameter.
+    # MMEN (and its top-2) trains only the experts its gate routes to; everyone else trains every parameter.
     missing = [n for n, p in net.named_parameters() if p.grad is None]
-    if nid == "mmen":
+    if nid in ("mmen", "mmen_top2"):
         assert all(n.startswith(("main_gate.", "lidar_gate.", "lidar_expert.", "cam_experts.")) for n in missing)
         assert not any(n.startswith("head.") for n in missing)
     else:

@@ -46,12 +46,12 @@ def test_table2_has_every_network_and_case(smoke) -> None:
     assert list(rows[0]) == ["case", "network", "mse_mean", "mse_std", "ci95_low", "ci95_high", "n_seeds"]
     cells = {(r["case"], r["network"]) for r in rows}
     want = {(c, n) for c in [*map(str, FAILURE_CASES), "avg"] for n in ("mmen", "baseline", "netgated",
-                                                                       "sensor_dropout")}
+                                                                       "sensor_dropout", "mmen_top2")}
     assert cells == want
     for r in rows:
         assert 0 <= float(r["mse_mean"]) < 4 and r["n_seeds"] == "1"
     md = (smoke["root"] / "results/tiny/table2.md").read_text()
-    assert "Ours/BL/NG/SD" in md and "| Avg. |" in md and "missing" not in md
+    assert "Ours/BL/NG/SD" in md and "| Avg. |" in md and "missing" not in md and "Ours top-2" in md
     assert "\\begin{tabular}" in (smoke["root"] / "results/tiny/table2.tex").read_text()
 
 
@@ -60,7 +60,12 @@ def test_table1_and_table3_are_filled(smoke) -> None:
     assert [r["case"] for r in t1] == [str(c) for c in FAILURE_CASES]
     assert all(0 <= float(r["gate_acc_mean"]) <= 100 for r in t1)
     t3 = read_csv(smoke["root"] / "results/tiny/table3.csv")
-    assert [r["network"] for r in t3][-2:] == ["mmen_lidar", "mmen_camera"] and len(t3) == 9
+    assert [r["network"] for r in t3][-4:] == ["mmen_lidar", "mmen_camera", "mmen_top2_lidar_camera",
+                                               "mmen_top2_cameras"] and len(t3) == 11
+    assert [r["paper_mflops"] for r in t3][-2:] == ["", ""]  # beyond the paper
+    mflops = {r["network"]: float(r["mflops"]) for r in t3}
+    assert mflops["mmen_top2_lidar_camera"] > mflops["mmen_lidar"]
+    assert mflops["mmen_top2_cameras"] > mflops["mmen_camera"]
     assert all(float(r["mflops"]) > 0 and r["mse_mean"] for r in t3)
 
 
@@ -72,13 +77,15 @@ def test_figures_are_written(smoke) -> None:
 
 def test_mlflow_holds_every_stage_with_the_design_tags(smoke) -> None:
     from mmx_bench import tracking
+    from mmx_bench.config import list_stages
 
     c = tracking.client(smoke["env"]["MLFLOW_TRACKING_URI"])
     runs = tracking.find_runs(c, "mmx-tiny", "tags.`mmx.kind` = 'train'")
     nets = {r.data.tags["mmx.network"] for r in runs}
     assert nets == {"s11", "lidar_gate", "lidar_gating", *(f"s21_case{c}" for c in FAILURE_CASES), "main_gate",
-                    "mmen", "lidar_only", "single_camera", "three_cameras", "baseline", "netgated", "sensor_dropout"}
-    assert len(runs) == 16  # one run per stage, none duplicated
+                    "mmen", "mmen_top2", "lidar_only", "single_camera", "three_cameras", "baseline", "netgated",
+                    "sensor_dropout"}
+    assert len(runs) == len(list_stages("matrix")) == 17  # one run per stage, none duplicated
     by = {r.data.tags["mmx.network"]: r for r in runs}
     assert by["mmen"].data.tags["mmx.stage"] == "s3" and by["baseline"].data.tags["mmx.stage"] == "end_to_end"
     for r in runs:
@@ -123,7 +130,8 @@ def test_ablations_and_the_precision_check_are_tabled_from_their_own_runs(smoke)
     assert by["baseline_fp32"].data.params["cfg.precision"] == "32-true"
     wall = read_csv(out / "walltime.csv")  # every stage run, matrix and ablations, with its wall time
     n_diagnosis = len(list_stages("diagnosis"))
-    assert len(wall) == 16 + len(by) + n_diagnosis and all(float(r["wall_time_s"]) > 0 for r in wall)
+    assert len(wall) == len(list_stages("matrix")) + len(by) + n_diagnosis
+    assert all(float(r["wall_time_s"]) > 0 for r in wall)
 
 
 def test_fitness_diagnosis_and_claims_are_tabled_from_mlflow(smoke) -> None:

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import torch
 
-from mmx_bench import tracking
+from mmx_bench import deploy, tracking
 from mmx_bench.bench import report
 from mmx_bench.bench.inputs import MixedBatch, gate_routes, mixed_batch, random_batch, route_fractions
 from mmx_bench.bench.parts import mmen_part_timings, onnx_part_timings
@@ -36,7 +36,6 @@ from mmx_bench.config import results_root
 from mmx_bench.io import atomic_write_text
 from mmx_bench.nets import flop_rows
 from mmx_bench.nets.inference import InferenceOptions
-from mmx_bench.sensors import LIDAR
 
 # Variants: None = the network as written (or, for onnxruntime, exported); otherwise the rewrite options.
 ONNXRUNTIME = "onnxruntime"
@@ -84,9 +83,10 @@ def build_timings(batches: tuple[int, ...], variants: tuple[str, ...], mixed: Mi
                 if (not main and b != 1) or (row.id not in CURVE_ROWS and b not in ends):
                     continue
                 cams, lidar = random_batch(b)
-                route = None if row.route is None else torch.full((b,), row.route, dtype=torch.long)
-                fn = runners.call(spec.id, cams, lidar, route)
-                label = "-" if row.route is None else ("lidar" if row.route == LIDAR else "camera")
+                if variant == ONNXRUNTIME and not deploy.exports(spec.id):
+                    continue
+                fn = runners.call(spec.id, cams, lidar, row.route_tensor(b))
+                label = row.key or "-"
                 timings.append(Timing(row.id, label, b, variant, spec.stage, fn, mflops[row.id]))
         if main and max(batches) > 1:
             # The mixed batch: not at batch 1 (there every sample takes one route).

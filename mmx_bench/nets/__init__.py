@@ -9,6 +9,7 @@ Importing this package registers every network family; iterate with
 from mmx_bench.nets import references  # noqa: F401
 from mmx_bench.nets import fusion  # noqa: F401
 from mmx_bench.nets import experts  # noqa: F401
+from mmx_bench.nets import topk  # noqa: F401  (beyond the paper: after MMEN's rows)
 # isort: on
 from mmx_bench.nets.base import (
     FlopRow,

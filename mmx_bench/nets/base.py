@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from mmx_bench.sensors import CAMS_SHAPE, LIDAR_SHAPE
+from mmx_bench.sensors import CAMS_SHAPE, LIDAR, LIDAR_SHAPE
 
 HEAD_HIDDEN = 64  # the paper gives no head sizes; 64 keeps every head under 0.1% of its network's FLOPs
 
@@ -102,8 +102,25 @@ class FlopRow:
 
     id: str
     paper_row: str
-    paper_mflops: float
-    route: int | None = None  # MMEN only: the sensor index the main gate is forced to pick
+    paper_mflops: float | None  # None: a row beyond the paper (no number to compare with)
+    route: int | tuple[int, ...] | None = None  # MMEN only: the sensor index (top-k: indices) forced as the choice
+
+    @property
+    def key(self) -> str:
+        """The route's kind as metric names spell it (``flops_paper_<key>``): "" for a whole network,
+        ``lidar`` / ``camera`` for MMEN's routes, ``lidar_camera`` / ``cameras`` for a top-2 pair."""
+        if self.route is None:
+            return ""
+        if isinstance(self.route, int):
+            return "lidar" if self.route == LIDAR else "camera"
+        return "lidar_camera" if LIDAR in self.route else "cameras"
+
+    def route_tensor(self, batch: int) -> torch.Tensor | None:
+        """The forced route for a batch: ``[B]`` (MMEN) or ``[B, k]`` (top-k), None for a whole network."""
+        if self.route is None:
+            return None
+        r = torch.tensor(self.route, dtype=torch.long)
+        return (r.expand(batch) if r.dim() == 0 else r.expand(batch, -1)).contiguous()
 
 
 @dataclass(frozen=True)

@@ -20,6 +20,7 @@ from mmx_bench.sensors import FAILURE_CASES
 
 TABLE2_NETWORKS = ("mmen", "baseline", "netgated", "sensor_dropout")
 TABLE2_LABELS = ("Ours", "BL", "NG", "SD")
+TABLE2_BEYOND = ("mmen_top2",)  # in table2.csv beside the paper's four, and below its layout in table2.md
 
 
 class IncompleteTable(RuntimeError):
@@ -156,10 +157,10 @@ def table2(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str) -> list
     metric = {**{str(c): f"test_mse_case{c}" for c in FAILURE_CASES}, "avg": "test_mse_avg"}
     rows, missing, cells = [], [], {}
     for k in keys:
-        for net in TABLE2_NETWORKS:
+        for net in (*TABLE2_NETWORKS, *TABLE2_BEYOND):
             s = stat(idx.values(net, metric[k]))
             cells[(k, net)] = s
-            if s.n == 0:
+            if s.n == 0 and net in TABLE2_NETWORKS:  # the paper's table; an extension's gap shows as "missing"
                 missing.append(f"{net}/case{k}")
             rows.append([k, net, s.mean, s.std, s.lo, s.hi, s.n])
     paths = [out / "table2.csv", out / "table2.md", out / "table2.tex"]
@@ -173,6 +174,11 @@ def table2(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str) -> list
           + provenance(idx, profile_tag, fingerprint) + _banner(missing)
           + (f"\nMean ± sample std over {n_seeds} seeds; 95% intervals in table2.csv.\n" if n_seeds > 1 else "")
           + "\n" + markdown_table(("Case", "Test MSE (" + "/".join(TABLE2_LABELS) + ")"), md_rows, "cc"))
+    md += ("\n## Beyond the paper: MMEN with its two largest gate choices (`mmen_top2`)\n\n"
+           "Both chosen experts run, mixed by the two renormalised gate weights; trained as stage 3 is.\n\n"
+           + markdown_table(("Case", "Ours", "Ours top-2"),
+                            [(label[k], cells[(k, "mmen")].cell(), cells[(k, "mmen_top2")].cell()) for k in keys],
+                            "crr"))
     md += paired_comparison(idx, metric)
     texts[1] = md
     tex_rows = " \\\\ \\hline\n".join(f"{label[k]} & " + "/ ".join(cells[(k, n)].cell() for n in TABLE2_NETWORKS)
@@ -209,14 +215,13 @@ def table3(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str) -> list
     for row, spec in flop_rows():
         metric = "test_mse_avg" if spec.multimodal else "test_mse_case0"
         s = stat(idx.values(spec.id, metric))
-        suffix = {None: "", 3: "_lidar"}.get(row.route, "_camera")
-        flops = idx.values(spec.id, f"flops_paper{suffix}")
+        flops = idx.values(spec.id, f"flops_paper_{row.key}" if row.key else "flops_paper")
         mflops = flops[0] / 1e6 if flops else math.nan
         if s.n == 0 or math.isnan(mflops):
             missing.append(row.id)
-        rows.append([row.id, s.mean, s.std, mflops, row.paper_mflops])
+        rows.append([row.id, s.mean, s.std, mflops, math.nan if row.paper_mflops is None else row.paper_mflops])
         md_rows.append((row.paper_row, row.id, s.cell(), "missing" if math.isnan(mflops) else f"{mflops:.2f}M",
-                        f"{row.paper_mflops:.2f}M"))
+                        "-" if row.paper_mflops is None else f"{row.paper_mflops:.2f}M"))
     paths = [out / "table3.csv", out / "table3.md"]
     texts: dict[int, str] = {}
     texts[0] = csv_text(["network", "mse_mean", "mse_std", "mflops", "paper_mflops"], rows)

@@ -14,7 +14,7 @@ from mmx_bench.config import StageConfig
 from mmx_bench.io import atomic_write_text
 from mmx_bench.nets import network_spec
 from mmx_bench.nets.gates import window_gate_value
-from mmx_bench.sensors import FAILURE_CASES
+from mmx_bench.sensors import FAILURE_CASES, LIDAR
 from mmx_bench.train.caches import scored_by_s21
 from mmx_bench.train.checkpoints import GATE_MODULES
 from mmx_bench.train.runtime import Runtime, network_outputs
@@ -56,6 +56,8 @@ def evaluate_stage(
         if "route" in pred and case != 0:
             for name, frac in evaluate.selection_fractions(pred["route"]).items():
                 metrics[f"select_case{case}_{name}"] = frac
+        if "route2" in pred and case != 0:  # top-2: the share whose pair includes LiDAR (its FLOPs)
+            metrics[f"pair_case{case}_lidar"] = float(np.mean((pred["route"] == LIDAR) | (pred["route2"] == LIDAR)))
         if "window_steer" in pred:
             metrics |= evaluate.window_metrics(pred)
         g = evaluate.gate_probabilities(pred)
@@ -109,13 +111,14 @@ def flop_metrics(cfg: StageConfig, net: nn.Module, metrics: dict[str, float]) ->
     if len(rows) == 1:
         fc = counts[rows[0].id]
         return out | {"flops_fvcore": fc.fvcore, "flops_paper": fc.paper}
-    # MMEN: each route's count, and the mean over the routes it took on the test cases 1-5.
-    lidar_share = np.mean([metrics.get(f"select_case{c}_lidar", 0.0) for c in FAILURE_CASES])
-    by_route = {("lidar" if r.route == 3 else "camera"): counts[r.id] for r in rows}
-    for k, fc in by_route.items():
-        out[f"flops_paper_{k}"] = fc.paper
-        out[f"flops_fvcore_{k}"] = fc.fvcore
+    # MMEN: each route's count, and the mean over the routes it took on the test cases 1-5 (top-2: the pairs).
+    lidar_row, other = sorted(rows, key=lambda r: not r.key.startswith("lidar"))  # the route (pair) with LiDAR first
+    share = "pair_case{}_lidar" if lidar_row.key == "lidar_camera" else "select_case{}_lidar"
+    lidar_share = np.mean([metrics.get(share.format(c), 0.0) for c in FAILURE_CASES])
+    for r in rows:
+        out[f"flops_paper_{r.key}"] = counts[r.id].paper
+        out[f"flops_fvcore_{r.key}"] = counts[r.id].fvcore
     for kind in ("paper", "fvcore"):
-        lid, cam = getattr(by_route["lidar"], kind), getattr(by_route["camera"], kind)
-        out[f"flops_{kind}"] = float(lidar_share * lid + (1 - lidar_share) * cam)
+        lid, rest = getattr(counts[lidar_row.id], kind), getattr(counts[other.id], kind)
+        out[f"flops_{kind}"] = float(lidar_share * lid + (1 - lidar_share) * rest)
     return out
