@@ -65,11 +65,16 @@ $(STAMP): pyproject.toml constraints.txt
 
 setup: $(STAMP) ## create .venv and install the suite (automatic for every target)
 
+# Test files run in TEST_WORKERS processes (pytest-xdist), a file on one worker (its module fixtures once):
+# the end-to-end file on one, the rest beside it.
+TEST_WORKERS ?= 2
+PYTEST := $(PY) -m pytest -n $(TEST_WORKERS) --dist loadfile
+
 test: $(STAMP) ## run the whole test suite, the tiny end-to-end run included (CI)
-	$(PY) -m pytest
+	$(PYTEST)
 
 test-fast: $(STAMP) ## the quick inner loop: tests not marked slow
-	$(PY) -m pytest -m "not slow"
+	$(PYTEST) -m "not slow"
 
 lint: $(STAMP) ## ruff
 	$(VENV)/bin/ruff check mmx_bench tests experiments

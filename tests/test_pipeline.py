@@ -31,7 +31,7 @@ def smoke(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path | str | di
            "MMX_DATA_DIR": str(root / "data"), "MMX_RESULTS_DIR": str(root / "results"), "MMX_THREADS": "1"}
     t0 = time.time()
     proc = subprocess.run(["make", "-j2", "smoke"], cwd=REPO_ROOT, env=env, capture_output=True, text=True,
-                          timeout=1500)  # a hang guard, not a speed check (a loaded 2-core machine)
+                          timeout=3000)  # a hang guard, not a speed check (a loaded 2-core machine)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     return {"root": root, "env": env, "log": proc.stdout, "seconds": time.time() - t0}
 
