@@ -65,10 +65,9 @@ $(STAMP): pyproject.toml constraints.txt
 
 setup: $(STAMP) ## create .venv and install the suite (automatic for every target)
 
-# Test files run in TEST_WORKERS processes (pytest-xdist), a file on one worker (its module fixtures once):
-# the end-to-end file on one, the rest beside it.
-TEST_WORKERS ?= 2
-PYTEST := $(PY) -m pytest -n $(TEST_WORKERS) --dist loadfile
+# One process: the tiny end-to-end run already keeps both cores busy (make -j2); with a second pytest
+# worker beside it (pytest-xdist) it took 26 minutes instead of 15 on 2 cores, so nothing was gained.
+PYTEST := $(PY) -m pytest
 
 test: $(STAMP) ## run the whole test suite, the tiny end-to-end run included (CI)
 	$(PYTEST)

@@ -213,6 +213,20 @@ def _split_case(stage: str, files: dict[str, Path]) -> tuple[str, int | None]:
     return stage, None
 
 
+def stage_description(stage: str) -> str:
+    """What a stage is for, from its file's leading comment (its MLflow run's description)."""
+    files = _stage_files()
+    base, case = _split_case(stage, files)
+    if base not in files:
+        return ""
+    lines = []
+    for line in files[base].read_text().splitlines():
+        if not line.startswith("#"):
+            break
+        lines.append(line.lstrip("#").strip())
+    return " ".join(lines) + (f" (this run: case {case})" if case is not None else "")
+
+
 def load_stage(stage: str) -> StageConfig:
     """``experiments/{stages,ablations}/<stage>.yaml``; a ``per_case`` file ``X`` gives ``X_case1`` .. ``X_case5``."""
     files = _stage_files()

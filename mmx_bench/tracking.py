@@ -79,9 +79,14 @@ def git_commit() -> str:
         return "unknown"
 
 
+# The mmx-bench subcommand that makes each kind of run: the MLflow UI's Source column names it.
+SOURCE_COMMAND = {"train": "train", "ablation": "train", "diagnosis": "train", "drive": "drive-net",
+                  "robustness": "robustness-net"}
+
+
 def run_tags(kind: str, stage: str, network: str, profile: str = "-", seed: int | str = "-",
              dataset: str = "-") -> dict[str, str]:
-    """The tags every run carries (docs/design.md section 6)."""
+    """The tags every run carries (docs/design.md section 6), with where it came from (the Source column)."""
     return {
         "mmx.kind": kind,
         "mmx.stage": stage,
@@ -90,7 +95,26 @@ def run_tags(kind: str, stage: str, network: str, profile: str = "-", seed: int 
         "mmx.seed": str(seed),
         "mmx.dataset": dataset,
         "mlflow.source.git.commit": git_commit(),
+        "mlflow.source.name": f"mmx-bench {SOURCE_COMMAND.get(kind, kind)}",
+        "mlflow.source.type": "LOCAL",
     }
+
+
+DIGEST_CHARS = 36  # MLflow refuses a longer dataset digest
+
+
+def log_dataset(c, run_id: str, path: Path, fingerprint: str, context: str, frames: Mapping[str, int]) -> None:
+    """The run's dataset as an MLflow dataset input (the runs table's Dataset column): named after its
+    folder, its fingerprint as digest (the first 36 characters, MLflow's limit; ``mmx.dataset`` holds it
+    whole), its path as source, ``context`` the split it is used for here
+    (``train``: a stage fits on train and picks on val; ``test``: drive and robustness read test)."""
+    import json
+
+    from mlflow.entities import Dataset, DatasetInput, InputTag
+
+    ds = Dataset(name=path.name, digest=fingerprint[:DIGEST_CHARS], source_type="local",
+                 source=json.dumps({"uri": path.resolve().as_uri()}), profile=json.dumps({"frames": dict(frames)}))
+    c.log_inputs(run_id, [DatasetInput(ds, [InputTag("mlflow.data.context", context)])])
 
 
 def client(uri: str | None = None):  # -> mlflow.MlflowClient (imported lazily: mlflow is slow to import)
@@ -166,8 +190,10 @@ def log_finished_run(
     metrics: Mapping[str, float] = {},
     artifacts: tuple[Path, ...] = (),
     uri: str | None = None,
+    dataset: tuple[Path, str, Mapping[str, int]] | None = None,
 ) -> str:
-    """Log a complete run in one go (FLOP counts, benchmarks); returns its run id."""
+    """Log a complete run in one go (FLOP counts, benchmarks, drives); returns its run id. ``dataset``
+    (path, fingerprint, frames per split): the test split it read, as a dataset input."""
     from mlflow.entities import Metric, Param, RunTag
 
     c = client(uri)
@@ -175,6 +201,8 @@ def log_finished_run(
     run = c.create_run(experiment_id(c, experiment), run_name=run_name, tags=dict(tags))
     rid = run.info.run_id
     try:
+        if dataset is not None:
+            log_dataset(c, rid, dataset[0], dataset[1], "test", dataset[2])
         c.log_batch(
             rid,
             metrics=[Metric(k, float(v), now, 0) for k, v in metrics.items()],

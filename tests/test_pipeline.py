@@ -88,6 +88,11 @@ def test_mlflow_holds_every_stage_with_the_design_tags(smoke) -> None:
     assert len(runs) == len(list_stages("matrix")) == 17  # one run per stage, none duplicated
     by = {r.data.tags["mmx.network"]: r for r in runs}
     assert by["mmen"].data.tags["mmx.stage"] == "s3" and by["baseline"].data.tags["mmx.stage"] == "end_to_end"
+    for r in runs:  # the runs table's Source and Dataset columns, and a description
+        assert r.data.tags["mlflow.source.name"] == "mmx-bench train" and r.data.tags["mlflow.note.content"]
+        (inp,) = r.inputs.dataset_inputs
+        assert (inp.dataset.name, inp.dataset.digest) == ("tiny", r.data.tags["mmx.dataset"][:36])
+        assert {t.key: t.value for t in inp.tags} == {"mlflow.data.context": "train"}
     for r in runs:
         assert {"mmx.profile", "mmx.seed", "mmx.dataset", "mlflow.source.git.commit"} <= set(r.data.tags)
     m = by["mmen"].data.metrics
@@ -179,6 +184,8 @@ def test_drive_is_tabled_from_its_runs_with_figures_and_animations(smoke) -> Non
     runs = tracking.find_runs(c, "mmx-tiny", "tags.`mmx.kind` = 'drive'")
     assert {(r.data.tags["mmx.network"], r.data.tags["mmx.schedule"]) for r in runs} == {
         (n, f) for n in drive_networks() for f in ("whole", "mixed")}
+    for r in runs:  # the test maps' dataset, as the runs table's Dataset column shows it
+        assert [(i.dataset.name, i.tags[0].value) for i in r.inputs.dataset_inputs] == [("tiny", "test")]
     by = {(r.data.tags["mmx.network"], r.data.tags["mmx.schedule"]): r for r in runs}
     for r in rows:  # one seed: the table's cells are the runs' metrics
         m = by[(r["network"], "mixed" if r["case"] == "mixed" else "whole")].data.metrics

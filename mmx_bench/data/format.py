@@ -82,6 +82,11 @@ class Dataset:
     def splits(self) -> list[str]:
         return list(self.manifest["splits"])
 
+    @property
+    def frames(self) -> dict[str, int]:
+        """Frames per split, as the manifest records them."""
+        return {name: int(entry["n"]) for name, entry in self.manifest["splits"].items()}
+
     def split(self, name: str) -> Split:
         if name not in self.manifest["splits"]:
             raise DatasetError(f"{self.path / MANIFEST}: no split {name!r} (has {self.splits})")

@@ -18,7 +18,8 @@ from lightning.pytorch.loggers import MLFlowLogger
 from torch import nn
 
 from mmx_bench import tracking
-from mmx_bench.config import Profile, StageConfig, load_profile, load_stage, runs_root
+from mmx_bench.config import Profile, StageConfig, load_profile, load_stage, runs_root, stage_description
+from mmx_bench.data.format import Dataset
 from mmx_bench.io import atomic_write_text
 from mmx_bench.train.caches import load_teachers, teacher_cache
 from mmx_bench.train.checkpoints import (
@@ -63,7 +64,8 @@ def run_stage(stage: str, profile_name: str, seed: int, data_dir: Path | None = 
     uri = tracking.check_tracking_uri()
     data_path = Path(data_dir) if data_dir is not None else default_data_dir(profile_name)
     # manifest, files, dtypes, shapes, value ranges and content hashes (a full scan the first time only)
-    fp = verified_dataset(data_path, runs_root() / ".verified").fingerprint
+    ds = verified_dataset(data_path, runs_root() / ".verified")
+    fp = ds.fingerprint
     tag = profile_tag(profile_name, data_dir)
     paths = stage_paths(tag, seed)
     final = paths.final(stage)
@@ -86,7 +88,7 @@ def run_stage(stage: str, profile_name: str, seed: int, data_dir: Path | None = 
 
     t0 = time.time()
     setup = _setup(stage, cfg, profile, seed, data_path, paths, fp)
-    run_id = _open_run(c, work, stage, cfg, tag, seed, fp, profile_name, setup.params) if rank0 else None
+    run_id = _open_run(c, work, stage, cfg, tag, seed, ds, profile_name, setup.params) if rank0 else None
     try:
         net, best_score = _fit(setup, work, stage, seed, profile, uri, run_id, rank0)
         if net is None:  # a DDP rank other than 0: its part is done
@@ -142,12 +144,14 @@ def _setup(stage: str, cfg: StageConfig, profile: Profile, seed: int, data_path:
     return _Setup(cfg, rt, net, dm, teachers, module, epochs, params)
 
 
-def _open_run(c, work: Path, stage: str, cfg: StageConfig, tag: str, seed: int, fp: str, profile_name: str,
+def _open_run(c, work: Path, stage: str, cfg: StageConfig, tag: str, seed: int, ds: Dataset, profile_name: str,
               params: dict) -> str:
-    """The stage's MLflow run: an interrupted attempt's (reattached) or a new one, with its params."""
+    """The stage's MLflow run: an interrupted attempt's (reattached) or a new one, with its params, its
+    dataset as an input and its stage file's comment as description."""
     exp_id = tracking.experiment_id(c, tracking.experiment_name(profile_name))
     tags = tracking.run_tags(tracking.run_kind(stage), tracking.run_stage_id(stage),
-                             tracking.run_network_id(stage, cfg), tag, seed, fp)
+                             tracking.run_network_id(stage, cfg), tag, seed, ds.fingerprint)
+    tags["mlflow.note.content"] = stage_description(stage)
     run_id = tracking.resume_run_id(c, work)
     if run_id is None:
         run_id = c.create_run(exp_id, run_name=f"{stage}-seed{seed}", tags=tags).info.run_id
@@ -158,6 +162,7 @@ def _open_run(c, work: Path, stage: str, cfg: StageConfig, tag: str, seed: int, 
     try:
         existing = c.get_run(run_id).data.params
         c.log_batch(run_id, params=[tracking.param(a, v) for a, v in params.items() if a not in existing])
+        tracking.log_dataset(c, run_id, ds.path, ds.fingerprint, "train", ds.frames)  # once: MLflow keeps one
     except BaseException:
         c.set_terminated(run_id, "FAILED")
         raise

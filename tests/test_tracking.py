@@ -1,0 +1,29 @@
+"""What a run tells the MLflow UI: its Source, its Dataset input and its description."""
+
+from pathlib import Path
+
+from mmx_bench import tracking
+from mmx_bench.config import stage_description
+
+
+def test_a_run_names_its_source_and_its_dataset_input(tmp_path: Path) -> None:
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    data = tmp_path / "cpu-probe"
+    fp = "0123456789abcdef" * 4  # 64 characters, like a dataset's fingerprint
+    tags = tracking.run_tags("drive", "s3", "mmen", "tiny", 0, fp)
+    rid = tracking.log_finished_run("mmx-test", "drive mmen", tags, uri=uri,
+                                    dataset=(data, fp, {"train": 10, "val": 2, "test": 3}))
+    run = tracking.client(uri).get_run(rid)
+    assert run.data.tags["mlflow.source.name"] == "mmx-bench drive-net"
+    assert run.data.tags["mlflow.source.type"] == "LOCAL"
+    (inp,) = run.inputs.dataset_inputs
+    assert (inp.dataset.name, inp.dataset.digest, inp.dataset.source_type) == ("cpu-probe", fp[:36], "local")
+    assert data.resolve().as_uri() in inp.dataset.source and '"test": 3' in inp.dataset.profile
+    assert {t.key: t.value for t in inp.tags} == {"mlflow.data.context": "test"}
+
+
+def test_a_stage_run_is_described_by_its_stage_files_comment() -> None:
+    assert stage_description("s3").startswith("Step 3: MMEN. LiDAR gate and expert from s13")
+    assert stage_description("s21_case3").endswith("(this run: case 3)")
+    assert stage_description("s3_top2").startswith("Beyond the paper: MMEN with its main gate's two largest")
+    assert stage_description("no_such_stage") == ""
