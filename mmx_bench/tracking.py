@@ -16,8 +16,12 @@ import urllib.request
 from collections.abc import Mapping
 from functools import cache
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from mmx_bench.config import REPO_ROOT, StageConfig, list_stages
+
+if TYPE_CHECKING:
+    from mmx_bench.data.format import Dataset
 
 DEFAULT_DB = REPO_ROOT / "mlflow.db"
 FLOPS_EXPERIMENT = "mmx-flops"
@@ -103,18 +107,20 @@ def run_tags(kind: str, stage: str, network: str, profile: str = "-", seed: int 
 DIGEST_CHARS = 36  # MLflow refuses a longer dataset digest
 
 
-def log_dataset(c, run_id: str, path: Path, fingerprint: str, context: str, frames: Mapping[str, int]) -> None:
+def log_dataset(c, run_id: str, ds: Dataset, context: str) -> None:
     """The run's dataset as an MLflow dataset input (the runs table's Dataset column): named after its
     folder, its fingerprint as digest (the first 36 characters, MLflow's limit; ``mmx.dataset`` holds it
     whole), its path as source, ``context`` the split it is used for here
     (``train``: a stage fits on train and picks on val; ``test``: drive and robustness read test)."""
     import json
 
-    from mlflow.entities import Dataset, DatasetInput, InputTag
+    from mlflow.entities import Dataset as MlflowDataset
+    from mlflow.entities import DatasetInput, InputTag
 
-    ds = Dataset(name=path.name, digest=fingerprint[:DIGEST_CHARS], source_type="local",
-                 source=json.dumps({"uri": path.resolve().as_uri()}), profile=json.dumps({"frames": dict(frames)}))
-    c.log_inputs(run_id, [DatasetInput(ds, [InputTag("mlflow.data.context", context)])])
+    entry = MlflowDataset(name=ds.path.name, digest=ds.fingerprint[:DIGEST_CHARS], source_type="local",
+                          source=json.dumps({"uri": ds.path.resolve().as_uri()}),
+                          profile=json.dumps({"frames": ds.frames}))
+    c.log_inputs(run_id, [DatasetInput(entry, [InputTag("mlflow.data.context", context)])])
 
 
 def client(uri: str | None = None):  # -> mlflow.MlflowClient (imported lazily: mlflow is slow to import)
@@ -190,10 +196,10 @@ def log_finished_run(
     metrics: Mapping[str, float] = {},
     artifacts: tuple[Path, ...] = (),
     uri: str | None = None,
-    dataset: tuple[Path, str, Mapping[str, int]] | None = None,
+    dataset: Dataset | None = None,
 ) -> str:
-    """Log a complete run in one go (FLOP counts, benchmarks, drives); returns its run id. ``dataset``
-    (path, fingerprint, frames per split): the test split it read, as a dataset input."""
+    """Log a complete run in one go (FLOP counts, benchmarks, drives); returns its run id. ``dataset``:
+    the dataset whose test split it read, as a dataset input."""
     from mlflow.entities import Metric, Param, RunTag
 
     c = client(uri)
@@ -202,7 +208,7 @@ def log_finished_run(
     rid = run.info.run_id
     try:
         if dataset is not None:
-            log_dataset(c, rid, dataset[0], dataset[1], "test", dataset[2])
+            log_dataset(c, rid, dataset, "test")
         c.log_batch(
             rid,
             metrics=[Metric(k, float(v), now, 0) for k, v in metrics.items()],

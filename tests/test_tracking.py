@@ -4,6 +4,7 @@ from pathlib import Path
 
 from mmx_bench import tracking
 from mmx_bench.config import stage_description
+from mmx_bench.data.format import Dataset
 
 
 def test_a_run_names_its_source_and_its_dataset_input(tmp_path: Path) -> None:
@@ -11,8 +12,8 @@ def test_a_run_names_its_source_and_its_dataset_input(tmp_path: Path) -> None:
     data = tmp_path / "cpu-probe"
     fp = "0123456789abcdef" * 4  # 64 characters, like a dataset's fingerprint
     tags = tracking.run_tags("drive", "s3", "mmen", "tiny", 0, fp)
-    rid = tracking.log_finished_run("mmx-test", "drive mmen", tags, uri=uri,
-                                    dataset=(data, fp, {"train": 10, "val": 2, "test": 3}))
+    ds = Dataset(data, {"fingerprint": fp, "splits": {"train": {"n": 10}, "val": {"n": 2}, "test": {"n": 3}}})
+    rid = tracking.log_finished_run("mmx-test", "drive mmen", tags, uri=uri, dataset=ds)
     run = tracking.client(uri).get_run(rid)
     assert run.data.tags["mlflow.source.name"] == "mmx-bench drive-net"
     assert run.data.tags["mlflow.source.type"] == "LOCAL"

@@ -135,7 +135,7 @@ def drive_network(network: str, profile: str, seed: int, data: Path | None = Non
             run_ids[family] = tracking.log_finished_run(
                 tracking.experiment_name(profile), f"drive {network} {family} seed{seed}",
                 tags | {"mmx.schedule": family}, params, metrics, tuple(artifacts),
-                dataset=(ds.path, ds.fingerprint, ds.frames))
+                dataset=ds)
     summary = family_metrics([g for g in logs if g.episode.schedule.name == "mixed"], "mixed", cfg.takeover_s)
     print(f"[drive] {network} seed {seed}: autonomy (mixed) {summary['autonomy_mean_mixed']:.3f}, "
           f"{frames_driven} frames in {wall:.0f} s ({frames_driven / wall:.0f} steps/s)", flush=True)

@@ -102,7 +102,7 @@ def robustness_network(network: str, profile: str, seed: int, data: Path | None 
     params = {f"robustness.{k}": " ".join(map(str, levels)) for k, (_, _, levels) in SCALES.items()}
     run_id = tracking.log_finished_run(tracking.experiment_name(profile), f"robustness {network} seed{seed}", tags,
                                        params, metrics | {"wall_time_s": wall, "test_samples": float(len(rows))},
-                                       dataset=(ds.path, ds.fingerprint, ds.frames))
+                                       dataset=ds)
     worst = max((k for k in metrics if k.startswith("mse_") and k != "mse_clean"), key=metrics.get)
     print(f"[robustness] {network} seed {seed}: clean MSE {metrics['mse_clean']:.4f}, worst "
           f"{worst.removeprefix('mse_')} {metrics[worst]:.4f}; {n + 1} evaluations in {wall:.0f} s", flush=True)

@@ -162,7 +162,7 @@ def _open_run(c, work: Path, stage: str, cfg: StageConfig, tag: str, seed: int, 
     try:
         existing = c.get_run(run_id).data.params
         c.log_batch(run_id, params=[tracking.param(a, v) for a, v in params.items() if a not in existing])
-        tracking.log_dataset(c, run_id, ds.path, ds.fingerprint, "train", ds.frames)  # once: MLflow keeps one
+        tracking.log_dataset(c, run_id, ds, "train")  # a reattached run keeps its one input
     except BaseException:
         c.set_terminated(run_id, "FAILED")
         raise
