@@ -47,6 +47,8 @@ class SimConfig:
     lag_s: float = 0.3  # first-order reaction time of the hand
     saturate_above: float = 0.6  # a demand beyond this pushes the stick to its stop (a game pad's habit)
     steer_trim: float = 0.03  # the truck's steering pulls by this much (+ = right) when the stick is released
+    camera_noise: float = 3.0  # the cameras' sensor noise, std in grey levels (a dim indoor scene is noisier)
+    camera_blur_px: float = 0.0  # the cameras' defocus, Gaussian sigma in pixels (0 = sharp)
     width_lo: float = 1.5  # corridor widths (m)
     width_hi: float = 3.0
     leg_lo: float = 3.0  # corridor legs between turns (m)

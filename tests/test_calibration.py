@@ -15,7 +15,7 @@ from mmx_bench.data.cli import sim_override
 from mmx_bench.report import fitness
 from mmx_bench.report.tables import RunIndex
 from mmx_bench.sim import textures, world
-from mmx_bench.sim.driver import drive
+from mmx_bench.sim.driver import drive, habit_floor
 
 
 def _drive(habits: SimConfig, n: int = 600, legs: tuple[float, float] = (5.0, 16.0)):
@@ -42,6 +42,22 @@ def test_a_lower_saturation_threshold_pushes_to_the_stop_more_often() -> None:
     hard = np.concatenate([r.steer for r in _drive(SimConfig(saturate_above=0.9))])
     soft = np.concatenate([r.steer for r in _drive(SimConfig(saturate_above=0.5))])
     assert (np.abs(soft) == 1).mean() > (np.abs(hard) == 1).mean()
+
+
+def test_habit_floor_is_what_the_demand_cannot_explain() -> None:
+    rng = np.random.default_rng(0)
+    demand = rng.uniform(-1, 1, 20000).astype(np.float32)
+    assert habit_floor(np.tanh(2 * demand), demand) < 1e-4  # a function of the demand: no floor
+    noisy = np.tanh(2 * demand) + rng.normal(0, 0.1, demand.shape)
+    assert habit_floor(noisy, demand) == pytest.approx(0.01, rel=0.1)  # the hand's noise is all of it
+
+
+def test_a_slower_hand_raises_the_habit_floor() -> None:
+    def floor(lag_s: float) -> float:
+        recs = _drive(SimConfig(lag_s=lag_s))
+        return habit_floor(np.concatenate([r.steer for r in recs]), np.concatenate([r.demand for r in recs]))
+
+    assert floor(0.6) > 2 * floor(0.1)
 
 
 def test_a_right_pulling_trim_makes_small_left_corrections_outnumber_small_right_ones() -> None:

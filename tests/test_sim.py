@@ -9,6 +9,7 @@ import conftest_data
 import numpy as np
 import pytest
 from conftest_data import TINY
+from scipy.ndimage import gaussian_filter
 
 from mmx_bench import sensors
 from mmx_bench.data.bins import bin_counts
@@ -98,6 +99,32 @@ def test_camera_images_are_textured_and_exposed() -> None:
         assert 40 < cams[c].mean() < 200 and cams[c].std() > 8  # neither black, white nor flat
     # the lit ceiling (upper half) is brighter than the floor (lower half) by more than sensor noise
     assert cams[:, :, : sensors.CAM_H // 2].mean() > cams[:, :, sensors.CAM_H // 2 :].mean() + 10
+
+
+def test_camera_quality_settings_change_the_cameras_only() -> None:
+    w = world.make_world(np.random.default_rng(1), textures.make_style(np.random.default_rng(0)), 60.0)
+    d = w.path[10] - w.path[0]
+    pose = np.array([*w.path[0], np.arctan2(d[1], d[0])])
+
+    def frame(**quality: float) -> tuple[np.ndarray, np.ndarray]:
+        return render.Renderer(w, np.random.default_rng(0), **quality).frame(pose)
+
+    def roughness(cams: np.ndarray) -> float:  # mean absolute difference of neighbouring pixels in a row
+        return float(np.abs(np.diff(cams.astype(np.float32), axis=-1)).mean())
+
+    sharp, lidar = frame()
+    noisy, lidar_noisy = frame(noise_std=12.0)
+    blurred, lidar_blurred = frame(blur_px=1.5)
+    np.testing.assert_array_equal(lidar_noisy, lidar)  # the LiDAR's draws do not move
+    np.testing.assert_array_equal(lidar_blurred, lidar)
+    assert roughness(noisy) > roughness(sharp) + 3 and roughness(blurred) < 0.7 * roughness(sharp)
+    assert abs(float(blurred.mean()) - float(sharp.mean())) < 2  # blur keeps the exposure
+    # each camera blurs within its own image: the left camera blurred is the blur of the left camera alone
+    quiet = {"noise_std": 0.0}
+    left_sharp = render.Renderer(w, np.random.default_rng(0), **quiet).cameras(pose)[0].astype(np.float32)
+    left_blurred = render.Renderer(w, np.random.default_rng(0), blur_px=1.5, **quiet).cameras(pose)[0]
+    expected = gaussian_filter(left_sharp, sigma=(0, 1.5, 1.5), mode="nearest", truncate=3.0)
+    assert np.abs(left_blurred - expected).max() <= 2  # uint8 rounding before and after the blur
 
 
 def test_expert_steering_looks_like_the_papers() -> None:

@@ -48,16 +48,20 @@ def sim_overrides(sim: SimConfig, items: list[str] | None) -> SimConfig:
 
 
 def _steering(args: argparse.Namespace) -> int:
-    """The expert's steering histogram for a profile's maps, driven without rendering (seconds)."""
+    """The expert's steering histogram for a profile's maps, driven without rendering (seconds), and the
+    habits' floor under every network's MSE."""
     from mmx_bench.data.bins import STEER_BINS, bin_counts, distance_from_paper
-    from mmx_bench.sim.generate import steering_labels
+    from mmx_bench.sim.driver import habit_floor
+    from mmx_bench.sim.generate import expert_drives
 
     cfg = load_profile(args.profile).data
     cfg.sim = sim_overrides(cfg.sim, args.sim)
-    steer = steering_labels(cfg, args.split)
+    steer, demand = expert_drives(cfg, args.split)
     share = bin_counts(steer) / max(len(steer), 1)
     print(" | ".join(f"{b.label} {100 * f:.1f}%" for b, f in zip(STEER_BINS, share, strict=True))
           + f" | total variation vs the paper {distance_from_paper(steer):.3f}")
+    print(f"label variance {steer.var():.4f}; habits' floor (MSE about the mean label given the demand) "
+          f"{habit_floor(steer, demand):.4f}")
     return 0
 
 

@@ -166,7 +166,8 @@ def run_episodes(policy: Policy, maps: list[DriveMap], episodes: list[Episode], 
     """
     n_steps = round(cfg.duration_s * HZ)
     takeover_steps = max(round(cfg.takeover_s * HZ), 1)
-    renderers = [Renderer(dm.world, np.random.default_rng(np.random.SeedSequence([render_seed, m])))
+    renderers = [Renderer(dm.world, np.random.default_rng(np.random.SeedSequence([render_seed, m])),
+                          noise_std=habits.camera_noise, blur_px=habits.camera_blur_px)
                  for m, dm in enumerate(maps)]
     # one stream per episode, keyed by what the episode is (map, start, schedule), not by its place in the list
     streams = [np.random.default_rng(np.random.SeedSequence(

@@ -36,11 +36,30 @@ PATH_DS = 0.05  # spacing of World.path
 
 @dataclass
 class Drive:
-    """One map's recording: rig poses (x, y, yaw), steering labels, times."""
+    """One map's recording: rig poses (x, y, yaw), steering labels, times, and what the expert aimed at."""
 
     pose: np.ndarray  # [N, 3] float64
     steer: np.ndarray  # [N] float32
     time: np.ndarray  # [N] float64
+    demand: np.ndarray  # [N] float32: pure pursuit's command from the true pose, before the hand's habits
+
+
+def habit_floor(steer: np.ndarray, demand: np.ndarray, n_bins: int = 200) -> float:
+    """The part of the labels' MSE that the expert's habits add and no frame can show: the labels' mean
+    squared deviation from their mean given the demand (``n_bins`` quantile bins of it).
+
+    The demand is a function of the true pose and the route, which the sensors see; the lag, the
+    released stick's hysteresis, the stop and the hand's noise depend on the past. So no network can
+    beat this floor by much (it may see a little of the past in the pose), and a floor large beside the
+    networks' errors pulls every ratio of their MSEs towards 1.
+    """
+    if len(steer) == 0:
+        return 0.0
+    d = np.clip(demand.astype(np.float64), -1.0, 1.0)
+    edges = np.quantile(d, np.linspace(0.0, 1.0, n_bins + 1))
+    b = np.clip(np.searchsorted(edges, d, side="right") - 1, 0, n_bins - 1)
+    mean = np.bincount(b, steer, n_bins) / np.maximum(np.bincount(b, None, n_bins), 1)
+    return float(np.mean((steer - mean[b]) ** 2))
 
 
 def _path_frame(w: World) -> tuple[np.ndarray, np.ndarray]:
@@ -134,7 +153,7 @@ def drive(w: World, n_frames: int, rng: np.random.Generator, habits: SimConfig |
     lag = 1.0 - math.exp(-DT / habits.lag_s)  # first-order response per step
     speed_map = draw_pace(rng)  # first: closed-loop driving draws the same pace from a fresh stream
     starts, hand, swerves = rng.spawn(3)
-    poses, labels, times = [], [], []
+    poses, labels, times, demands = [], [], [], []
     t_clock = 0.0
     while len(labels) < n_frames:
         # a new episode: somewhere on the route, off-centre and mis-aligned
@@ -171,6 +190,7 @@ def drive(w: World, n_frames: int, rng: np.random.Generator, habits: SimConfig |
             poses.append((rx, ry, yaw))
             labels.append(label)
             times.append(t_clock)
+            demands.append(demand)
             t_clock += DT
             # --- perturbations (recovery data): the truck swerves, the label corrects ----
             # drawn whether or not swerves are on, from the swerves' own stream
@@ -189,4 +209,4 @@ def drive(w: World, n_frames: int, rng: np.random.Generator, habits: SimConfig |
                 break  # touched something: a new episode
         t_clock += 10.0  # a gap in the clock between episodes
     return Drive(np.array(poses[:n_frames]).reshape(-1, 3), np.array(labels[:n_frames], dtype=np.float32),
-                 np.array(times[:n_frames], dtype=np.float64))
+                 np.array(times[:n_frames], dtype=np.float64), np.array(demands[:n_frames], dtype=np.float32))

@@ -105,7 +105,8 @@ def render_chunks(cfg: DataConfig, chunks: list[Chunk]) -> Iterator[tuple[Chunk,
     assert all((c.split, c.map_index) == (ch.split, ch.map_index) for c in chunks), "one map per call"
     key = (_SPLIT_CODE[ch.split], ch.map_index)
     world, rec = _map_drive(cfg, ch.split, ch.map_index, ch.map_frames, max(c.first + c.n for c in chunks))
-    r = Renderer(world, _seed(cfg, *key, 3, ch.first))  # the per-map work (textures, falloffs) once
+    r = Renderer(world, _seed(cfg, *key, 3, ch.first), noise_std=cfg.sim.camera_noise,
+                 blur_px=cfg.sim.camera_blur_px)  # the per-map work (textures, falloffs) once
     for i, ch in enumerate(chunks):
         if i:
             r.reseed(_seed(cfg, *key, 3, ch.first))  # each chunk its own noise, as if rendered alone
@@ -114,9 +115,17 @@ def render_chunks(cfg: DataConfig, chunks: list[Chunk]) -> Iterator[tuple[Chunk,
 
 def steering_labels(cfg: DataConfig, split: str) -> np.ndarray:
     """The expert's labels of ``split``, exactly as :func:`render_chunks` drives them, without rendering."""
+    return expert_drives(cfg, split)[0]
+
+
+def expert_drives(cfg: DataConfig, split: str) -> tuple[np.ndarray, np.ndarray]:
+    """The expert's labels of ``split`` and its demands (pure pursuit before the hand's habits), without
+    rendering."""
     maps = {c.map_index: c.map_frames for c in plan(cfg) if c.split == split}
-    out = [_map_drive(cfg, split, i, n, n)[1].steer for i, n in maps.items()]
-    return np.concatenate(out) if out else np.zeros(0, np.float32)
+    drives = [_map_drive(cfg, split, i, n, n)[1] for i, n in maps.items()]
+    if not drives:
+        return np.zeros(0, np.float32), np.zeros(0, np.float32)
+    return np.concatenate([d.steer for d in drives]), np.concatenate([d.demand for d in drives])
 
 
 def render_chunk(cfg: DataConfig, ch: Chunk) -> dict[str, np.ndarray]:

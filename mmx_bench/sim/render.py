@@ -23,6 +23,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.ndimage import gaussian_filter
 
 from mmx_bench import sensors
 from mmx_bench.sim.rays import cast, rotate, visible_segments
@@ -204,8 +205,11 @@ def _shade(c: dict | None) -> np.ndarray | None:
 class Renderer:
     """Renders one map's frames; holds what is fixed per map (noise bank, falloffs)."""
 
-    def __init__(self, w: World, rng: np.random.Generator, n_noise: int = 12) -> None:
-        self.w, self.n_noise = w, n_noise
+    def __init__(self, w: World, rng: np.random.Generator, n_noise: int = 12, noise_std: float = 3.0,
+                 blur_px: float = 0.0) -> None:
+        """``noise_std``: the cameras' sensor noise (grey levels); ``blur_px``: their defocus (Gaussian
+        sigma, pixels; 0 = sharp). Both are the simulator's camera-quality settings (``SimConfig``)."""
+        self.w, self.n_noise, self.noise_std, self.blur_px = w, n_noise, noise_std, blur_px
         self.reseed(rng)
         yy, xx = np.meshgrid(np.linspace(-1, 1, sensors.CAM_H), np.linspace(-1, 1, sensors.CAM_W), indexing="ij")
         self.vignette = np.tile(1.0 - 0.18 * (xx**2 + 0.6 * yy**2), 3).astype(F32)  # [H, 3W]
@@ -216,7 +220,7 @@ class Renderer:
         """Start a new chunk of frames: its own noise stream and camera noise bank (the rest is per map)."""
         self.rng = rng
         self.noise = rng.standard_normal((self.n_noise, sensors.CAM_H, 3 * sensors.CAM_W), dtype=F32)
-        self.noise *= 3.0
+        self.noise *= self.noise_std
 
     def frame(self, pose: np.ndarray, rng: np.random.Generator | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Both sensors at a rig pose (x, y, yaw): cameras, then LiDAR (see :meth:`cameras`, :meth:`lidar`).
@@ -260,6 +264,9 @@ class Renderer:
         shade *= np.repeat(gain, W).astype(F32)
         img = np.take(self.tex, s.idx, axis=1)  # [3 RGB, H, 3W]
         img *= shade
+        if self.blur_px > 0:  # defocus within each camera's own image (the three sit side by side)
+            img = gaussian_filter(img.reshape(3, H, 3, W), sigma=(0, self.blur_px, 0, self.blur_px),
+                                  mode="nearest", truncate=3.0).reshape(3, H, 3 * W)
         img += self.noise[self.rng.integers(len(self.noise))]
         np.clip(img, 0, 255, out=img)
         return img.astype(np.uint8).reshape(3, H, 3, W).transpose(2, 0, 1, 3)
