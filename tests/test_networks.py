@@ -3,7 +3,8 @@
 import pytest
 import torch
 
-from mmx_bench.nets import create_network, list_networks
+from mmx_bench.config import STAGE_DIRS, list_stages, load_stage
+from mmx_bench.nets import SteeringNet, create_network, list_networks, network_spec
 from mmx_bench.nets.base import check_inputs
 from mmx_bench.nets.fusion import sample_sensor_subsets
 from mmx_bench.sensors import CAMS_SHAPE, LIDAR, LIDAR_SHAPE
@@ -181,7 +182,7 @@ def test_mmen_soft_relaxation_runs_every_expert_and_reaches_the_main_gate() -> N
     assert net.main_gate.fc.weight.grad is not None and net.main_gate.fc.weight.grad.abs().sum() > 0
 
 
-@pytest.mark.parametrize("nid", list_networks())
+@pytest.mark.parametrize("nid", list_networks(gates=True))
 def test_a_non_finite_lidar_value_reads_as_no_return_and_is_counted(nid: str) -> None:
     torch.manual_seed(0)
     net = create_network(nid).eval()
@@ -198,3 +199,35 @@ def test_a_non_finite_lidar_value_reads_as_no_return_and_is_counted(nid: str) ->
     for k, v in ((k, v) for k, v in out.items() if k != "nonfinite"):  # as if they were zeros: a NaN decides no route
         assert torch.equal(v, clean[k]) if not v.is_floating_point() else torch.allclose(v, clean[k], equal_nan=True), k
         assert not v.is_floating_point() or bool(torch.isfinite(v[~torch.isnan(clean[k])]).all()), k
+
+
+@pytest.mark.parametrize("nid", list_networks())
+def test_a_training_step_sees_forward_aux_unless_the_network_trains_otherwise(nid: str) -> None:
+    """The stage module calls ``forward_train`` and knows no network class: Sensor Dropout drops sensor
+    subsets there (drawn from the step's generator), MMEN relaxes its gate only when asked."""
+    torch.manual_seed(0)
+    net = create_network(nid).eval()
+    cams, lidar = batch(4)
+    with torch.no_grad():
+        aux = net.forward_aux(cams, lidar)
+        trained = net.forward_train(cams, lidar, torch.Generator().manual_seed(1))
+        again = net.forward_train(cams, lidar, torch.Generator().manual_seed(1))
+    torch.testing.assert_close(trained["steer"], again["steer"])  # the generator decides, nothing else
+    if nid == "sensor_dropout":
+        torch.testing.assert_close(trained["steer_full"], aux["steer"])
+        assert not torch.allclose(trained["steer"], aux["steer"])
+    else:
+        torch.testing.assert_close(trained["steer"], aux["steer"])
+    if nid.startswith("mmen"):
+        with torch.no_grad():
+            soft = net.forward_train(cams, lidar, torch.Generator(), relaxation="soft")
+        assert "gate" in soft and "route" not in soft
+
+
+@pytest.mark.parametrize("stage", [s for which in STAGE_DIRS for s in list_stages(which)])
+def test_every_stage_trains_a_network_of_the_one_registry(stage: str) -> None:
+    """Gates included: no stage builds its network by a path of its own."""
+    spec = network_spec(load_stage(stage).network)
+    net = create_network(spec.id)
+    assert spec.gate == (not isinstance(net, SteeringNet)) and (spec.id in list_networks()) != spec.gate
+    assert hasattr(net, "forward_aux")

@@ -94,6 +94,13 @@ class SteeringNet(nn.Module):
     def forward_aux(self, cams: torch.Tensor, lidar: torch.Tensor) -> dict[str, torch.Tensor]:
         raise NotImplementedError
 
+    def forward_train(self, cams: torch.Tensor, lidar: torch.Tensor, generator: torch.Generator,
+                      relaxation: str = "none") -> dict[str, torch.Tensor]:
+        """The outputs a training step learns from; ``forward_aux`` unless the network trains otherwise
+        (Sensor Dropout drops sensor subsets drawn from ``generator``; MMEN's ``relaxation="soft"``
+        trains its main gate jointly). Validation and test always use ``forward_aux``."""
+        return self.forward_aux(cams, lidar)
+
 
 # --- the registry (timm style): one place lists every network ------------------------
 @dataclass(frozen=True)
@@ -126,11 +133,12 @@ class FlopRow:
 @dataclass(frozen=True)
 class NetworkSpec:
     id: str
-    cls: Callable[..., SteeringNet]
+    cls: Callable[..., nn.Module]
     stage: str  # the training stage that produces it (docs/design.md section 5), or end_to_end
     multimodal: bool  # evaluated under failure cases 1-5 (else only case 0)
     rows: tuple[FlopRow, ...]
     summary: str
+    gate: bool = False  # a gate of MMEN (G^L, G^M) trained on its own: outputs gate logits, no steering
 
     @property
     def stage_file(self) -> str:
@@ -149,32 +157,35 @@ def register_network(
     paper_row: str | None = None,
     paper_mflops: float | None = None,
     rows: tuple[FlopRow, ...] = (),
-) -> Callable[[type[SteeringNet]], type[SteeringNet]]:
-    """Class decorator adding a network to the registry under ``id``."""
+    gate: bool = False,
+) -> Callable[[type[nn.Module]], type[nn.Module]]:
+    """Class decorator adding a network (or, with ``gate``, a gate trained by its own stage) to the registry
+    under ``id``."""
     if paper_row is not None and paper_mflops is not None:
         rows = (FlopRow(id, paper_row, paper_mflops), *rows)
 
-    def wrap(cls: type[SteeringNet]) -> type[SteeringNet]:
+    def wrap(cls: type[nn.Module]) -> type[nn.Module]:
         if id in _REGISTRY:
             raise ValueError(f"network id {id!r} registered twice")
         summary = (cls.__doc__ or "").strip().splitlines()[0] if cls.__doc__ else ""
-        _REGISTRY[id] = NetworkSpec(id, cls, stage, multimodal, rows, summary)
+        _REGISTRY[id] = NetworkSpec(id, cls, stage, multimodal, rows, summary, gate)
         return cls
 
     return wrap
 
 
-def list_networks() -> list[str]:
-    return list(_REGISTRY)
+def list_networks(gates: bool = False) -> list[str]:
+    """The steering networks' ids in registry order; with ``gates``, the separately trained gates too."""
+    return [i for i, spec in _REGISTRY.items() if gates or not spec.gate]
 
 
 def network_spec(id: str) -> NetworkSpec:
     if id not in _REGISTRY:
-        raise ValueError(f"unknown network {id!r}: expected one of {list_networks()}")
+        raise ValueError(f"unknown network {id!r}: expected one of {list_networks(gates=True)}")
     return _REGISTRY[id]
 
 
-def create_network(id: str, **kwargs: object) -> SteeringNet:
+def create_network(id: str, **kwargs: object) -> nn.Module:
     return network_spec(id).cls(**kwargs)
 
 

@@ -172,6 +172,10 @@ class MMEN(SteeringNet):
         steer = self.route_head(v, route)
         return {"steer": steer, "route": route, "gate_logits": gate_logits, "g_l": g_l, "nonfinite": nonfinite}
 
+    def forward_train(self, cams: torch.Tensor, lidar: torch.Tensor, generator: torch.Generator,
+                      relaxation: str = "none") -> dict[str, torch.Tensor]:
+        return self.forward_soft(cams, lidar) if relaxation == "soft" else self.forward_aux(cams, lidar)
+
     def forward_soft(self, cams: torch.Tensor, lidar: torch.Tensor) -> dict[str, torch.Tensor]:
         """The relaxation that trains the main gate jointly with the experts (ablation ``mmen_e2e``).
 

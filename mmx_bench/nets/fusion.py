@@ -113,6 +113,12 @@ class SensorDropout(SteeringNet):
             out["steer"] = self.head((f * (keep * scale)[:, :, None]).flatten(1))
         return out
 
+    def forward_train(self, cams: torch.Tensor, lidar: torch.Tensor, generator: torch.Generator,
+                      relaxation: str = "none") -> dict[str, torch.Tensor]:
+        """A random non-empty sensor subset per sample is kept (``steer``), beside the full output."""
+        keep = sample_sensor_subsets(cams.shape[0], generator).to(lidar.device)
+        return self.forward_aux(cams, lidar, keep=keep)
+
 
 def sample_sensor_subsets(batch: int, generator: torch.Generator) -> torch.Tensor:
     """One of the 2^4 - 1 non-empty sensor subsets per sample, uniformly, as ``[B, 4]`` 0/1."""

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from mmx_bench.nets.base import per_camera
+from mmx_bench.nets.base import per_camera, read_inputs, register_network
 from mmx_bench.nets.extractors import CAMERA_GATE, LIDAR_GATE, Extractor
 from mmx_bench.sensors import N_CAMS, WINDOW_R
 
@@ -32,6 +32,7 @@ def window_gate_value(logits: torch.Tensor) -> torch.Tensor:
     return (logits.softmax(-1) * r).sum(-1)
 
 
+@register_network("lidar_gate", stage="s12", gate=True)
 class LidarGate(nn.Module):
     """G^L: the appendix's LiDAR gating extractor and an FC layer to 5 window logits.
 
@@ -48,7 +49,14 @@ class LidarGate(nn.Module):
         logits = self.fc(self.extractor(lidar))
         return logits, window_gate_value(logits)
 
+    def forward_aux(self, cams: torch.Tensor, lidar: torch.Tensor) -> dict[str, torch.Tensor]:
+        """On the raw batch, named like MMEN's aux outputs (what stage 1.2 learns and is tested on)."""
+        cams, lidar, nonfinite = read_inputs(cams, lidar)
+        logits, g_l = self(lidar)
+        return {"gate_logits": logits, "g_l": g_l, "nonfinite": nonfinite}
 
+
+@register_network("main_gate", stage="s22", multimodal=True, gate=True)
 class MainGate(nn.Module):
     """G^M: three camera gate extractors, its own LiDAR gate extractor, one FC to 4 logits.
 
@@ -64,3 +72,8 @@ class MainGate(nn.Module):
     def forward(self, cams: torch.Tensor, lidar: torch.Tensor) -> torch.Tensor:
         """``cams``: the raw ``uint8 [B, 3, 3, H, W]`` batch; each camera extractor converts what it reads."""
         return self.fc(torch.cat([per_camera(self.cams, cams).flatten(1), self.lidar(lidar)], 1))
+
+    def forward_aux(self, cams: torch.Tensor, lidar: torch.Tensor) -> dict[str, torch.Tensor]:
+        """On the raw batch, named like MMEN's aux outputs (what stage 2.2 learns and is tested on)."""
+        cams, lidar, nonfinite = read_inputs(cams, lidar)
+        return {"gate_logits": self(cams, lidar), "nonfinite": nonfinite}

@@ -19,9 +19,6 @@ from torch import nn
 from mmx_bench.config import StageConfig, data_root, load_stage, runs_root
 from mmx_bench.io import atomic_write_bytes
 from mmx_bench.nets import create_network
-from mmx_bench.nets.gates import LidarGate, MainGate
-
-GATE_MODULES = {"lidar_gate": LidarGate, "main_gate": MainGate}
 
 
 class StageError(RuntimeError):
@@ -56,8 +53,6 @@ def stage_paths(tag: str, seed: int) -> StagePaths:
 
 
 def build_net(cfg: StageConfig) -> nn.Module:
-    if cfg.network in GATE_MODULES:
-        return GATE_MODULES[cfg.network]()
     return create_network(cfg.network)
 
 

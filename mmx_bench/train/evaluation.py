@@ -16,7 +16,6 @@ from mmx_bench.nets import network_spec
 from mmx_bench.nets.gates import window_gate_value
 from mmx_bench.sensors import FAILURE_CASES, LIDAR
 from mmx_bench.train.caches import scored_by_s21
-from mmx_bench.train.checkpoints import GATE_MODULES
 from mmx_bench.train.runtime import Runtime, network_outputs
 
 
@@ -27,14 +26,15 @@ def evaluate_stage(
     fn = network_outputs(net, rt)
     metrics: dict[str, float] = {}
     tables = []
-    if cfg.network in GATE_MODULES:
-        eval_cases = [0] if cfg.objective == "distill_lidar_gate" else list(FAILURE_CASES)
-    elif network_spec(cfg.network).stage == "s21":
+    spec = network_spec(cfg.network)
+    if spec.gate:  # G^L is tested where it learned (case 0); G^M on the failures it routes around
+        eval_cases = list(FAILURE_CASES) if spec.multimodal else [0]
+    elif spec.stage == "s21":
         # A stage-2.1 network only ever saw its own case: elsewhere (say LiDAR on, for the one
         # trained with LiDAR off) its BatchNorm statistics make the outputs meaningless.
         eval_cases = list(cfg.cases)
     else:
-        eval_cases = [0, *FAILURE_CASES] if network_spec(cfg.network).multimodal else [0]
+        eval_cases = [0, *FAILURE_CASES] if spec.multimodal else [0]
     loader = dm.test_dataloader()
     for case in eval_cases:
         pred = evaluate.predict(fn, loader, case, fingerprint, "test", rt.device)
@@ -99,9 +99,9 @@ def flop_metrics(cfg: StageConfig, net: nn.Module, metrics: dict[str, float]) ->
     """flops_fvcore, flops_paper and params of the trained network (MMEN: weighted by its test routes)."""
     from mmx_bench import flops
 
-    if cfg.network in GATE_MODULES:
-        return {"params": float(sum(p.numel() for p in net.parameters()))}
     spec = network_spec(cfg.network)
+    if spec.gate:
+        return {"params": float(sum(p.numel() for p in net.parameters()))}
     rows = spec.rows
     if not rows:
         fc = flops.count_flops(net)

@@ -50,3 +50,17 @@ def sensor_dropout_loss(
 def windows_loss(window_pred: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     """The fixed-window diagnosis: the sum over windows of each window's MSE (``[B, k]`` predictions)."""
     return ((window_pred - y[:, None]) ** 2).mean(0).sum()
+
+
+def regression_loss(out: dict[str, torch.Tensor], y: torch.Tensor, alpha: float, beta: float, sd_lambda: float,
+                    train: bool) -> torch.Tensor:
+    """The ``regress`` objective, chosen by what the network's outputs hold: each fixed window's own
+    error (diagnosis), Sensor Dropout's subset loss, the gated loss of steps 1.1 / 2.1 (training only:
+    validation, like the test, scores the steering alone), else the steering MSE."""
+    if "window_steer" in out:
+        return windows_loss(out["window_steer"], y)
+    if train and "steer_full" in out:
+        return sensor_dropout_loss(out["steer"], out["steer_full"], y, sd_lambda)
+    if train and "gate" in out:
+        return gated_loss(out["steer"], y, out["gate"], alpha, beta)
+    return F.mse_loss(out["steer"], y)

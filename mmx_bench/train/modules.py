@@ -19,8 +19,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from mmx_bench.config import StageConfig
-from mmx_bench.nets.fusion import SensorDropout, sample_sensor_subsets
-from mmx_bench.nets.gates import LidarGate, window_gate_value
+from mmx_bench.nets.gates import window_gate_value
 from mmx_bench.sensors import apply_failure, eval_camera_choice, keyed_uniform_int, train_draws
 from mmx_bench.train import losses
 
@@ -36,14 +35,6 @@ def teacher_slot(case: torch.Tensor, cam_choice: torch.Tensor) -> torch.Tensor:
 def slot_inputs() -> list[tuple[int, int]]:
     """(case, camera draw) of each slot, in slot order."""
     return [(1, c) for c in (-1, 0, 1, 2)] + [(c, -1) for c in (2, 3, 4, 5)]
-
-
-def gate_outputs(net: nn.Module, cams: torch.Tensor, lidar: torch.Tensor) -> dict[str, torch.Tensor]:
-    """Outputs of a gate module (G^L or G^M) on the raw batch, named like the networks' aux outputs."""
-    if isinstance(net, LidarGate):
-        logits, g_l = net(lidar.float())
-        return {"gate_logits": logits, "g_l": g_l}
-    return {"gate_logits": net(cams, lidar.float())}
 
 
 def channels_last_inputs(cams: torch.Tensor, lidar: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -116,32 +107,32 @@ class StageModule(L.LightningModule):
         cams, lidar = apply_failure(batch["cams"], batch["lidar"], case, cam)
         if self.channels_last:
             cams, lidar = channels_last_inputs(cams, lidar)
-        y, cfg = batch["steer"], self.cfg
+        cfg = self.cfg
         if cfg.objective == "regress":
-            if train and isinstance(self.net, SensorDropout):
-                step_seed = keyed_uniform_int(("sd", self.seed), [self.global_step], 2**62)[0]
-                gen = torch.Generator().manual_seed(int(step_seed))
-                keep = sample_sensor_subsets(y.shape[0], gen).to(lidar.device)
-                out = self.net.forward_aux(cams, lidar, keep=keep)
-                return losses.sensor_dropout_loss(out["steer"], out["steer_full"], y, cfg.sd_lambda), out
-            # mmen_e2e trains through the soft relaxation; validation, like the test, takes the argmax.
-            soft = train and cfg.gate_relaxation == "soft"
-            out = self.net.forward_soft(cams, lidar) if soft else self.net.forward_aux(cams, lidar)
-            if "window_steer" in out:  # fixed windows: train and pick on every window's own error
-                return losses.windows_loss(out["window_steer"], y), out
-            mse = F.mse_loss(out["steer"], y)
-            if train and "gate" in out:
-                return losses.gated_loss(out["steer"], y, out["gate"], cfg.alpha, cfg.beta), out
-            return mse, out
-        out = gate_outputs(self.net, cams, lidar)
+            out = (self.net.forward_train(cams, lidar, self._step_generator(), cfg.gate_relaxation) if train
+                   else self.net.forward_aux(cams, lidar))
+            return losses.regression_loss(out, batch["steer"], cfg.alpha, cfg.beta, cfg.sd_lambda, train), out
+        out = self.net.forward_aux(cams, lidar)
+        return self._distill(out, batch, case, cam, split), out
+
+    def _step_generator(self) -> torch.Generator:
+        """The training step's own random stream (Sensor Dropout's subsets): a pure function of (seed, step).
+        Keyed "sd" since Sensor Dropout was its first user; the key fixes the committed numbers."""
+        step_seed = keyed_uniform_int(("sd", self.seed), [self.global_step], 2**62)[0]
+        return torch.Generator().manual_seed(int(step_seed))
+
+    def _distill(self, out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor], case: torch.Tensor,
+                 cam: torch.Tensor, split: str) -> torch.Tensor:
+        """Steps 1.2 (G^L learns the s11 gate: KD + MSE on g_L) and 2.2 (G^M learns the five s21 gates: KD + CE
+        on their argmax), against the teachers' cached logits."""
+        cfg = self.cfg
         slot = teacher_slot(case, cam) if cfg.objective == "distill_main_gate" else torch.zeros_like(case)
         t_logits = self.teacher[split][batch["index"], slot]
         if cfg.objective == "distill_lidar_gate":
-            t_gl = window_gate_value(t_logits)
-            student = F.mse_loss(out["g_l"], t_gl)
+            student = F.mse_loss(out["g_l"], window_gate_value(t_logits))
         else:
             student = F.cross_entropy(out["gate_logits"], t_logits.argmax(-1))
-        return losses.distill_loss(out["gate_logits"], t_logits, student, cfg.kd_temperature, cfg.kd_weight), out
+        return losses.distill_loss(out["gate_logits"], t_logits, student, cfg.kd_temperature, cfg.kd_weight)
 
     def training_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> torch.Tensor:
         case, cam = train_draws(self.seed, self.current_epoch, batch["index"], self.cfg.cases)

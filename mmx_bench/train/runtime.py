@@ -12,8 +12,7 @@ import torch
 from torch import nn
 
 from mmx_bench.config import Profile, StageConfig
-from mmx_bench.nets.gates import LidarGate, MainGate
-from mmx_bench.train.modules import channels_last_inputs, gate_outputs
+from mmx_bench.train.modules import channels_last_inputs
 
 
 @dataclass(frozen=True)
@@ -47,14 +46,12 @@ def network_outputs(net: nn.Module, rt: Runtime = Runtime()):
     net = copy.deepcopy(net).to(rt.device).eval()
     if rt.channels_last:
         net = net.to(memory_format=torch.channels_last)
-    base = (lambda cams, lidar: gate_outputs(net, cams, lidar)) if isinstance(net, LidarGate | MainGate) \
-        else net.forward_aux
 
     def fn(cams: torch.Tensor, lidar: torch.Tensor) -> dict[str, torch.Tensor]:
         if rt.channels_last:
             cams, lidar = channels_last_inputs(cams, lidar)
         with torch.autocast(rt.device, dtype=torch.bfloat16, enabled=rt.bf16):
-            out = base(cams, lidar)
+            out = net.forward_aux(cams, lidar)
         return {k: v.float() if v.is_floating_point() else v for k, v in out.items()}
 
     return fn
