@@ -78,7 +78,7 @@ test-fast: $(STAMP) ## the quick inner loop: tests not marked slow
 lint: $(STAMP) ## ruff
 	$(VENV)/bin/ruff check mmx_bench tests experiments
 
-check: lint test ## ruff and the tests
+check: lint test ## what CI runs (.ci/run): ruff, then the whole test suite
 
 flops: $(STAMP) ## Table III FLOPs with fvcore -> results/flops.{csv,md}, runs in MLflow mmx-flops
 	$(PY) -m mmx_bench flops
@@ -96,54 +96,20 @@ $(DATASET): | $(STAMP)
 	$(PY) -m mmx_bench data simulate --profile $(PROFILE) --out $(DATA_DIR)
 endif
 
-include experiments/matrix.mk
-
+# Used by experiments/matrix.mk's prerequisites, so defined before it is read.
 stages_for = $(foreach s,$(SEEDS),$(foreach st,$(1),$(RUNS)/seed$(s)/$(st).pt))
-
-matrix: $(call stages_for,$(MATRIX_STAGES)) ## train and evaluate every stage and network (PROFILE, SEEDS)
-
-table1: $(call stages_for,s22) ## Table I (main gate accuracy) -> results/PROFILE/table1.*
-	$(call TABLE_CMD,table1)
-
-table2: $(call stages_for,s3 baseline netgated sensor_dropout) ## Table II (MSE per failure case) -> results/PROFILE/table2.*
-	$(call TABLE_CMD,table2)
-
-table3: $(call stages_for,lidar_only single_camera three_cameras baseline netgated sensor_dropout s13 s3) ## Table III (MSE and FLOPs)
-	$(call TABLE_CMD,table3)
-
-figures: $(call stages_for,s11 s13 s21_case1 s21_case2 s21_case3 s21_case4 s21_case5 s3) ## Fig. 5-7 -> results/PROFILE/figures/
-	$(call TABLE_CMD,figures)
-
-ablations: $(call stages_for,$(ABLATIONS_STAGES)) ## the paper's ablations (section IV-D) as extra stages (PROFILE, SEEDS)
-
-table-ablations: $(call stages_for,$(ABLATIONS_STAGES) s11 s21_case1 s21_case2 s21_case3 s21_case4 s21_case5 s22 s3) ## -> results/PROFILE/ablations.* and figures/fig8_*
-	$(call TABLE_CMD,table-ablations)
-
-table-precision: $(call stages_for,baseline baseline_fp32) ## bf16 vs fp32 test MSE over SEEDS -> results/PROFILE/precision.*
-	$(call TABLE_CMD,table-precision)
-
 # The clean-trained baseline and the schedule-sufficiency checks (*_2x) run on the first seed
-# unless CHECK_SEEDS says otherwise; the reference networks on every seed of SEEDS.
+# unless CHECK_SEEDS says otherwise; the reference networks on every seed of SEEDS (make fitness).
 CHECK_SEEDS ?= $(firstword $(SEEDS))
 FITNESS_STAGES := lidar_only single_camera three_cameras windows
 CHECK_STAGES := baseline_clean lidar_only_2x single_camera_2x three_cameras_2x windows_2x
-fitness: $(call stages_for,$(FITNESS_STAGES)) $(foreach s,$(CHECK_SEEDS),$(foreach st,$(CHECK_STAGES),$(RUNS)/seed$(s)/$(st).pt)) ## is the data fit for the comparison? reference networks only -> results/PROFILE/fitness.*
-	$(call TABLE_CMD,fitness)
 
-diagnose: $(call stages_for,$(DIAGNOSIS_STAGES) lidar_only s12 s13) ## fixed windows, teacher crop, MMEN with forced routes -> results/PROFILE/diagnosis.*
-	$(call TABLE_CMD,diagnose)
+# The stage rules, drive and robustness rules, and the reports (table1 ... robustness, walltime): generated.
+include experiments/matrix.mk
 
-claims: $(call stages_for,$(MATRIX_STAGES) $(ABLATIONS_STAGES)) ## each of the paper's claims, judged over SEEDS -> results/PROFILE/claims.*
-	$(call TABLE_CMD,claims)
+matrix: $(call stages_for,$(MATRIX_STAGES)) ## train and evaluate every stage and network (PROFILE, SEEDS)
 
-drive: $(foreach s,$(SEEDS),$(foreach n,$(DRIVE_NETWORKS),$(RUNS)/seed$(s)/drive/$(n).json)) ## closed-loop driving under sensor failures, every network -> results/PROFILE/drive.* and figures/drive_*
-	$(call TABLE_CMD,drive)
-
-robustness: $(foreach s,$(SEEDS),$(foreach n,$(ROBUSTNESS_NETWORKS),$(RUNS)/seed$(s)/robustness/$(n).json)) ## every network under camera and LiDAR corruptions at severities 1-5 -> results/PROFILE/robustness.* and figures/robustness.png
-	$(call TABLE_CMD,robustness)
-
-walltime: $(DATASET) | $(STAMP) ## per-stage wall time of every finished stage run, from MLflow -> results/PROFILE/walltime.*
-	$(call TABLE_CMD,walltime)
+ablations: $(call stages_for,$(ABLATIONS_STAGES)) ## the paper's ablations (section IV-D) as extra stages (PROFILE, SEEDS)
 
 smoke: ## the whole matrix, the ablations and every table and figure on PROFILE=tiny
 	$(MAKE) PROFILE=tiny SEEDS=0 table1 table2 table3 figures table-ablations table-precision \

@@ -12,10 +12,11 @@ from mmx_bench.config import ConfigError, results_root
 def _cmd_networks(args: argparse.Namespace) -> None:
     from mmx_bench.nets import list_networks, network_spec
 
-    for nid in list_networks():
+    for nid in list_networks(gates=True):
         spec = network_spec(nid)
-        rows = ", ".join(f"{r.id} ({r.paper_mflops}M)" for r in spec.rows) or "-"
-        print(f"{nid:15s} stage={spec.stage:11s} multimodal={spec.multimodal!s:5s} table3={rows}  {spec.summary}")
+        rows = ", ".join(f"{r.id} ({r.paper_mflops if r.paper_mflops is not None else '-'}M)" for r in spec.rows) or "-"
+        kind = " (a gate)" if spec.gate else ""
+        print(f"{nid:15s} stage={spec.stage:11s} multimodal={spec.multimodal!s:5s} table3={rows}  {spec.summary}{kind}")
 
 
 def _cmd_flops(args: argparse.Namespace) -> None:
@@ -67,75 +68,15 @@ def _cmd_robustness_net(args: argparse.Namespace) -> None:
 
 
 def _cmd_table(args: argparse.Namespace) -> None:
-    from mmx_bench.data.format import open_dataset
-    from mmx_bench.report import ablations, claims, diagnosis, figures, fitness, precision, tables
-    from mmx_bench.train import checkpoints
+    from mmx_bench.report.commands import write_report
 
     tracking_check()
-    data = Path(args.data) if args.data else checkpoints.default_data_dir(args.profile)
-    tag = checkpoints.profile_tag(args.profile, Path(args.data) if args.data else None)
-    ds = open_dataset(data)
-    fp = ds.fingerprint
-    seeds = [int(s) for s in args.seeds.split()] if args.seeds else None
-    out = results_root() / tag
-    check_writable(out)
-    # The ablation and check runs are read only by the reports about them.
-    kinds = {"table-ablations": ("train", "ablation"), "table-precision": ("train", "ablation"),
-             "walltime": ("train", "ablation", "diagnosis"), "fitness": ("train", "ablation", "diagnosis"),
-             "diagnose": ("train", "diagnosis"), "claims": ("train", "ablation", "drive"), "drive": ("train", "drive"),
-             "robustness": ("robustness",)}
-    idx = tables.load_runs(args.profile, tag, fp, seeds, kinds=kinds.get(args.which, ("train",)))
-    if "drive" in kinds.get(args.which, ()):  # only the drives made with the profile's present settings
-        from mmx_bench.config import load_profile
-        from mmx_bench.drive.run import drive_digest
-        from mmx_bench.report.drive import keep_current
-
-        idx = keep_current(idx, drive_digest(load_profile(args.profile).drive))
-    if args.which == "robustness":  # only the runs of the present corruptions
-        from mmx_bench.report import robustness
-        from mmx_bench.robust.corruptions import digest
-
-        idx = robustness.keep_current(idx, digest())
-    if args.which == "figures":
-        paths = figures.figures(idx, out)
-    elif args.which == "table-ablations":
-        paths = ablations.ablation_tables(idx, out, tag, fp) + ablations.fig8(idx, out)
-    elif args.which == "fitness":
-        paths = fitness.fitness_table(idx, ds, out, tag)
-    elif args.which == "diagnose":
-        paths = diagnosis.diagnosis_table(idx, out, tag, fp)
-    elif args.which == "drive":
-        from mmx_bench.drive.run import simulated_config
-        from mmx_bench.report import drive
-        from mmx_bench.sim.generate import split_maps
-
-        maps = split_maps(simulated_config(ds), "test")
-        paths = drive.drive_table(idx, out, tag, fp, lambda m: maps[m][0])
-    elif args.which == "robustness":
-        paths = robustness.robustness_table(idx, out, tag, fp)
-    elif args.which == "claims":
-        paths = claims.claims_table(idx, out, tag, fp)
-    elif args.which == "table-precision":
-        paths = precision.precision_table(idx, out, tag, fp)
-    else:
-        paths = tables.TABLES[args.which](idx, out, tag, fp)
+    seeds = [int(x) for x in args.seeds.split()] if args.seeds else None
+    paths = write_report(args.which, args.profile, Path(args.data) if args.data else None, seeds, results_root())
     for p in paths:
         if p.suffix == ".md":
             print(p.read_text())
     print("wrote " + ", ".join(str(p) for p in paths))
-
-
-def check_writable(folder: Path) -> None:
-    """Refuse, before any work, a results folder that cannot be created or written: try it."""
-    import tempfile
-
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-        with tempfile.NamedTemporaryFile(dir=folder, prefix=".write-probe-"):
-            pass
-    except OSError as e:
-        raise ConfigError(f"results folder {folder}: cannot be written ({e.strerror}); set MMX_RESULTS_DIR to a "
-                          "folder you can write") from None
 
 
 def tracking_check() -> None:
@@ -162,18 +103,8 @@ def _network_command(sub: argparse._SubParsersAction, name: str, help: str, func
     return s
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="mmx-bench", description=__doc__)
-    sub = p.add_subparsers(dest="command", required=True)
-
-    s = sub.add_parser("networks", help="list the registered networks")
-    s.set_defaults(func=_cmd_networks)
-
-    s = sub.add_parser("flops", help="count Table III FLOPs with fvcore; write results/flops.{csv,md}; log to MLflow")
-    s.add_argument("--out", default=None, help="default: results/ (MMX_RESULTS_DIR)")
-    s.add_argument("--no-mlflow", action="store_true", help="do not record runs in MLflow")
-    s.set_defaults(func=_cmd_flops)
-
+def _add_bench(sub: argparse._SubParsersAction) -> None:
+    """``mmx-bench bench``: its many timing options."""
     s = sub.add_parser("bench", help="latency and throughput of every network by batch size: eager, optimized and "
                        "on ONNX Runtime; results/bench.{csv,md}, bench_batch.png; MLflow mmx-bench")
     s.add_argument("--out", default=None, help="default: results/ (MMX_RESULTS_DIR)")
@@ -189,6 +120,21 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--no-training", action="store_true", help="skip the training half (samples/s, data path)")
     s.add_argument("--no-mlflow", action="store_true", help="do not record runs in MLflow")
     s.set_defaults(func=_cmd_bench)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="mmx-bench", description=__doc__)
+    sub = p.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("networks", help="list the registered networks")
+    s.set_defaults(func=_cmd_networks)
+
+    s = sub.add_parser("flops", help="count Table III FLOPs with fvcore; write results/flops.{csv,md}; log to MLflow")
+    s.add_argument("--out", default=None, help="default: results/ (MMX_RESULTS_DIR)")
+    s.add_argument("--no-mlflow", action="store_true", help="do not record runs in MLflow")
+    s.set_defaults(func=_cmd_flops)
+
+    _add_bench(sub)
 
     s = sub.add_parser("train", help="run one stage of the matrix (train, pick on val, evaluate on test, log)")
     s.add_argument("stage")
@@ -208,8 +154,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="this many test samples, spread evenly over the split (default: the profile's "
                    "robustness.test_samples, else all)")
 
-    for which in ("table1", "table2", "table3", "figures", "table-ablations", "table-precision", "walltime",
-                  "fitness", "diagnose", "claims", "drive", "robustness"):
+    from mmx_bench.report.commands import REPORTS
+
+    for which in REPORTS:
         s = sub.add_parser(which, help=f"build {which} from MLflow into results/<profile>/")
         s.add_argument("--profile", default="cpu")
         s.add_argument("--data")

@@ -43,7 +43,7 @@ class RoutedMMEN(nn.Module):
         return out["steer"], out["gate_logits"]
 
 
-def _paper_cell(mflops: object) -> str:
+def _paper_cell(mflops: float | None) -> str:
     return "-" if mflops is None else f"{mflops:.2f}"
 
 
@@ -80,31 +80,53 @@ def count_flops(module: nn.Module, inputs: tuple[torch.Tensor, ...] | None = Non
     return FlopCount(float(total), float(paper), ops, params)
 
 
-def flops_rows() -> list[dict[str, object]]:
+@dataclass(frozen=True)
+class CountedRow:
+    """One Table III row counted: the cells of ``flops.csv`` / ``flops.md`` and what they came from."""
+
+    network: str  # the row's id
+    paper_row: str  # the row's name in the paper's table
+    paper_mflops: float | None  # None: a row beyond the paper
+    fvcore_mflops: float  # fvcore's total, in MFLOPs
+    mflops: float  # the paper's convention, in MFLOPs
+    rel_err: float | None  # mflops / paper_mflops - 1; None where paper_mflops is
+    count: FlopCount
+    row: FlopRow
+    spec: NetworkSpec
+
+    def as_row(self) -> dict[str, object]:
+        """The row as ``flops.csv`` holds it, by :data:`COLUMNS`."""
+        return {"network": self.network, "paper_mflops": self.paper_mflops, "fvcore_mflops": self.fvcore_mflops,
+                "mflops": self.mflops, "rel_err": self.rel_err}
+
+
+def flops_rows() -> list[CountedRow]:
     out = []
     for row, spec in flop_rows():
         fc = count_flops(row_module(row, spec))
         mflops = fc.paper / 1e6
-        out.append({
-            "network": row.id,
-            "paper_mflops": row.paper_mflops,
-            "fvcore_mflops": round(fc.fvcore / 1e6, 4),
-            "mflops": round(mflops, 4),
-            "rel_err": "" if row.paper_mflops is None else round(mflops / row.paper_mflops - 1, 6),
-            "_count": fc,
-            "_row": row,
-            "_spec": spec,
-        })
+        out.append(CountedRow(
+            network=row.id,
+            paper_row=row.paper_row,
+            paper_mflops=row.paper_mflops,
+            fvcore_mflops=round(fc.fvcore / 1e6, 4),
+            mflops=round(mflops, 4),
+            rel_err=None if row.paper_mflops is None else round(mflops / row.paper_mflops - 1, 6),
+            count=fc,
+            row=row,
+            spec=spec,
+        ))
     return out
 
 
-def write_flops(rows: list[dict[str, object]], out_dir: Path) -> tuple[Path, Path]:
+def write_flops(rows: list[CountedRow], out_dir: Path) -> tuple[Path, Path]:
     csv_path, md_path = out_dir / "flops.csv", out_dir / "flops.md"
-    lines = [",".join(COLUMNS)] + [",".join("" if r[c] is None else str(r[c]) for c in COLUMNS) for r in rows]
+    cells = [r.as_row() for r in rows]
+    lines = [",".join(COLUMNS)] + [",".join("" if c[k] is None else str(c[k]) for k in COLUMNS) for c in cells]
     atomic_write_text(csv_path, "\n".join(lines) + "\n")
     body = [
-        (r["network"], r["_row"].paper_row, _paper_cell(r["paper_mflops"]), f"{r['fvcore_mflops']:.2f}",  # type: ignore[union-attr]
-         f"{r['mflops']:.2f}", "-" if r["rel_err"] == "" else f"{100 * r['rel_err']:+.2f}%")  # type: ignore[operator]
+        (r.network, r.paper_row, _paper_cell(r.paper_mflops), f"{r.fvcore_mflops:.2f}", f"{r.mflops:.2f}",
+         "-" if r.rel_err is None else f"{100 * r.rel_err:+.2f}%")
         for r in rows
     ]
     md = (
@@ -120,22 +142,24 @@ def write_flops(rows: list[dict[str, object]], out_dir: Path) -> tuple[Path, Pat
     return csv_path, md_path
 
 
-def log_flops(rows: list[dict[str, object]], uri: str | None = None) -> list[str]:
+def log_flops(rows: list[CountedRow], uri: str | None = None) -> list[str]:
     ids = []
     for r in rows:
-        fc, row, spec = r["_count"], r["_row"], r["_spec"]
-        tags = tracking.run_tags("flops", spec.stage, row.id)  # type: ignore[union-attr]
+        fc, row = r.count, r.row
+        tags = tracking.run_tags("flops", r.spec.stage, row.id)
+        paper: dict[str, float] = {}  # a row beyond the paper has neither
+        if r.paper_mflops is not None and r.rel_err is not None:
+            paper = {"paper_mflops": r.paper_mflops, "rel_err": r.rel_err}
         ids.append(tracking.log_finished_run(
-            tracking.FLOPS_EXPERIMENT, f"flops-{row.id}", tags,  # type: ignore[union-attr]
+            tracking.FLOPS_EXPERIMENT, f"flops-{row.id}", tags,
             params={"batch": 1, "route": row.route if row.route is not None else "-", "paper_row": row.paper_row},
-            metrics={"flops_fvcore": fc.fvcore, "flops_paper": fc.paper, "params": fc.params}  # type: ignore[union-attr]
-            | ({} if row.paper_mflops is None else {"paper_mflops": row.paper_mflops, "rel_err": r["rel_err"]}),
+            metrics={"flops_fvcore": fc.fvcore, "flops_paper": fc.paper, "params": fc.params} | paper,
             uri=uri,
         ))
     return ids
 
 
-def main(out_dir: Path | None = None, log: bool = True) -> list[dict[str, object]]:
+def main(out_dir: Path | None = None, log: bool = True) -> list[CountedRow]:
     out_dir = out_dir or results_root()
     if log:
         tracking.check_tracking_uri()

@@ -44,20 +44,7 @@ def check_tracking_uri(uri: str | None = None, timeout_s: float = 5.0) -> str:
     """Fail fast, before any long work, when the store cannot be reached or written."""
     uri = uri or tracking_uri()
     if uri.startswith("sqlite:///"):
-        db = Path(uri.removeprefix("sqlite:///"))
-        folder = db.parent if str(db.parent) else Path(".")
-        if not folder.is_dir() or not os.access(folder, os.W_OK):
-            raise TrackingError(f"MLFLOW_TRACKING_URI={uri}: folder {folder} does not exist or is not writable")
-        if db.is_dir():
-            raise TrackingError(f"MLFLOW_TRACKING_URI={uri}: {db} is a directory, expected an SQLite file")
-        if db.is_file():
-            if not os.access(db, os.R_OK | os.W_OK):
-                raise TrackingError(f"MLFLOW_TRACKING_URI={uri}: {db} is read-only (the runs must be written)")
-            with open(db, "rb") as f:
-                head = f.read(16)
-            if head and head != b"SQLite format 3\x00":
-                raise TrackingError(f"MLFLOW_TRACKING_URI={uri}: {db} is not an SQLite database (its first bytes "
-                                    f"are {head[:8]!r})")
+        _check_sqlite(uri)
     elif uri.startswith(("http://", "https://")):
         try:
             with urllib.request.urlopen(uri.rstrip("/") + "/health", timeout=timeout_s) as r:
@@ -70,6 +57,25 @@ def check_tracking_uri(uri: str | None = None, timeout_s: float = 5.0) -> str:
             f"MLFLOW_TRACKING_URI={uri}: a file store; MLflow 3 needs a database or server, e.g. sqlite:///mlflow.db"
         )
     return uri
+
+
+def _check_sqlite(uri: str) -> None:
+    """An SQLite store: its folder writable, the file (if there) a readable, writable SQLite database."""
+    db = Path(uri.removeprefix("sqlite:///"))
+    folder = db.parent if str(db.parent) else Path(".")
+    if not folder.is_dir() or not os.access(folder, os.W_OK):
+        raise TrackingError(f"MLFLOW_TRACKING_URI={uri}: folder {folder} does not exist or is not writable")
+    if db.is_dir():
+        raise TrackingError(f"MLFLOW_TRACKING_URI={uri}: {db} is a directory, expected an SQLite file")
+    if not db.is_file():
+        return
+    if not os.access(db, os.R_OK | os.W_OK):
+        raise TrackingError(f"MLFLOW_TRACKING_URI={uri}: {db} is read-only (the runs must be written)")
+    with open(db, "rb") as f:
+        head = f.read(16)
+    if head and head != b"SQLite format 3\x00":
+        raise TrackingError(f"MLFLOW_TRACKING_URI={uri}: {db} is not an SQLite database (its first bytes "
+                            f"are {head[:8]!r})")
 
 
 @cache

@@ -28,7 +28,9 @@ def _type_ok(value: object, tp: object) -> bool:
         return isinstance(value, int | float) and not isinstance(value, bool)
     if tp is int:
         return isinstance(value, int) and not isinstance(value, bool)
-    return isinstance(value, tp)  # type: ignore[arg-type]
+    # What is left is a plain class (str, bool, a dataclass ...) for the settings that exist; cast rather than
+    # check, so that a typing construct no branch above handles still fails here as isinstance makes it.
+    return isinstance(value, typing.cast(type, tp))
 
 
 @dataclass(frozen=True)

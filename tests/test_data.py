@@ -15,16 +15,11 @@ import torch
 from conftest_data import TINY
 
 from mmx_bench import sensors
+from mmx_bench.data.batches import BalancedSampler, DriveDataset, balanced_indices
+from mmx_bench.data.bins import STEER_BINS, steer_bin
 from mmx_bench.data.cli import main as cli_main
 from mmx_bench.data.format import FIELDS, FORMAT_VERSION, DatasetError, open_dataset, write_dataset
-from mmx_bench.data.module import (
-    STEER_BINS,
-    BalancedSampler,
-    DriveDataModule,
-    DriveDataset,
-    balanced_indices,
-    steer_bin,
-)
+from mmx_bench.data.module import DriveDataModule
 from mmx_bench.data.validate import validate_dataset
 from mmx_bench.sim.generate import simulate_dataset
 

@@ -7,6 +7,7 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from mmx_bench import flops, tracking
+from mmx_bench.flops import CountedRow
 from mmx_bench.nets import flop_rows
 
 ROWS = flop_rows()
@@ -14,21 +15,23 @@ PAPER_ROWS = [(r, s) for r, s in ROWS if r.paper_mflops is not None]
 
 
 @pytest.fixture(scope="module")
-def counted() -> list[dict[str, object]]:
+def counted() -> list[CountedRow]:
     return flops.flops_rows()
 
 
-def test_the_papers_nine_rows_in_its_order_then_the_rows_beyond_it(counted: list[dict[str, object]]) -> None:
-    assert [r["network"] for r in counted] == [
+def test_the_papers_nine_rows_in_its_order_then_the_rows_beyond_it(counted: list[CountedRow]) -> None:
+    assert [r.network for r in counted] == [
         "lidar_only", "single_camera", "three_cameras", "baseline", "netgated", "sensor_dropout",
         "lidar_gating", "mmen_lidar", "mmen_camera", "mmen_top2_lidar_camera", "mmen_top2_cameras",
     ]
-    assert [r["_row"].paper_mflops is None for r in counted] == [False] * 9 + [True] * 2
+    assert [r.paper_mflops is None for r in counted] == [False] * 9 + [True] * 2
+    assert all((r.rel_err is None) == (r.paper_mflops is None) and r.row.id == r.network for r in counted)
 
 
 @pytest.mark.parametrize("i", range(len(PAPER_ROWS)), ids=[r.id for r, _ in PAPER_ROWS])
-def test_within_two_percent_of_the_paper(counted: list[dict[str, object]], i: int) -> None:
-    assert counted[i]["network"] == PAPER_ROWS[i][0].id and abs(counted[i]["rel_err"]) <= 0.02
+def test_within_two_percent_of_the_paper(counted: list[CountedRow], i: int) -> None:
+    rel_err = counted[i].rel_err
+    assert counted[i].network == PAPER_ROWS[i][0].id and rel_err is not None and abs(rel_err) <= 0.02
 
 
 @pytest.mark.parametrize(("row", "spec"), ROWS, ids=[r.id for r, _ in ROWS])
@@ -77,5 +80,5 @@ def test_flops_writes_tables_and_logs_runs(tmp_path, monkeypatch, counted) -> No
     assert lidar.data.tags["mmx.kind"] == "flops" and lidar.data.tags["mmx.stage"] == "s3"
     assert by_net["lidar_gating"].data.tags["mmx.stage"] == "s13"
     assert {"mmx.profile", "mmx.seed", "mmx.dataset", "mlflow.source.git.commit"} <= set(lidar.data.tags)
-    assert lidar.data.metrics["flops_paper"] == pytest.approx(counted[7]["mflops"] * 1e6, rel=1e-6)
+    assert lidar.data.metrics["flops_paper"] == pytest.approx(counted[7].mflops * 1e6, rel=1e-6)
     assert lidar.data.metrics["params"] > 0 and lidar.data.metrics["flops_fvcore"] > 0

@@ -137,8 +137,8 @@ def test_a_corrupt_or_directory_sqlite_store_is_refused_in_one_line(tmp_path) ->
 
 
 def test_an_unwritable_results_folder_is_refused_in_one_line(tmp_path) -> None:
-    from mmx_bench.cli import check_writable
     from mmx_bench.config import ConfigError
+    from mmx_bench.report.commands import check_writable
 
     (tmp_path / "file").write_text("x")
     with pytest.raises(ConfigError, match=r"results folder .*file/tiny: cannot be written"):

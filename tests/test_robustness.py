@@ -35,7 +35,7 @@ def as_read(x: Raw, which: str) -> torch.Tensor:
 
 
 def loader(tiny_dataset, batch_size: int, split: str = "train"):
-    from mmx_bench.data.module import DriveDataset, batch_loader
+    from mmx_bench.data.batches import DriveDataset, batch_loader
 
     return batch_loader(DriveDataset(tiny_dataset, split), batch_size)
 

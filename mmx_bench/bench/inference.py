@@ -65,7 +65,6 @@ def build_timings(batches: tuple[int, ...], variants: tuple[str, ...], mixed: Mi
     """Every (row, batch, variant) to time: ``CURVE_ROWS`` at every batch, the other rows at the smallest and
     largest, ablation variants only ``ablation_rows`` at batch 1; ``rows`` (Table III row ids) keeps only those
     and the baseline. The ``onnxruntime`` variant runs ``onnx``."""
-    ends = (min(batches), max(batches))
     timings = []
     for variant in variants:
         main = variant in MAIN_VARIANTS
@@ -79,29 +78,38 @@ def build_timings(batches: tuple[int, ...], variants: tuple[str, ...], mixed: Mi
         for row, spec in flop_rows():
             if (not main and row.id not in ablation_rows) or (rows and row.id not in (*rows, "baseline")):
                 continue
-            for b in batches:
-                if (not main and b != 1) or (row.id not in CURVE_ROWS and b not in ends):
-                    continue
+            if variant == ONNXRUNTIME and not deploy.exports(spec.id):
+                continue
+            for b in _row_batches(row.id, batches, main):
                 cams, lidar = random_batch(b)
-                if variant == ONNXRUNTIME and not deploy.exports(spec.id):
-                    continue
                 fn = runners.call(spec.id, cams, lidar, row.route_tensor(b))
-                label = row.key or "-"
-                timings.append(Timing(row.id, label, b, variant, spec.stage, fn, mflops[row.id]))
+                timings.append(Timing(row.id, row.key or "-", b, variant, spec.stage, fn, mflops[row.id]))
         if main and max(batches) > 1:
-            # The mixed batch: not at batch 1 (there every sample takes one route).
-            route = mixed.route if mixed.route is not None else gate_routes(mixed_net, mixed)
-            lid, cam = route_fractions(route)
-            m = lid * mflops["mmen_lidar"] + cam * mflops["mmen_camera"]
-            for b in batches:
-                if b == 1:
-                    continue
-                idx = torch.arange(b) % len(mixed.lidar)
-                cams, lidar = mixed.cams[idx].contiguous(), mixed.lidar[idx].contiguous()
-                forced = mixed.route[idx] if mixed.route is not None else None
-                timings.append(Timing("mmen", "mixed", b, variant, "s3",
-                                      runners.call("mmen", cams, lidar, forced, trained=True), m))
+            timings += _mixed_timings(batches, variant, runners, mixed, mixed_net, mflops)
     return timings
+
+
+def _row_batches(row_id: str, batches: tuple[int, ...], main: bool) -> list[int]:
+    """The batch sizes a row is timed at: a curve row at every one, the others at the smallest and largest;
+    an ablation variant at batch 1 only."""
+    ends = (min(batches), max(batches))
+    return [b for b in batches if (main or b == 1) and (row_id in CURVE_ROWS or b in ends)]
+
+
+def _mixed_timings(batches: tuple[int, ...], variant: str, runners: TorchRunners | OnnxRunners, mixed: MixedBatch,
+                   mixed_net: torch.nn.Module, mflops: dict[str, float]) -> list[Timing]:
+    """The trained MMEN on the mixed batch: not at batch 1 (there every sample takes one route)."""
+    route = mixed.route if mixed.route is not None else gate_routes(mixed_net, mixed)
+    lid, cam = route_fractions(route)
+    m = lid * mflops["mmen_lidar"] + cam * mflops["mmen_camera"]
+    out = []
+    for b in (b for b in batches if b != 1):
+        idx = torch.arange(b) % len(mixed.lidar)
+        cams, lidar = mixed.cams[idx].contiguous(), mixed.lidar[idx].contiguous()
+        forced = mixed.route[idx] if mixed.route is not None else None
+        fn = runners.call("mmen", cams, lidar, forced, trained=True)
+        out.append(Timing("mmen", "mixed", b, variant, "s3", fn, m))
+    return out
 
 
 def _load() -> str:
@@ -147,7 +155,7 @@ def run_bench(out_dir: Path, *, batches: tuple[int, ...] = CURVE_BATCHES, thread
     torch.set_num_threads(threads)
     torch._logging.set_logs(dynamo=logging.ERROR)  # the compiled variant's expected graph breaks at MMEN's routing
     if mflops is None:
-        mflops = {str(r["network"]): float(r["mflops"]) for r in flops.flops_rows()}  # type: ignore[arg-type]
+        mflops = {r.network: r.mflops for r in flops.flops_rows()}
     stages = {row.id: spec.stage for row, spec in flop_rows()} | {"mmen": "s3"}
     mixed, mixed_net = mixed_batch(max(batches), profile)
     main = MAIN_VARIANTS if onnx else tuple(v for v in MAIN_VARIANTS if v != ONNXRUNTIME)

@@ -5,8 +5,9 @@ from __future__ import annotations
 import math
 import statistics
 import tempfile
+from collections.abc import Mapping
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, SupportsFloat, SupportsIndex, SupportsInt
 
 import torch
 
@@ -21,6 +22,22 @@ COLUMNS = ("network", "route", "batch", "median_ms", "throughput_sps", "speedup_
 EXTRA_COLUMNS = ("variant", "pct_of_flop_ratio", "iqr_ms", "rounds", "threads")
 ROUTE_ROWS = ("mmen_lidar", "mmen_camera")  # the routes the targets are set for
 TARGET_BATCH1, TARGET_LARGE, LARGE_BATCH = 60.0, 80.0, 16  # % of the FLOP ratio: at batch 1 (fastest variant), >= 16
+
+
+def _float(row: Mapping[str, object], key: str) -> float:
+    """``float(row[key])``, for the numbers of a result row (a ``dict[str, object]``, or text read back)."""
+    v = row[key]
+    if not isinstance(v, str | SupportsFloat | SupportsIndex):
+        raise TypeError(f"{key}: expected a number, got {type(v).__name__} {v!r}")
+    return float(v)
+
+
+def _int(row: Mapping[str, object], key: str) -> int:
+    """``int(row[key])``, for the counts of a result row (the batch size)."""
+    v = row[key]
+    if not isinstance(v, str | SupportsInt | SupportsIndex):
+        raise TypeError(f"{key}: expected an integer, got {type(v).__name__} {v!r}")
+    return int(v)
 
 
 def rows_csv(cols: tuple[str, ...] | list[str], rows: list[dict[str, object]]) -> str:
@@ -87,15 +104,15 @@ def targets_markdown(rows: list[dict[str, object]]) -> str:
     for net in ROUTE_ROWS:
         b1 = [r for r in routes if r["network"] == net and r["batch"] == 1]
         if b1:
-            best = min(b1, key=lambda r: float(r["median_ms"]))  # type: ignore[arg-type]
-            pct = float(best["pct_of_flop_ratio"])  # type: ignore[arg-type]
+            best = min(b1, key=lambda r: _float(r, "median_ms"))
+            pct = _float(best, "pct_of_flop_ratio")
             out.append((net, "batch 1, fastest variant", str(best["variant"]), f"{pct:.0f}%",
                         f">= {TARGET_BATCH1:.0f}%", "met" if pct >= TARGET_BATCH1 else "missed"))
-        large = [r for r in routes if r["network"] == net and int(r["batch"]) >= LARGE_BATCH]  # type: ignore[call-overload]
+        large = [r for r in routes if r["network"] == net and _int(r, "batch") >= LARGE_BATCH]
         for variant in dict.fromkeys(r["variant"] for r in large):
             sel = [r for r in large if r["variant"] == variant]
-            worst = min(sel, key=lambda r: float(r["pct_of_flop_ratio"]))  # type: ignore[arg-type]
-            pct = float(worst["pct_of_flop_ratio"])  # type: ignore[arg-type]
+            worst = min(sel, key=lambda r: _float(r, "pct_of_flop_ratio"))
+            pct = _float(worst, "pct_of_flop_ratio")
             out.append((net, f"every batch >= {LARGE_BATCH} (worst: {worst['batch']})", str(variant), f"{pct:.0f}%",
                         f">= {TARGET_LARGE:.0f}%", "met" if pct >= TARGET_LARGE else "missed"))
     return ("\n## Targets\n\nEach of MMEN's routes against its FLOP ratio: the speed-up over the baseline (same "
@@ -118,11 +135,11 @@ def batch_figure(rows: list[dict[str, object]], path: Path) -> Path | None:
     for ax, (net, route) in zip(axes, panels, strict=True):
         sel = [r for r in rows if r["network"] == net and r["route"] == route]
         for variant in dict.fromkeys(r["variant"] for r in sel):
-            pts = sorted((int(r["batch"]), float(r["speedup_vs_baseline"]))  # type: ignore[call-overload, arg-type]
+            pts = sorted((_int(r, "batch"), _float(r, "speedup_vs_baseline"))
                          for r in sel if r["variant"] == variant)
             ax.plot(*zip(*pts, strict=True), marker="o", ms=3, label=str(variant))
         if sel:
-            ratio = statistics.median(float(r["flop_ratio_vs_baseline"]) for r in sel)  # type: ignore[arg-type]
+            ratio = statistics.median(_float(r, "flop_ratio_vs_baseline") for r in sel)
             ax.axhline(ratio, color="k", ls="--", lw=1, label="FLOP ratio")
             ax.axhline(0.8 * ratio, color="k", ls=":", lw=1, label="80% of it")
         ax.set_xscale("log", base=2)
@@ -146,7 +163,7 @@ def best_of_variants(rows: list[dict[str, object]]) -> str:
     best: dict[tuple[object, object, object], dict[str, object]] = {}
     for r in rows:
         key = (r["network"], r["route"], r["batch"])
-        if key not in best or float(r["median_ms"]) < float(best[key]["median_ms"]):  # type: ignore[arg-type]
+        if key not in best or _float(r, "median_ms") < _float(best[key], "median_ms"):
             best[key] = r
     if len({r["variant"] for r in rows}) < 2:
         return ""
@@ -155,9 +172,9 @@ def best_of_variants(rows: list[dict[str, object]]) -> str:
         base = best.get(("baseline", "-", b))
         if base is None:
             continue
-        speedup = float(base["median_ms"]) / float(r["median_ms"])  # type: ignore[arg-type]
-        ratio = float(r["flop_ratio_vs_baseline"])  # type: ignore[arg-type]
-        out.append((net, route, b, r["variant"], f"{float(r['median_ms']):.3f}", f"{speedup:.2f}x", f"{ratio:.2f}x",
+        speedup = _float(base, "median_ms") / _float(r, "median_ms")
+        ratio = _float(r, "flop_ratio_vs_baseline")
+        out.append((net, route, b, r["variant"], f"{_float(r, 'median_ms'):.3f}", f"{speedup:.2f}x", f"{ratio:.2f}x",
                     f"{100 * speedup / ratio:.0f}%"))
     return ("\n## Each network at its fastest variant\n\nThe fastest variant of every row (the sections above), "
             "against the fastest baseline at the same batch (the ablation variants are timed at batch 1 only)."
@@ -180,7 +197,7 @@ def log_bench(rows: list[dict[str, object]], stages: dict[str, str], params: dic
         for r in sel:
             for k in ("median_ms", "throughput_sps", "speedup_vs_baseline", "flop_ratio_vs_baseline",
                       "pct_of_flop_ratio", "iqr_ms"):
-                metrics[f"{k}_b{r['batch']}"] = float(r[k])  # type: ignore[arg-type]
+                metrics[f"{k}_b{r['batch']}"] = _float(r, k)
         name = f"bench-{network}" + (f"-{route}" if network == "mmen" else "") + f"-{variant}"
         spec = "mmen" if network.startswith("mmen") else network
         onnx = tuple(p for p in exported if p.name.split(".")[0] in (spec, f"{spec}-trained")) \
@@ -202,7 +219,7 @@ def log_training(rows: list[dict[str, object]], params: dict[str, object], artif
         key = f"{r['stage']}_{'bf16' if 'bf16' in str(r['precision']) else 'fp32'}_{r['source']}"
         for k in ("samples_per_s", "data_path_overhead_pct", "train_gflops", "matmul_peak_gflops"):
             if k in r and not (k == "data_path_overhead_pct" and r["source"] == "memory"):
-                metrics[f"{key}_{k}"] = float(r[k])  # type: ignore[arg-type]
+                metrics[f"{key}_{k}"] = _float(r, k)
     return tracking.log_finished_run(tracking.BENCH_EXPERIMENT, "bench-training",
                                      tracking.run_tags("bench", "end_to_end", "baseline"), params=params,
                                      metrics=metrics, artifacts=artifacts, uri=uri)
@@ -213,9 +230,9 @@ def parts_markdown(timings: list[Timing], rows: list[dict[str, object]]) -> str:
     ms = {(c.network, c.variant): 1e3 * statistics.median(c.times) for c in timings}
     # The whole routes at batch 1, from the result rows: latency per (row, variant), MFLOPs and FLOP ratio per row.
     b1 = [r for r in rows if r["batch"] == 1]
-    ms |= {(str(r["network"]), str(r["variant"])): float(r["median_ms"]) for r in b1}  # type: ignore[arg-type]
-    mflops = {c.network: c.mflops for c in timings} | {str(r["network"]): float(r["mflops"]) for r in b1}  # type: ignore[arg-type]
-    ratio = {str(r["network"]): float(r["flop_ratio_vs_baseline"]) for r in b1}  # type: ignore[arg-type]
+    ms |= {(str(r["network"]), str(r["variant"])): _float(r, "median_ms") for r in b1}
+    mflops = {c.network: c.mflops for c in timings} | {str(r["network"]): _float(r, "mflops") for r in b1}
+    ratio = {str(r["network"]): _float(r, "flop_ratio_vs_baseline") for r in b1}
 
     def cell(x: float | None, digits: int = 3) -> str:
         return "" if x is None or math.isnan(x) else f"{x:.{digits}f}"

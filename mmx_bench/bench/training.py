@@ -83,7 +83,8 @@ class StepThroughput(L.Callback):
 
 def train_rate(case: TrainCase, data: Path, batch: int, steps: int, skip: int, num_workers: int) -> float:
     """Training samples/s of ``case.stage`` (random weights; its frozen parts frozen) for ``steps`` batches."""
-    from mmx_bench.data.module import DriveDataModule, batch_loader
+    from mmx_bench.data.batches import batch_loader
+    from mmx_bench.data.module import DriveDataModule
     from mmx_bench.train.checkpoints import build_net
     from mmx_bench.train.modules import StageModule
     from mmx_bench.train.runtime import quiet_lightning, resolve_precision

@@ -255,7 +255,10 @@ def optimize_for_inference(net: nn.Module, opts: InferenceOptions | None = None)
                     setattr(mod, attr, GroupedCameras(list(getattr(mod, attr)), opts))
     _replace_extractors(out, opts)
     if opts.compile:
-        out.forward_aux = Compiled(out.forward_aux, cpp_wrapper=opts.cpp_wrapper)  # type: ignore[method-assign]
+        # An instance attribute shadowing the class's method (forward calls self.forward_aux). nn.Module's
+        # __getattr__ / __setattr__ type its attributes as Tensor | Module, which a callable is not: hence Any.
+        compiled: Any = out
+        compiled.forward_aux = Compiled(compiled.forward_aux, cpp_wrapper=opts.cpp_wrapper)
     return out
 
 

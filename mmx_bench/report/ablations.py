@@ -30,7 +30,7 @@ import pandas as pd
 from mmx_bench import evaluate
 from mmx_bench.io import markdown_table, write_all
 from mmx_bench.report.figures import N_FRAMES, SENSOR_COLORS, predictions, save_figure
-from mmx_bench.report.tables import IncompleteTable, RunIndex, Stat, csv_text, provenance, stat
+from mmx_bench.report.tables import IncompleteTable, RunIndex, Stat, _banner, csv_text, provenance, stat
 from mmx_bench.sensors import FAILURE_CASES, SENSOR_NAMES, WINDOW_NAMES
 
 S11_VARIANTS = {"s11": "both losses", "s11_nosparsity": "no sparsity loss", "s11_noentropy": "no neg.-entropy loss",
@@ -98,81 +98,85 @@ def _f(s: Stat, digits: int = 3) -> str:
 
 
 def ablation_tables(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str) -> list[Path]:
+    """Write ``ablations.{csv,md}``: the step-1.1, step-2.1 and MMEN sections, then the claims they test."""
     missing = [n for n in needed() if not idx.seeds(n)]
-    rows: list[list[object]] = []
-
-    def record(part: str, network: str, case: int, c: Cell) -> None:
-        for metric in sorted(c.per_seed):
-            s = c.get(metric)
-            rows.append([part, network, case, metric, s.mean, s.std, s.n])
-
-    # Step 1.1 on clean inputs.
-    s11_cells = {n: cell(idx, n, 0) for n in S11_VARIANTS}
-    md = ["# Ablations of section IV-D (`make table-ablations`)\n\n", provenance(idx, profile_tag, fingerprint)]
-    if missing:
-        md.append(f"\n**Incomplete:** no finished run for {', '.join(missing)}.\n")
-    md.append("\n## Step 1.1: the LiDAR window gate with and without its losses (clean test inputs)\n\n"
-              "Mean max gate: 1 = one-hot, 0.2 = uniform. Entropy in nats (0 .. 1.61). Usage: share of test "
-              f"frames on which that window has the largest gate value; used = windows with >= {USED:.0%}.\n\n")
-    s11_rows = []
-    for n, label in S11_VARIANTS.items():
-        c = s11_cells[n]
-        record("s11", n, 0, c)
-        alpha, beta = _param(idx, n, "cfg.alpha"), _param(idx, n, "cfg.beta")
-        s11_rows.append((n, label, alpha, beta, _f(c.get("test_mse")), _f(c.get("gate_max")),
-                         _f(c.get("gate_entropy")), *(_pct(c.get(f"usage_{w}")) for w in WINDOW_NAMES),
-                         _f(c.get("experts_used"), 1)))
-    md.append(markdown_table(("stage", "losses", "alpha", "beta", "test MSE", "mean max gate", "entropy",
-                              *WINDOW_NAMES, "used"), s11_rows, "llrrrrr" + "r" * len(WINDOW_NAMES) + "r"))
-
-    # Step 2.1, each case's network with and without the sparsity loss.
-    md.append("\n## Step 2.1: the sensor gate with and without the sparsity loss (Fig. 8b), and concatenating "
-              "instead of summing, each on its own case\n\n"
-              "Mean max gate: 1 = one-hot, 0.25 = uniform; entropy 0 .. 1.39 nats.\n\n")
-    s21_rows, s21_cells = [], {}
-    for c_id, (reg, noreg), concat in zip(FAILURE_CASES, S21_PAIRS, S21_CONCAT, strict=True):
-        for n in (reg, noreg, concat):
-            c = s21_cells[n] = cell(idx, n, c_id)
-            record("s21", n, c_id, c)
-            s21_rows.append((f"({c_id})", n, _f(c.get("test_mse")), _f(c.get("gate_max")), _f(c.get("gate_entropy")),
-                             *(_pct(c.get(f"usage_{s}")) for s in SENSOR_NAMES)))
-    md.append(markdown_table(("case", "stage", "test MSE", "mean max gate", "entropy", *SENSOR_NAMES), s21_rows,
-                             "llrrrrrrr"))
-
-    # MMEN in steps against end to end; the regular main gate's accuracy is the s22 run's.
-    md.append("\n## MMEN trained in steps or end to end (Fig. 8a)\n\n"
-              "Gate accuracy as in Table I: share of test frames on which the main gate picks the sensor that "
-              "case's step-2.1 network weights most. Routed: share of frames sent to each sensor's expert.\n\n")
-    mmen_rows = []
-    for c_id in FAILURE_CASES:
-        for n, label in MMEN_VARIANTS.items():
-            acc_src = "main_gate" if n == "mmen" else n
-            c = cell(idx, n, c_id)
-            c.per_seed["gate_acc"] = {s: idx.runs[(acc_src, s)].data.metrics[f"gate_acc_case{c_id}"]
-                                      for s in idx.seeds(acc_src)}
-            acc = c.get("gate_acc")
-            record("mmen", n, c_id, c)
-            mmen_rows.append((f"({c_id})", n, label, _f(c.get("test_mse")), _f(acc, 1), _f(c.get("gate_max")),
-                              *(_pct(c.get(f"usage_{s}")) for s in SENSOR_NAMES)))
-    for n in MMEN_VARIANTS:
-        s = stat(idx.values(n, "test_mse_avg"))
-        rows.append(["mmen", n, "avg", "test_mse", s.mean, s.std, s.n])
-        mmen_rows.append(("Avg.", n, MMEN_VARIANTS[n], _f(s), "", "", "", "", "", ""))
-    md.append(markdown_table(("case", "stage", "training", "test MSE", "gate acc. (%)", "mean max gate",
-                              *(f"routed {s}" for s in SENSOR_NAMES)), mmen_rows, "lllrrrrrrr"))
-
+    rows: list[list[object]] = []  # ablations.csv, filled by each section in the order of ablations.md
+    s11_md, s11_cells = _s11_section(idx, rows)
+    s21_md, s21_cells = _s21_section(idx, rows)
+    md = ["# Ablations of section IV-D (`make table-ablations`)\n\n", provenance(idx, profile_tag, fingerprint),
+          _banner(missing), s11_md, s21_md, _mmen_section(idx, rows)]
     md.append("\n## The paper's claims, checked on these runs\n\n" + claims(idx, s11_cells, s21_cells)
               + "\nWith several seeds a claim holds when the 95% interval of its paired difference excludes 0 on the "
                 "claimed side; with one seed only the direction is reported (`SEEDS=\"0 1 2\"` for intervals).\n")
     paths = [out / "ablations.csv", out / "ablations.md"]
-    texts: dict[int, str] = {}
-    texts[0] = csv_text(["part", "stage", "case", "metric", "mean", "std", "n_seeds"], rows)
-    texts[1] = "".join(md)
-    write_all({paths[k]: t for k, t in texts.items()})  # all or none
+    write_all({paths[0]: csv_text(["part", "stage", "case", "metric", "mean", "std", "n_seeds"], rows),
+               paths[1]: "".join(md)})  # all or none
     if missing:
         raise IncompleteTable(f"no finished run for {', '.join(missing)} (written as 'missing' in "
                               f"{', '.join(map(str, paths))})")
     return paths
+
+
+def _record(rows: list[list[object]], part: str, network: str, case: int, c: Cell) -> None:
+    """Append one ablations.csv row per metric of ``c``, by metric name."""
+    for metric in sorted(c.per_seed):
+        s = c.get(metric)
+        rows.append([part, network, case, metric, s.mean, s.std, s.n])
+
+
+def _s11_section(idx: RunIndex, rows: list[list[object]]) -> tuple[str, dict[str, Cell]]:
+    """Step 1.1 with and without its gate losses on clean inputs: the Markdown section and its cells."""
+    md_rows, cells = [], {}
+    for n, label in S11_VARIANTS.items():
+        c = cells[n] = cell(idx, n, 0)
+        _record(rows, "s11", n, 0, c)
+        md_rows.append((n, label, _param(idx, n, "cfg.alpha"), _param(idx, n, "cfg.beta"), _f(c.get("test_mse")),
+                        _f(c.get("gate_max")), _f(c.get("gate_entropy")),
+                        *(_pct(c.get(f"usage_{w}")) for w in WINDOW_NAMES), _f(c.get("experts_used"), 1)))
+    return ("\n## Step 1.1: the LiDAR window gate with and without its losses (clean test inputs)\n\n"
+            "Mean max gate: 1 = one-hot, 0.2 = uniform. Entropy in nats (0 .. 1.61). Usage: share of test "
+            f"frames on which that window has the largest gate value; used = windows with >= {USED:.0%}.\n\n"
+            + markdown_table(("stage", "losses", "alpha", "beta", "test MSE", "mean max gate", "entropy",
+                              *WINDOW_NAMES, "used"), md_rows, "llrrrrr" + "r" * len(WINDOW_NAMES) + "r")), cells
+
+
+def _s21_section(idx: RunIndex, rows: list[list[object]]) -> tuple[str, dict[str, Cell]]:
+    """Each case's step-2.1 network with and without the sparsity loss, and concatenating: section and cells."""
+    md_rows, cells = [], {}
+    for c_id, (reg, noreg), concat in zip(FAILURE_CASES, S21_PAIRS, S21_CONCAT, strict=True):
+        for n in (reg, noreg, concat):
+            c = cells[n] = cell(idx, n, c_id)
+            _record(rows, "s21", n, c_id, c)
+            md_rows.append((f"({c_id})", n, _f(c.get("test_mse")), _f(c.get("gate_max")), _f(c.get("gate_entropy")),
+                            *(_pct(c.get(f"usage_{s}")) for s in SENSOR_NAMES)))
+    return ("\n## Step 2.1: the sensor gate with and without the sparsity loss (Fig. 8b), and concatenating "
+            "instead of summing, each on its own case\n\n"
+            "Mean max gate: 1 = one-hot, 0.25 = uniform; entropy 0 .. 1.39 nats.\n\n"
+            + markdown_table(("case", "stage", "test MSE", "mean max gate", "entropy", *SENSOR_NAMES), md_rows,
+                             "llrrrrrrr")), cells
+
+
+def _mmen_section(idx: RunIndex, rows: list[list[object]]) -> str:
+    """MMEN trained in steps against end to end, per case and on average: the Markdown section."""
+    md_rows = []
+    for c_id in FAILURE_CASES:
+        for n, label in MMEN_VARIANTS.items():
+            acc_src = "main_gate" if n == "mmen" else n  # the regular MMEN's main gate is s22's, scored there
+            c = cell(idx, n, c_id)
+            c.per_seed["gate_acc"] = {s: idx.runs[(acc_src, s)].data.metrics[f"gate_acc_case{c_id}"]
+                                      for s in idx.seeds(acc_src)}
+            _record(rows, "mmen", n, c_id, c)
+            md_rows.append((f"({c_id})", n, label, _f(c.get("test_mse")), _f(c.get("gate_acc"), 1),
+                            _f(c.get("gate_max")), *(_pct(c.get(f"usage_{s}")) for s in SENSOR_NAMES)))
+    for n, label in MMEN_VARIANTS.items():  # the runs' own average over the cases; no gate columns
+        s = stat(idx.values(n, "test_mse_avg"))
+        rows.append(["mmen", n, "avg", "test_mse", s.mean, s.std, s.n])
+        md_rows.append(("Avg.", n, label, _f(s), "", "", "", "", "", ""))
+    return ("\n## MMEN trained in steps or end to end (Fig. 8a)\n\n"
+            "Gate accuracy as in Table I: share of test frames on which the main gate picks the sensor that "
+            "case's step-2.1 network weights most. Routed: share of frames sent to each sensor's expert.\n\n"
+            + markdown_table(("case", "stage", "training", "test MSE", "gate acc. (%)", "mean max gate",
+                              *(f"routed {s}" for s in SENSOR_NAMES)), md_rows, "lllrrrrrrr"))
 
 
 def _param(idx: RunIndex, network: str, name: str) -> str:

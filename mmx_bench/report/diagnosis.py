@@ -10,52 +10,76 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from mmx_bench.data.bins import STEER_BINS
 from mmx_bench.io import markdown_table, write_all
-from mmx_bench.report.tables import IncompleteTable, RunIndex, csv_text, provenance, stat
+from mmx_bench.report.tables import IncompleteTable, RunIndex, _banner, csv_text, provenance, stat
 from mmx_bench.sensors import FAILURE_CASES, SENSOR_NAMES, WINDOW_NAMES, WINDOW_R
 
 NEEDED = ("windows", "lidar_only", "lidar_gating", "lidar_gate", "teacher_crop", "mmen_routes")
 
 
-def diagnosis_table(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str) -> list[Path]:
-    rows: list[list[object]] = []
+@dataclass
+class _Cells:
+    """Formats one metric's cell for diagnosis.md and records its row of diagnosis.csv, in the order asked."""
 
-    def cell(network: str, metric: str, part: str, case: object = "-", digits: int = 4) -> str:
-        s = stat(idx.values(network, metric))
-        rows.append([part, network, case, metric, s.mean, s.std, s.lo, s.hi, s.n])
+    idx: RunIndex
+    rows: list[list[object]] = field(default_factory=list)
+
+    def __call__(self, network: str, metric: str, part: str, case: object = "-", digits: int = 4) -> str:
+        s = stat(self.idx.values(network, metric))
+        self.rows.append([part, network, case, metric, s.mean, s.std, s.lo, s.hi, s.n])
         return s.cell(digits)
 
-    missing = [n for n in NEEDED if not idx.seeds(n)]
-    md = ["# Diagnosis (`make diagnose`)\n\n", provenance(idx, profile_tag, fingerprint)]
-    if missing:
-        md.append(f"\n**Incomplete:** no finished run for {', '.join(missing)}.\n")
-    md.append("\nTest MSE, mean ± std over seeds (95% intervals in diagnosis.csv).\n")
 
-    md.append("\n## (a) Fixed 60-degree LiDAR windows (LiDAR expert + head), clean test inputs\n\n")
+def diagnosis_table(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str) -> list[Path]:
+    """Write ``diagnosis.{csv,md}``: sections (a)-(e) of the module docstring, one csv row per cell shown."""
+    missing = [n for n in NEEDED if not idx.seeds(n)]
+    cell = _Cells(idx)
+    # the sections fill cell.rows as they are built, so diagnosis.csv follows diagnosis.md
+    md = ["# Diagnosis (`make diagnose`)\n\n", provenance(idx, profile_tag, fingerprint), _banner(missing),
+          "\nTest MSE, mean ± std over seeds (95% intervals in diagnosis.csv).\n",
+          _fixed_windows(cell), _choosing_the_window(cell), _distillation(cell), _forced_routes(cell),
+          _crop_on_disabled(cell)]
+    paths = [out / "diagnosis.csv", out / "diagnosis.md"]
+    write_all({paths[0]: csv_text(["part", "network", "case", "metric", "mean", "std", "ci95_low", "ci95_high",
+                                   "n_seeds"], cell.rows),
+               paths[1]: "".join(md)})  # all or none
+    if missing:
+        raise IncompleteTable(f"diagnosis: no finished run for {', '.join(missing)} (written to {paths[1]})")
+    return paths
+
+
+def _fixed_windows(cell: _Cells) -> str:
+    """(a) Each fixed LiDAR window against the full scan and the learned crop, overall and per steering bin."""
     t = [(f"window r = {r:+g} ({name})", cell("windows", f"test_mse_window_{name}", "a"))
          for r, name in zip(WINDOW_R, WINDOW_NAMES, strict=True)]
     t += [("best of the five", cell("windows", "test_mse_window_best", "a")),
           ("learned crop (s13, LiDAR with gating)", cell("lidar_gating", "test_mse_case0", "a")),
           ("full scan (lidar_only)", cell("lidar_only", "test_mse_case0", "a"))]
-    md.append(markdown_table(("LiDAR input", "test MSE"), t, "lr"))
-    md.append("\nPer steering bin (test MSE of each window on the frames of that bin):\n\n")
-    md.append(markdown_table(("window", *(b.label for b in STEER_BINS)),
+    return ("\n## (a) Fixed 60-degree LiDAR windows (LiDAR expert + head), clean test inputs\n\n"
+            + markdown_table(("LiDAR input", "test MSE"), t, "lr")
+            + "\nPer steering bin (test MSE of each window on the frames of that bin):\n\n"
+            + markdown_table(("window", *(b.label for b in STEER_BINS)),
                              [(name, *(cell("windows", f"test_mse_window_{name}_bin{k}", "a_bin", 0, 3)
                                        for k in range(len(STEER_BINS)))) for name in WINDOW_NAMES],
                              "l" + "r" * len(STEER_BINS)))
 
-    md.append("\n## (b) Choosing the window\n\n")
-    md.append(markdown_table(("rule", "test MSE"), [
+
+def _choosing_the_window(cell: _Cells) -> str:
+    """(b) The turn-side rule and the five windows' mean against the best fixed window."""
+    return "\n## (b) Choosing the window\n\n" + markdown_table(("rule", "test MSE"), [
         ("the crop toward the true turn side (rightmost if steer > 0.33, leftmost if < -0.33, else centre; reads "
          "the label)", cell("windows", "test_mse_window_rule", "b")),
         ("the mean of the five windows' predictions", cell("windows", "test_mse_window_mean5", "b")),
-        ("best fixed window", cell("windows", "test_mse_window_best", "b"))], "lr"))
+        ("best fixed window", cell("windows", "test_mse_window_best", "b"))], "lr")
 
-    md.append("\n## (c) The LiDAR gate's distillation (step 1.2)\n\n")
-    md.append(markdown_table(("", "value"), [
+
+def _distillation(cell: _Cells) -> str:
+    """(c) s13 cropping where the s11 teacher points, and s12's agreement with the teacher."""
+    return "\n## (c) The LiDAR gate's distillation (step 1.2)\n\n" + markdown_table(("", "value"), [
         ("s13 cropping at the s11 teacher's g_L: test MSE", cell("teacher_crop", "test_mse_teacher_crop", "c")),
         ("s13 cropping at its own G^L (the student): test MSE", cell("teacher_crop", "test_mse_student_crop", "c")),
         ("mean absolute difference of g_L, student vs teacher",
@@ -63,35 +87,29 @@ def diagnosis_table(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str
         ("overlap of the student's crop with the teacher's (1 = same columns)",
          cell("teacher_crop", "test_crop_overlap", "c", digits=3)),
         ("s12: the student's most likely window = the teacher's (% of test frames)",
-         cell("lidar_gate", "test_window_acc", "c", digits=1))], "lr"))
+         cell("lidar_gate", "test_window_acc", "c", digits=1))], "lr")
 
-    md.append("\n## (d) MMEN with the route forced to each sensor\n\n"
-              "Regret: the gate's test MSE minus the best fixed route's (>= 0 means a fixed sensor would have done at "
-              "least as well); per-frame oracle: the best of the four routes on each frame (reads the label).\n\n")
-    t = []
-    for c in FAILURE_CASES:
-        t.append((f"({c})", cell("mmen_routes", f"test_mse_case{c}", "d", c),
-                  *(cell("mmen_routes", f"test_mse_case{c}_route_{s}", "d", c) for s in SENSOR_NAMES),
-                  cell("mmen_routes", f"test_regret_case{c}", "d", c),
-                  cell("mmen_routes", f"test_mse_case{c}_oracle", "d", c)))
-    md.append(markdown_table(("case", "gate", *(f"forced {s}" for s in SENSOR_NAMES), "regret", "per-frame oracle"),
+
+def _forced_routes(cell: _Cells) -> str:
+    """(d) The trained MMEN with its route forced to each sensor, per case, with the gate's regret."""
+    t = [(f"({c})", cell("mmen_routes", f"test_mse_case{c}", "d", c),
+          *(cell("mmen_routes", f"test_mse_case{c}_route_{s}", "d", c) for s in SENSOR_NAMES),
+          cell("mmen_routes", f"test_regret_case{c}", "d", c),
+          cell("mmen_routes", f"test_mse_case{c}_oracle", "d", c)) for c in FAILURE_CASES]
+    return ("\n## (d) MMEN with the route forced to each sensor\n\n"
+            "Regret: the gate's test MSE minus the best fixed route's (>= 0 means a fixed sensor would have done at "
+            "least as well); per-frame oracle: the best of the four routes on each frame (reads the label).\n\n"
+            + markdown_table(("case", "gate", *(f"forced {s}" for s in SENSOR_NAMES), "regret", "per-frame oracle"),
                              t, "lrrrrrrr"))
 
-    md.append("\n## (e) The LiDAR crop on disabled columns (cases 3-5)\n\n")
+
+def _crop_on_disabled(cell: _Cells) -> str:
+    """(e) In cases 3-5, how much of the LiDAR crop falls on the disabled columns, and what it costs."""
     t = [(f"({c})", cell("mmen_routes", f"test_lidar_routed_case{c}", "e", c, 3),
           cell("mmen_routes", f"test_crop_disabled_share_case{c}", "e", c, 3),
           cell("mmen_routes", f"test_crop_hits_disabled_case{c}", "e", c, 3),
           cell("mmen_routes", f"test_mse_case{c}_crop_hits_disabled", "e", c),
           cell("mmen_routes", f"test_mse_case{c}_route_lidar", "e", c)) for c in (3, 4, 5)]
-    md.append(markdown_table(("case", "routed to LiDAR", "disabled share of its crop", "frames: LiDAR and crop on "
+    return ("\n## (e) The LiDAR crop on disabled columns (cases 3-5)\n\n"
+            + markdown_table(("case", "routed to LiDAR", "disabled share of its crop", "frames: LiDAR and crop on "
                               "disabled columns", "LiDAR MSE on those frames", "LiDAR MSE, all frames"), t, "lrrrrr"))
-
-    paths = [out / "diagnosis.csv", out / "diagnosis.md"]
-    texts: dict[int, str] = {}
-    texts[0] = (csv_text(["part", "network", "case", "metric", "mean", "std", "ci95_low", "ci95_high",
-                                          "n_seeds"], rows))
-    texts[1] = "".join(md)
-    write_all({paths[k]: t for k, t in texts.items()})  # all or none
-    if missing:
-        raise IncompleteTable(f"diagnosis: no finished run for {', '.join(missing)} (written to {paths[1]})")
-    return paths

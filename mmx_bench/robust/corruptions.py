@@ -84,8 +84,8 @@ class Source:
     @classmethod
     def of(cls, path: str | Path, split: str) -> Source:
         """The source of a dataset folder's split, reading earlier frames through :class:`DriveDataset`."""
+        from mmx_bench.data.batches import DriveDataset
         from mmx_bench.data.format import open_dataset
-        from mmx_bench.data.module import DriveDataset
 
         ds = open_dataset(path)
         s, data = ds.split(split), DriveDataset(path, split)

@@ -72,8 +72,8 @@ def sample_rows(n: int, test_samples: int | None) -> np.ndarray:
 
 def robustness_network(network: str, profile: str, seed: int, data: Path | None = None,
                        test_samples: int | None = None) -> Path:
+    from mmx_bench.data.batches import DriveDataset, batch_loader
     from mmx_bench.data.format import open_dataset
-    from mmx_bench.data.module import DriveDataset, batch_loader
     from mmx_bench.nets import network_spec
     from mmx_bench.train import checkpoints, runtime
 

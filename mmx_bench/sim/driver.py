@@ -137,6 +137,67 @@ def truck_speed(speed_map: float, u: float) -> float:
     return speed_map * (1.0 - 0.35 * abs(u))
 
 
+@dataclass
+class _Hand:
+    """The person on the game pad: a lagging command, a released stick with hysteresis, the end stops and
+    a little noise turn pure pursuit's demand into the recorded label."""
+
+    habits: SimConfig
+    noise: np.random.Generator
+    u: float = 0.0
+    released: bool = False
+
+    def label(self, demand: float) -> float:
+        self.u += (1.0 - math.exp(-DT / self.habits.lag_s)) * (demand - self.u)  # first-order response per step
+        if self.released and abs(demand) > 0.15:
+            self.released = False
+        elif not self.released and abs(demand) < 0.07 and abs(self.u) < 0.15:
+            self.released = True
+        if self.released:
+            self.u = 0.0
+            return 0.0
+        if abs(demand) > self.habits.saturate_above and abs(self.u) > 0.8 * self.habits.saturate_above:
+            return math.copysign(1.0, demand)  # pushed to the stop
+        return min(max(self.u + self.noise.normal(0.0, 0.02), -1.0), 1.0)
+
+
+@dataclass
+class _Swerves:
+    """Recovery data: now and then the truck executes the label plus a swerve while the label stays the
+    expert's correction. Drawn every step whether or not swerves are on, from the swerves' own stream."""
+
+    every_s: float
+    rng: np.random.Generator
+    size: float = 0.0
+    left_s: float = 0.0
+
+    def extra(self, offset_m: float, width_m: float) -> float:
+        """The swerve added to this step's executed command."""
+        draw = self.rng.uniform()
+        if self.left_s <= 0 and self.every_s > 0 and draw < DT / self.every_s:
+            self.size = self.rng.choice([-1.0, 1.0]) * self.rng.uniform(0.4, 0.9)
+            self.left_s = self.rng.uniform(0.6, 1.4)
+        if abs(offset_m) > 0.3 * width_m:
+            self.left_s = 0.0  # never swerve into the wall
+        out = self.size if self.left_s > 0 else 0.0
+        self.left_s -= DT
+        return out
+
+
+def _episode_start(w: World, route: Route, starts: np.random.Generator) -> tuple[int, float, float, float,
+                                                                               float, float] | None:
+    """A new episode somewhere on the route, off-centre and mis-aligned: (path index, rear axle x, y, yaw,
+    rig x, y), or None where the start pose is not free."""
+    k = int(starts.integers(0, max(route.n - int(8.0 / PATH_DS), 1)))
+    lat = starts.uniform(-0.3, 0.3) * (route.widths[k] - 0.6)
+    yaw = float(route.head[k] + starts.normal(0.0, np.radians(12.0)))
+    (px, py), h = route.ref_xy[k], route.head[k]
+    rx, ry = px - math.sin(h) * lat, py + math.cos(h) * lat  # the rig
+    if not w.free_at(rx, ry, 0.2):
+        return None
+    return k, rx - RIG_AHEAD * math.cos(yaw), ry - RIG_AHEAD * math.sin(yaw), yaw, rx, ry
+
+
 def drive(w: World, n_frames: int, rng: np.random.Generator, habits: SimConfig | None = None) -> Drive:
     """Record ``n_frames`` frames: episodes along the route, restarted when they end.
 
@@ -148,61 +209,31 @@ def drive(w: World, n_frames: int, rng: np.random.Generator, habits: SimConfig |
     recordings that differ in one habit (say the swerve rate) start their episodes at the same poses.
     """
     route = Route(w)
-    n_path, ref_xy, head, widths = route.n, route.ref_xy, route.head, route.widths
     habits = habits or SimConfig()
-    lag = 1.0 - math.exp(-DT / habits.lag_s)  # first-order response per step
     speed_map = draw_pace(rng)  # first: closed-loop driving draws the same pace from a fresh stream
-    starts, hand, swerves = rng.spawn(3)
+    starts, hand_noise, swerve_rng = rng.spawn(3)
     poses, labels, times, demands = [], [], [], []
     t_clock = 0.0
     while len(labels) < n_frames:
-        # a new episode: somewhere on the route, off-centre and mis-aligned
-        k = int(starts.integers(0, max(n_path - int(8.0 / PATH_DS), 1)))
-        width = widths[k]
-        lat = starts.uniform(-0.3, 0.3) * (width - 0.6)
-        yaw = float(head[k] + starts.normal(0.0, np.radians(12.0)))
-        rx, ry = ref_xy[k][0] - math.sin(head[k]) * lat, ref_xy[k][1] + math.cos(head[k]) * lat  # the rig
-        bx, by = rx - RIG_AHEAD * math.cos(yaw), ry - RIG_AHEAD * math.sin(yaw)  # the rear axle
-        if not w.free_at(rx, ry, 0.2):
+        start = _episode_start(w, route, starts)
+        if start is None:
             continue
-        u, released, perturb, perturb_left = 0.0, False, 0.0, 0.0
-        idx = k
+        idx, bx, by, yaw, rx, ry = start
+        hand, swerves = _Hand(habits, hand_noise), _Swerves(habits.swerve_every_s, swerve_rng)
         while len(labels) < n_frames:
-            # --- the expert: pure pursuit on the reference path -----------------------
             idx = route.nearest(idx, bx, by)
-            if idx >= n_path - int(1.5 / PATH_DS):
+            if idx >= route.n - int(1.5 / PATH_DS):
                 break  # the end of the route
-            speed = truck_speed(speed_map, u)
+            speed = truck_speed(speed_map, hand.u)
             demand = route.pursuit(idx, bx, by, yaw, rx, ry, speed, habits)
-            # --- the human: lag, noise, released stick, end stops -----------------------
-            u += lag * (demand - u)
-            if released and abs(demand) > 0.15:
-                released = False
-            elif not released and abs(demand) < 0.07 and abs(u) < 0.15:
-                released = True
-            if released:
-                label = 0.0
-                u = 0.0
-            elif abs(demand) > habits.saturate_above and abs(u) > 0.8 * habits.saturate_above:
-                label = math.copysign(1.0, demand)  # pushed to the stop
-            else:
-                label = min(max(u + hand.normal(0.0, 0.02), -1.0), 1.0)
+            label = hand.label(demand)
             poses.append((rx, ry, yaw))
             labels.append(label)
             times.append(t_clock)
             demands.append(demand)
             t_clock += DT
-            # --- perturbations (recovery data): the truck swerves, the label corrects ----
-            # drawn whether or not swerves are on, from the swerves' own stream
-            swerve = swerves.uniform()
-            if perturb_left <= 0 and habits.swerve_every_s > 0 and swerve < DT / habits.swerve_every_s:
-                perturb = swerves.choice([-1.0, 1.0]) * swerves.uniform(0.4, 0.9)
-                perturb_left = swerves.uniform(0.6, 1.4)
-            if abs(route.offset(idx, rx, ry)) > 0.3 * widths[idx]:
-                perturb_left = 0.0  # never swerve into the wall
             # the truck's steering trim pulls it to one side; the person corrects only what the drift causes
-            executed = label + habits.steer_trim + (perturb if perturb_left > 0 else 0.0)
-            perturb_left -= DT
+            executed = label + habits.steer_trim + swerves.extra(route.offset(idx, rx, ry), route.widths[idx])
             bx, by, yaw = truck_step(bx, by, yaw, executed, speed)
             rx, ry = rig(bx, by, yaw)
             if not w.free_at(rx, ry, 0.12):

@@ -10,7 +10,7 @@ import json
 import torch
 
 from mmx_bench.config import StageConfig
-from mmx_bench.data.module import batch_loader
+from mmx_bench.data.batches import batch_loader
 from mmx_bench.io import atomic_write_bytes
 from mmx_bench.sensors import FAILURE_CASES, apply_failure
 from mmx_bench.train.checkpoints import StagePaths, load_stage_net

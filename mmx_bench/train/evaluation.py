@@ -3,6 +3,7 @@ artifact and the FLOP counts of the trained network."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -26,49 +27,72 @@ def evaluate_stage(
     fn = network_outputs(net, rt)
     metrics: dict[str, float] = {}
     tables = []
-    spec = network_spec(cfg.network)
-    if spec.gate:  # G^L is tested where it learned (case 0); G^M on the failures it routes around
-        eval_cases = list(FAILURE_CASES) if spec.multimodal else [0]
-    elif spec.stage == "s21":
-        # A stage-2.1 network only ever saw its own case: elsewhere (say LiDAR on, for the one
-        # trained with LiDAR off) its BatchNorm statistics make the outputs meaningless.
-        eval_cases = list(cfg.cases)
-    else:
-        eval_cases = [0, *FAILURE_CASES] if spec.multimodal else [0]
+    cases = eval_cases(cfg)
     loader = dm.test_dataloader()
-    for case in eval_cases:
+
+    def teacher(name: str, case: int) -> dict[str, np.ndarray]:
+        return evaluate.predict(teachers[name], loader, case, fingerprint, "test", rt.device)
+
+    for case in cases:
         pred = evaluate.predict(fn, loader, case, fingerprint, "test", rt.device)
         if "pred" in pred:
             metrics[f"test_mse_case{case}"] = evaluate.mse(pred)
-        if "nonfinite" in pred and case == eval_cases[0]:  # read as "no return" (docs/design.md section 8c)
+        if "nonfinite" in pred and case == cases[0]:  # read as "no return" (docs/design.md section 8c)
             metrics["test_nonfinite_values"] = float(pred["nonfinite"].sum())
-        if scored_by_s21(cfg) and case in FAILURE_CASES:
-            t = evaluate.predict(teachers[f"s21_case{case}"], loader, case, fingerprint, "test", rt.device)
-            pred.setdefault("route", pred["gate_logits"].argmax(1))
-            pred["teacher_route"] = t["gate_logits"].argmax(1)
-            metrics[f"gate_acc_case{case}"] = float(100 * np.mean(pred["route"] == pred["teacher_route"]))
-        if cfg.objective == "distill_lidar_gate":
-            t = evaluate.predict(teachers[cfg.needs[0]], loader, 0, fingerprint, "test", rt.device)
-            t_gl = window_gate_value(torch.from_numpy(t["gate_logits"])).numpy()
-            pred["teacher_g_l"] = t_gl
-            metrics["test_gl_mse"] = float(np.mean((pred["g_l"] - t_gl) ** 2))
-            metrics["test_window_acc"] = float(100 * np.mean(pred["gate_logits"].argmax(1) == t["gate"].argmax(1)))
-        if "route" in pred and case != 0:
-            for name, frac in evaluate.selection_fractions(pred["route"]).items():
-                metrics[f"select_case{case}_{name}"] = frac
-        if "route2" in pred and case != 0:  # top-2: the share whose pair includes LiDAR (its FLOPs)
-            metrics[f"pair_case{case}_lidar"] = float(np.mean((pred["route"] == LIDAR) | (pred["route2"] == LIDAR)))
-        if "window_steer" in pred:
-            metrics |= evaluate.window_metrics(pred)
-        g = evaluate.gate_probabilities(pred)
-        if g is not None:  # the gate's confidence and expert usage (Fig. 8)
-            metrics |= {_per_case(k, case): v for k, v in evaluate.gate_stats(g).items()}
+        metrics |= _teacher_metrics(cfg, pred, case, teacher)
+        metrics |= _case_metrics(pred, case)
         tables.append(evaluate.flatten_for_csv(pred))
     if all(f"test_mse_case{c}" in metrics for c in FAILURE_CASES):
         metrics["test_mse_avg"] = float(np.mean([metrics[f"test_mse_case{c}"] for c in FAILURE_CASES]))
     pred_path = out_dir / "predictions_test.csv"
     atomic_write_text(pred_path, predictions_csv(tables))
     return metrics, [pred_path]
+
+
+def eval_cases(cfg: StageConfig) -> list[int]:
+    """The failure cases a stage's network is tested on."""
+    spec = network_spec(cfg.network)
+    if spec.gate:  # G^L is tested where it learned (case 0); G^M on the failures it routes around
+        return list(FAILURE_CASES) if spec.multimodal else [0]
+    if spec.stage == "s21":
+        # A stage-2.1 network only ever saw its own case: elsewhere (say LiDAR on, for the one
+        # trained with LiDAR off) its BatchNorm statistics make the outputs meaningless.
+        return list(cfg.cases)
+    return [0, *FAILURE_CASES] if spec.multimodal else [0]
+
+
+def _teacher_metrics(cfg: StageConfig, pred: dict[str, np.ndarray], case: int,
+                     teacher: Callable[[str, int], dict[str, np.ndarray]]) -> dict[str, float]:
+    """Agreement with the teachers: the main gate's accuracy against the step-2.1 gates (Table I), and
+    G^L's distillation of the step-1.1 gate. Adds the teachers' choices to ``pred`` (the artifact)."""
+    out = {}
+    if scored_by_s21(cfg) and case in FAILURE_CASES:
+        pred.setdefault("route", pred["gate_logits"].argmax(1))
+        pred["teacher_route"] = teacher(f"s21_case{case}", case)["gate_logits"].argmax(1)
+        out[f"gate_acc_case{case}"] = float(100 * np.mean(pred["route"] == pred["teacher_route"]))
+    if cfg.objective == "distill_lidar_gate":
+        t = teacher(cfg.needs[0], 0)
+        t_gl = window_gate_value(torch.from_numpy(t["gate_logits"])).numpy()
+        pred["teacher_g_l"] = t_gl
+        out["test_gl_mse"] = float(np.mean((pred["g_l"] - t_gl) ** 2))
+        out["test_window_acc"] = float(100 * np.mean(pred["gate_logits"].argmax(1) == t["gate"].argmax(1)))
+    return out
+
+
+def _case_metrics(pred: dict[str, np.ndarray], case: int) -> dict[str, float]:
+    """What the outputs say beyond the MSE: routes chosen, fixed-window errors, the gate's confidence."""
+    out = {}
+    if "route" in pred and case != 0:
+        for name, frac in evaluate.selection_fractions(pred["route"]).items():
+            out[f"select_case{case}_{name}"] = frac
+    if "route2" in pred and case != 0:  # top-2: the share whose pair includes LiDAR (its FLOPs)
+        out[f"pair_case{case}_lidar"] = float(np.mean((pred["route"] == LIDAR) | (pred["route2"] == LIDAR)))
+    if "window_steer" in pred:
+        out |= evaluate.window_metrics(pred)
+    g = evaluate.gate_probabilities(pred)
+    if g is not None:  # the gate's confidence and expert usage (Fig. 8)
+        out |= {_per_case(k, case): v for k, v in evaluate.gate_stats(g).items()}
+    return out
 
 
 def predictions_csv(tables: list[dict[str, np.ndarray]]) -> str:

@@ -22,6 +22,7 @@ from mmx_bench.config import StageConfig
 from mmx_bench.nets.gates import window_gate_value
 from mmx_bench.sensors import apply_failure, eval_camera_choice, keyed_uniform_int, train_draws
 from mmx_bench.train import losses
+from mmx_bench.train.runtime import channels_last_inputs
 
 # Teacher outputs of the main-gate distillation are cached per sample in 8 slots: case 1
 # with each of its 4 camera draws (none, left, center, right), then cases 2..5.
@@ -35,16 +36,6 @@ def teacher_slot(case: torch.Tensor, cam_choice: torch.Tensor) -> torch.Tensor:
 def slot_inputs() -> list[tuple[int, int]]:
     """(case, camera draw) of each slot, in slot order."""
     return [(1, c) for c in (-1, 0, 1, 2)] + [(c, -1) for c in (2, 3, 4, 5)]
-
-
-def channels_last_inputs(cams: torch.Tensor, lidar: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """The raw batch laid out so that every camera view and the LiDAR scan are NHWC in memory.
-
-    Same values, same shapes; convolutions then run in channels_last (with bf16, about
-    1.5x faster on this kind of CPU). ``cams[:, i]`` of the result is an NHWC view.
-    """
-    cams = cams.permute(0, 1, 3, 4, 2).contiguous().permute(0, 1, 4, 2, 3)
-    return cams, lidar.contiguous(memory_format=torch.channels_last)
 
 
 def freeze(net: nn.Module, prefixes: list[str]) -> list[nn.Module]:

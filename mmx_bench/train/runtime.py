@@ -12,7 +12,6 @@ import torch
 from torch import nn
 
 from mmx_bench.config import Profile, StageConfig
-from mmx_bench.train.modules import channels_last_inputs
 
 
 @dataclass(frozen=True)
@@ -36,6 +35,16 @@ class Runtime:
         device = "cuda" if t.accelerator in ("gpu", "cuda", "auto") and torch.cuda.is_available() else "cpu"
         return cls(device, resolve_precision(own_precision or t.precision, t.accelerator),
                    t.channels_last if own_layout is None else own_layout)
+
+
+def channels_last_inputs(cams: torch.Tensor, lidar: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The raw batch laid out so that every camera view and the LiDAR scan are NHWC in memory.
+
+    Same values, same shapes; convolutions then run in channels_last (with bf16, about
+    1.5x faster on this kind of CPU). ``cams[:, i]`` of the result is an NHWC view.
+    """
+    cams = cams.permute(0, 1, 3, 4, 2).contiguous().permute(0, 1, 4, 2, 3)
+    return cams, lidar.contiguous(memory_format=torch.channels_last)
 
 
 def network_outputs(net: nn.Module, rt: Runtime = Runtime()):

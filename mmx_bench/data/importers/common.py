@@ -17,9 +17,9 @@ from pathlib import Path
 import numpy as np
 
 from mmx_bench import sensors
+from mmx_bench.data.bins import STEER_BINS, bin_counts
 from mmx_bench.data.format import DatasetError, DatasetWriter, open_dataset
 from mmx_bench.data.importers.sync import RATE_HZ, SyncResult, synchronise
-from mmx_bench.data.bins import STEER_BINS, bin_counts
 
 CAMS = sensors.CAM_NAMES  # stream names of the three cameras, in dataset order
 STREAMS = (*CAMS, "lidar", "steer")
@@ -168,65 +168,11 @@ def import_recordings(recs: Sequence[Recording], out: str | Path, splits: SplitS
                       source: dict, rate_hz: float = RATE_HZ, tolerance_s: float = 0.06,
                       overwrite: bool = False, figures: bool = True) -> Report:
     """Synchronise, split and write ``recs`` as one dataset at ``out``; return the report."""
-    names = [r.name for r in recs]
-    if len(set(names)) != len(names):
-        raise ValueError(f"recordings {names}: two share a file name (split and map ids go by name)")
-    for n in (*splits.val, *splits.test):
-        if not _matches(Path(n).name, names):
-            raise ValueError(f"--val-bag/--test-bag {n}: not one of the inputs {names}")
-    synced: list[tuple[Recording, SyncResult, np.ndarray]] = []
-    for rec in recs:
-        try:
-            res = synchronise(rec.stamps, rate_hz, tolerance_s)
-        except ValueError as e:
-            raise InputError(f"{rec.name}: {e}") from None
-        span = (float(res.ticks[0]), float(res.ticks[-1])) if res.n_kept else (0.0, 1.0)
-        synced.append((rec, res, splits.assign(rec, res.ticks, span)))
-    sizes = {s: int(sum((a == s).sum() for _, _, a in synced)) for s in ("train", "val", "test")}
-    empty = [s for s, n in sizes.items() if n == 0]
-    if empty:
-        raise InputError(f"{out}: split(s) {empty} would be empty ({sizes}); name recordings with "
-                           f"--val-bag/--test-bag or adjust --time-split (or the sync --tolerance)")
-
-    per_rec = []
-    offsets = dict.fromkeys(sizes, 0)
-    with DatasetWriter(out, sizes, geometry, {"source": source}, overwrite=overwrite) as w:
-        arrays = {s: {f: w.array(s, f) for f in ("cams", "lidar", "steer", "map_id", "pose", "time")} for s in sizes}
-        for map_id, (rec, res, assign) in enumerate(synced):
-            # where each kept frame goes: (split, row)
-            rows = np.empty(res.n_kept, dtype=np.int64)
-            for s in sizes:
-                sel = np.flatnonzero(assign == s)
-                rows[sel] = offsets[s] + np.arange(len(sel))
-                a = arrays[s]
-                a["steer"][rows[sel]] = rec.steer[res.picks["steer"][sel]]
-                a["map_id"][rows[sel]] = map_id
-                a["pose"][rows[sel]] = 0.0  # unknown for a real recording
-                a["time"][rows[sel]] = res.ticks[sel]
-                offsets[s] += len(sel)
-            # message index -> kept frame, per stream (unique: see sync.py)
-            where = {st: dict(zip(res.picks[st].tolist(), range(res.n_kept), strict=True)) for st in (*CAMS, "lidar")}
-            seen = 0
-            for stream, idx, arr in rec.read({st: res.picks[st] for st in (*CAMS, "lidar")}):
-                k = where[stream][idx]
-                a = arrays[assign[k]]
-                if stream == "lidar":
-                    a["lidar"][rows[k]] = arr
-                else:
-                    a["cams"][rows[k], CAMS.index(stream)] = arr
-                seen += 1
-            if seen != 4 * res.n_kept:
-                raise InputError(f"{rec.name}: read {seen} of {4 * res.n_kept} sensor messages (file changed?)")
-            per_rec.append({"name": rec.name, "map_id": map_id, "ticks": res.n_ticks, "frames_kept": res.n_kept,
-                            "frames_dropped": res.n_dropped, "dropped_missing": dict(sorted(res.missing.items())),
-                            "splits": {s: int((assign == s).sum()) for s in sizes if (assign == s).any()},
-                            "steer_clipped": rec.steer_clipped, **rec.info})
-        for a in arrays.values():
-            for mm in a.values():
-                mm.flush()
-        del arrays, a
-        w.extra["source"] = {**source, "recordings": per_rec}  # counts known only now
-        path = w.finish()
+    # every check (names, sync, split sizes) runs before the long pass 2 in _write
+    _check_names([r.name for r in recs], splits)
+    synced = [_synchronise(rec, splits, rate_hz, tolerance_s) for rec in recs]
+    sizes = _split_sizes(synced, out)
+    path, per_rec = _write(synced, out, sizes, geometry, source, overwrite)
 
     ds = open_dataset(path)
     report = Report(path, per_rec, sizes, {s: bin_counts(np.asarray(ds.split(s).steer)).tolist() for s in sizes})
@@ -236,6 +182,107 @@ def import_recordings(recs: Sequence[Recording], out: str | Path, splits: SplitS
         fig = path / "figures"
         report.figures = [montage(ds, "test", fig / "montage_test.png"), histogram(ds, fig / "steering_histogram.png")]
     return report
+
+
+@dataclass
+class _Synced:
+    """One recording after synchronisation: which messages each kept frame uses, and its split."""
+    rec: Recording
+    res: SyncResult
+    assign: np.ndarray  # split name per kept frame
+
+
+def _check_names(names: list[str], splits: SplitSpec) -> None:
+    """Refuse two recordings with one file name, and a --val-bag/--test-bag that names no input."""
+    if len(set(names)) != len(names):
+        raise ValueError(f"recordings {names}: two share a file name (split and map ids go by name)")
+    for n in (*splits.val, *splits.test):
+        if not _matches(Path(n).name, names):
+            raise ValueError(f"--val-bag/--test-bag {n}: not one of the inputs {names}")
+
+
+def _synchronise(rec: Recording, splits: SplitSpec, rate_hz: float, tolerance_s: float) -> _Synced:
+    """Synchronise one recording to the tick grid and assign each kept frame a split."""
+    try:
+        res = synchronise(rec.stamps, rate_hz, tolerance_s)
+    except ValueError as e:
+        raise InputError(f"{rec.name}: {e}") from None
+    span = (float(res.ticks[0]), float(res.ticks[-1])) if res.n_kept else (0.0, 1.0)
+    return _Synced(rec, res, splits.assign(rec, res.ticks, span))
+
+
+def _split_sizes(synced: list[_Synced], out: str | Path) -> dict[str, int]:
+    """Frames per split over all recordings; refuse a split that would be empty."""
+    sizes = {s: int(sum((sy.assign == s).sum() for sy in synced)) for s in ("train", "val", "test")}
+    empty = [s for s, n in sizes.items() if n == 0]
+    if empty:
+        raise InputError(f"{out}: split(s) {empty} would be empty ({sizes}); name recordings with "
+                           f"--val-bag/--test-bag or adjust --time-split (or the sync --tolerance)")
+    return sizes
+
+
+def _write(synced: list[_Synced], out: str | Path, sizes: dict[str, int], geometry: dict, source: dict,
+           overwrite: bool) -> tuple[Path, list[dict]]:
+    """Write every recording into one dataset (atomically, see DatasetWriter); its path and per-recording facts."""
+    per_rec = []
+    offsets = dict.fromkeys(sizes, 0)
+    with DatasetWriter(out, sizes, geometry, {"source": source}, overwrite=overwrite) as w:
+        arrays = {s: {f: w.array(s, f) for f in ("cams", "lidar", "steer", "map_id", "pose", "time")} for s in sizes}
+        for map_id, sy in enumerate(synced):
+            rows = _write_labels(arrays, offsets, sy, map_id)
+            _write_sensors(arrays, sy, rows)
+            per_rec.append(_summary(sy, map_id, sizes))
+        for a in arrays.values():
+            for mm in a.values():
+                mm.flush()
+        del arrays, a  # drop the memory maps before finish() hashes and renames their folder
+        w.extra["source"] = {**source, "recordings": per_rec}  # counts known only now
+        path = w.finish()
+    return path, per_rec
+
+
+def _write_labels(arrays: dict[str, dict[str, np.ndarray]], offsets: dict[str, int], sy: _Synced,
+                  map_id: int) -> np.ndarray:
+    """Write one recording's steer, map id, pose and time; return each kept frame's row (advances ``offsets``)."""
+    rec, res = sy.rec, sy.res
+    # where each kept frame goes: (split, row)
+    rows = np.empty(res.n_kept, dtype=np.int64)
+    for s, a in arrays.items():
+        sel = np.flatnonzero(sy.assign == s)
+        rows[sel] = offsets[s] + np.arange(len(sel))
+        a["steer"][rows[sel]] = rec.steer[res.picks["steer"][sel]]
+        a["map_id"][rows[sel]] = map_id
+        a["pose"][rows[sel]] = 0.0  # unknown for a real recording
+        a["time"][rows[sel]] = res.ticks[sel]
+        offsets[s] += len(sel)
+    return rows
+
+
+def _write_sensors(arrays: dict[str, dict[str, np.ndarray]], sy: _Synced, rows: np.ndarray) -> None:
+    """Read (pass 2) and write one recording's kept camera and LiDAR messages into their rows."""
+    rec, res = sy.rec, sy.res
+    # message index -> kept frame, per stream (unique: see sync.py)
+    where = {st: dict(zip(res.picks[st].tolist(), range(res.n_kept), strict=True)) for st in (*CAMS, "lidar")}
+    seen = 0
+    for stream, idx, arr in rec.read({st: res.picks[st] for st in (*CAMS, "lidar")}):
+        k = where[stream][idx]
+        a = arrays[sy.assign[k]]
+        if stream == "lidar":
+            a["lidar"][rows[k]] = arr
+        else:
+            a["cams"][rows[k], CAMS.index(stream)] = arr
+        seen += 1
+    if seen != 4 * res.n_kept:
+        raise InputError(f"{rec.name}: read {seen} of {4 * res.n_kept} sensor messages (file changed?)")
+
+
+def _summary(sy: _Synced, map_id: int, sizes: dict[str, int]) -> dict:
+    """One recording's entry in the manifest and the report: what was kept, dropped and clipped."""
+    rec, res, assign = sy.rec, sy.res, sy.assign
+    return {"name": rec.name, "map_id": map_id, "ticks": res.n_ticks, "frames_kept": res.n_kept,
+            "frames_dropped": res.n_dropped, "dropped_missing": dict(sorted(res.missing.items())),
+            "splits": {s: int((assign == s).sum()) for s in sizes if (assign == s).any()},
+            "steer_clipped": rec.steer_clipped, **rec.info}
 
 
 def lidar_geometry(max_range_m: float, **extra: object) -> dict:

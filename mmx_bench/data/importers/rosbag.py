@@ -19,11 +19,18 @@ from collections.abc import Iterator, Sequence
 from contextlib import closing
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from mmx_bench.data.importers import depthmap
 from mmx_bench.data.importers.common import CAMS, InputError, Recording, SteerSpec, decode_compressed, resize_rgb
+
+if TYPE_CHECKING:
+    from rosbags.highlevel import AnyReader
+    from rosbags.interfaces import Connection
+
+    from mmx_bench.data.importers.common import Reader
 
 IMAGE = "sensor_msgs/msg/Image"
 COMPRESSED = "sensor_msgs/msg/CompressedImage"
@@ -166,7 +173,7 @@ def _stamp(msg: object, bag_ns: int, mode: str) -> float:
 
 
 # --- one bag -------------------------------------------------------------------------------
-def _open(path: Path):
+def _open(path: Path) -> AnyReader:
     from rosbags.highlevel import AnyReader
     from rosbags.typesys import Stores, get_typestore
 
@@ -185,53 +192,78 @@ def read_bag(path: str | Path, opt: BagOptions) -> Recording:
     """Index one bag (pass 1) and return its :class:`Recording`, whose ``read`` does pass 2."""
     path = Path(path)
     topics = opt.topics()
+    stream_of = {t: s for s, t in topics.items()}
     with closing(_open(path)) as reader:
         if reader.message_count == 0:
             raise InputError(f"{path}: empty bag (no messages)")
-        by_topic = {}
-        for stream, topic in topics.items():
-            conns = [c for c in reader.connections if c.topic == topic]
-            if not conns:
-                have = ", ".join(sorted(reader.topics))
-                raise InputError(f"{path}: topic {topic} ({stream}) not found (topics: {have})")
-            types = {c.msgtype for c in conns}
-            allowed = ({IMAGE, COMPRESSED} if stream in CAMS else {CLOUD} if stream == "lidar" else None)
-            if allowed is not None and not types <= allowed:
-                raise InputError(f"{path}: topic {topic} ({stream}) has type {', '.join(sorted(types))}, "
-                                 f"expected {' or '.join(sorted(allowed))}")
-            by_topic[topic] = conns
-        stream_of = {t: s for s, t in topics.items()}
-
-        steer_type = next(iter({c.msgtype for c in by_topic[opt.steer_topic]}))
-        default_field, unit_range = STEER_TYPES.get(steer_type, (None, False))
-        steer_field = opt.steer_field or default_field
-        where_s = f"{path}: topic {opt.steer_topic} ({steer_type})"
-        if steer_field is None:
-            raise InputError(f"{where_s}: pass --steer-field (e.g. axes[0] for a Joy message, or a dotted field path)")
-        if not unit_range and not opt.steer_range_given:
-            raise InputError(f"{where_s}: field {steer_field} is in physical units; pass --steer-range MIN MAX "
-                             f"(the values that mean full left / full right before the sign flip)")
-
-        stamps: dict[str, list[float]] = {s: [] for s in topics}
-        raw_steer: list[float] = []
-        ring_order, first_cloud = None, True
-        conns = [c for cs in by_topic.values() for c in cs]
-        for conn, ns, raw in reader.messages(connections=conns):
-            stream = stream_of[conn.topic]
-            msg = reader.deserialize(raw, conn.msgtype)
-            stamps[stream].append(_stamp(msg, ns, opt.stamps))
-            if stream == "steer":
-                raw_steer.append(field_value(msg, steer_field, where_s))
-            elif stream == "lidar" and first_cloud:
-                # check the fields now, not after a long pass; pick the ring order once per bag
-                cloud = cloud_arrays(msg, f"{path}: topic {conn.topic}", opt.intensity_field)
-                ring_order = _ring_order(cloud, opt.ring_order, f"{path}: topic {conn.topic}")
-                first_cloud = False
-        for stream, topic in topics.items():
-            if not stamps[stream]:
-                raise InputError(f"{path}: topic {topic} ({stream}) has no messages")
+        by_topic = _connections(reader, path, topics)
+        steer_type, steer_field, where_s = _steer_source(path, opt, by_topic[opt.steer_topic])
+        stamps, raw_steer, ring_order = _index(reader, path, opt, topics, stream_of, by_topic, steer_field, where_s)
     steer, clipped = opt.steer.normalise(np.array(raw_steer))
+    info = {"topics": dict(topics), "steer_type": steer_type, "steer_field": steer_field,
+            "ring_order": ring_order or "elevation", "messages": {s: len(v) for s, v in stamps.items()}}
+    return Recording(name=path.name, stamps={s: np.array(v) for s, v in stamps.items()}, steer=steer,
+                     read=_sensor_reader(path, opt, topics, stream_of, ring_order), info=info, steer_clipped=clipped)
 
+
+def _connections(reader: AnyReader, path: Path, topics: dict[str, str]) -> dict[str, list[Connection]]:
+    """Topic -> its connections; refuse a topic the bag lacks or one of the wrong message type."""
+    by_topic = {}
+    for stream, topic in topics.items():
+        conns = [c for c in reader.connections if c.topic == topic]
+        if not conns:
+            raise InputError(f"{path}: topic {topic} ({stream}) not found (topics: {', '.join(sorted(reader.topics))})")
+        types = {c.msgtype for c in conns}
+        allowed = ({IMAGE, COMPRESSED} if stream in CAMS else {CLOUD} if stream == "lidar" else None)
+        if allowed is not None and not types <= allowed:
+            raise InputError(f"{path}: topic {topic} ({stream}) has type {', '.join(sorted(types))}, "
+                             f"expected {' or '.join(sorted(allowed))}")
+        by_topic[topic] = conns
+    return by_topic
+
+
+def _steer_source(path: Path, opt: BagOptions, conns: list[Connection]) -> tuple[str, str, str]:
+    """The steering message type, field and error prefix; refuse a missing field, or raw units without --steer-range."""
+    steer_type = next(iter({c.msgtype for c in conns}))
+    default_field, unit_range = STEER_TYPES.get(steer_type, (None, False))
+    steer_field = opt.steer_field or default_field
+    where_s = f"{path}: topic {opt.steer_topic} ({steer_type})"
+    if steer_field is None:
+        raise InputError(f"{where_s}: pass --steer-field (e.g. axes[0] for a Joy message, or a dotted field path)")
+    if not unit_range and not opt.steer_range_given:
+        raise InputError(f"{where_s}: field {steer_field} is in physical units; pass --steer-range MIN MAX "
+                         f"(the values that mean full left / full right before the sign flip)")
+    return steer_type, steer_field, where_s
+
+
+def _index(reader: AnyReader, path: Path, opt: BagOptions, topics: dict[str, str], stream_of: dict[str, str],
+           by_topic: dict[str, list[Connection]], steer_field: str, where_s: str,
+           ) -> tuple[dict[str, list[float]], list[float], str | None]:
+    """Pass 1: every message's time per stream, the raw steering values, and the bag's ring order."""
+    stamps: dict[str, list[float]] = {s: [] for s in topics}
+    raw_steer: list[float] = []
+    ring_order, first_cloud = None, True
+    conns = [c for cs in by_topic.values() for c in cs]
+    for conn, ns, raw in reader.messages(connections=conns):
+        stream = stream_of[conn.topic]
+        msg = reader.deserialize(raw, conn.msgtype)
+        stamps[stream].append(_stamp(msg, ns, opt.stamps))
+        if stream == "steer":
+            raw_steer.append(field_value(msg, steer_field, where_s))
+        elif stream == "lidar" and first_cloud:
+            # check the fields now, not after a long pass; pick the ring order once per bag
+            cloud = cloud_arrays(msg, f"{path}: topic {conn.topic}", opt.intensity_field)
+            ring_order = _ring_order(cloud, opt.ring_order, f"{path}: topic {conn.topic}")
+            first_cloud = False
+    for stream, topic in topics.items():
+        if not stamps[stream]:
+            raise InputError(f"{path}: topic {topic} ({stream}) has no messages")
+    return stamps, raw_steer, ring_order
+
+
+def _sensor_reader(path: Path, opt: BagOptions, topics: dict[str, str], stream_of: dict[str, str],
+                   ring_order: str | None) -> Reader:
+    """Pass 2 as a :data:`Reader`: reopen the bag and convert only the picked camera and LiDAR messages."""
     def read(picks: dict[str, np.ndarray]) -> Iterator[tuple[str, int, np.ndarray]]:
         wanted = {s: set(v.tolist()) for s, v in picks.items()}
         count = dict.fromkeys(topics, 0)
@@ -252,11 +284,7 @@ def read_bag(path: str | Path, opt: BagOptions) -> Recording:
                 else:
                     yield stream, i, resize_rgb(image_rgb(msg, where))
 
-    info = {"topics": dict(topics), "steer_type": steer_type, "steer_field": steer_field,
-            "ring_order": ring_order or "elevation",
-            "messages": {s: len(v) for s, v in stamps.items()}}
-    return Recording(name=path.name, stamps={s: np.array(v) for s, v in stamps.items()}, steer=steer,
-                     read=read, info=info, steer_clipped=clipped)
+    return read
 
 
 def _ring_order(cloud: dict[str, np.ndarray], wanted: str, where: str) -> str | None:
