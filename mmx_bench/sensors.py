@@ -16,6 +16,7 @@ import torch
 # --- geometry (docs/design.md section 1) --------------------------------------------
 N_CAMS = 3
 CAM_NAMES = ("left", "center", "right")
+CENTER_CAM = 1  # Single Camera's view, and the camera route that Table III counts for MMEN
 CAM_YAW_DEG = (60.0, 0.0, -60.0)  # azimuth positive to the left, as in ROS
 CAM_FOV_DEG = 60.0
 CAM_H, CAM_W = 120, 192

@@ -15,10 +15,9 @@ from mmx_bench.bench.inputs import random_batch
 from mmx_bench.bench.runners import OnnxRunners
 from mmx_bench.bench.timing import Timing
 from mmx_bench.nets import create_network
+from mmx_bench.nets.base import camera_input
 from mmx_bench.nets.inference import InferenceOptions, optimize_for_inference
-from mmx_bench.sensors import LIDAR
-
-CAMERA_ROUTE = 1  # the center camera, as flops.py counts mmen_camera
+from mmx_bench.sensors import CENTER_CAM, LIDAR
 
 
 def mmen_parts(net: torch.nn.Module, wrap: Callable[[Callable[..., object]], Callable[..., object]] = lambda f: f,
@@ -35,8 +34,8 @@ def mmen_parts(net: torch.nn.Module, wrap: Callable[[Callable[..., object]], Cal
         "crop at g_L": (wrap(crop_lidar), (lidar, g_l)),
         "LiDAR expert (on the crop)": (wrap(net.lidar_expert), (crop_lidar(lidar, g_l),)),
         "G^L + crop + LiDAR expert": (wrap(partial(lidar_branch, net.lidar_gate, net.lidar_expert)), (lidar,)),
-        "camera expert (center)": (wrap(net.cam_experts[CAMERA_ROUTE]),
-                                   (cams[:, CAMERA_ROUTE].float().div_(255.0),)),
+        "camera expert (center)": (wrap(net.cam_experts[CENTER_CAM]),
+                                   (camera_input(cams, CENTER_CAM),)),
         "head": (wrap(net.head), (torch.zeros(1, net.head.net[0].in_features),)),
     }
 
@@ -75,9 +74,9 @@ def onnx_part_timings(runners: OnnxRunners) -> list[Timing]:
     graph includes the head, a 517 -> 64 -> 1 MLP)."""
     mmen = runners.trained
     cams, lidar = (t.numpy() for t in random_batch(1))
-    cam = np.ascontiguousarray(cams[:, CAMERA_ROUTE])
+    cam = np.ascontiguousarray(cams[:, CENTER_CAM])
     mflops = part_mflops()
     fns = {"main gate (every sample)": partial(mmen.gate.run, None, {"cams": cams, "lidar": lidar}),
            "G^L + crop + LiDAR expert": partial(mmen.routes[LIDAR].run, None, {"lidar": lidar}),
-           "camera expert (center)": partial(mmen.routes[CAMERA_ROUTE].run, None, {"cam": cam})}
+           "camera expert (center)": partial(mmen.routes[CENTER_CAM].run, None, {"cam": cam})}
     return [Timing(name, "-", 1, "onnxruntime", "s3", fn, mflops.get(name, math.nan)) for name, fn in fns.items()]

@@ -54,9 +54,14 @@ def finite_lidar(lidar: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return lidar.masked_fill(bad, 0.0), bad.flatten(1).sum(1)
 
 
+def pixels(x: torch.Tensor) -> torch.Tensor:
+    """Raw ``uint8`` camera pixels as float in [0, 1] (the one place that converts them); zeros stay zeros."""
+    return x.float().div_(255.0)
+
+
 def camera_input(cams: torch.Tensor, i: int) -> torch.Tensor:
-    """Camera ``i`` as float in [0, 1]; a disabled camera stays exactly zero."""
-    return cams[:, i].float().div_(255.0)
+    """Camera ``i`` of the raw batch as float in [0, 1]; a disabled camera stays exactly zero."""
+    return pixels(cams[:, i])
 
 
 class RawCameraExtractors(nn.Module):

@@ -12,11 +12,11 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from mmx_bench.nets.base import FlopRow, Head, SteeringNet, read_inputs, register_network
+from mmx_bench.nets.base import FlopRow, Head, SteeringNet, pixels, read_inputs, register_network
 from mmx_bench.nets.extractors import CAMERA_EXPERT, LIDAR_EXPERT, Extractor
 from mmx_bench.nets.fusion import FEAT, N_SENSORS, NetGated, fused_dim, gated_fusion
 from mmx_bench.nets.gates import GateMLP, LidarGate, MainGate
-from mmx_bench.sensors import LIDAR, N_CAMS, WINDOW, WINDOW_STARTS, crop_lidar
+from mmx_bench.sensors import CENTER_CAM, LIDAR, N_CAMS, WINDOW, WINDOW_STARTS, crop_lidar
 
 
 @register_network("s11", stage="s11")
@@ -120,7 +120,7 @@ class SensorExpertsConcat(SensorExperts):
     multimodal=True,
     rows=(
         FlopRow("mmen_lidar", "Ours, chosen sensor LiDAR", 35.71, route=LIDAR),
-        FlopRow("mmen_camera", "Ours, chosen sensor camera", 58.15, route=1),
+        FlopRow("mmen_camera", "Ours, chosen sensor camera", 58.15, route=CENTER_CAM),
     ),
 )
 class MMEN(SteeringNet):
@@ -207,7 +207,7 @@ class MMEN(SteeringNet):
 
     def camera_feature(self, r: int, cam: torch.Tensor) -> torch.Tensor:
         """v_r = [E_r(camera r), 0] from that camera's raw ``uint8 [B, 3, H, W]`` image."""
-        e = self.cam_experts[r](cam.float().div_(255.0))  # = camera_input(cams, r)
+        e = self.cam_experts[r](pixels(cam))
         return torch.cat([e, e.new_zeros(e.shape[0], 1)], 1)
 
     def route_head(self, v: torch.Tensor, route: torch.Tensor) -> torch.Tensor:

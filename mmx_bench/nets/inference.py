@@ -39,7 +39,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from mmx_bench.nets.base import RawCameraExtractors
+from mmx_bench.nets.base import RawCameraExtractors, pixels
 from mmx_bench.nets.extractors import Extractor
 from mmx_bench.nets.fusion import FourSensorFeatures
 from mmx_bench.nets.gates import MainGate
@@ -216,8 +216,8 @@ class GroupedCameras(RawCameraExtractors):
         x = cams.flatten(1, 2)  # [B, 9, H, W], camera-major: group i = camera i
         if self.fused.presampled:
             x = self.fused.layers[0].presample_raw(x)
-            return self.fused(x.float().div_(255.0), already_sampled=True)
-        return self.fused(x.float().div_(255.0))
+            return self.fused(pixels(x), already_sampled=True)
+        return self.fused(pixels(x))
 
 
 def _conv_bn_pool(ex: Extractor) -> list[tuple[nn.Conv2d, nn.BatchNorm2d, nn.MaxPool2d | None]]:

@@ -7,9 +7,7 @@ from torch import nn
 
 from mmx_bench.nets.base import Head, SteeringNet, camera_input, per_camera, read_inputs, register_network
 from mmx_bench.nets.extractors import CAMERA_EXPERT, LIDAR_FULL, Extractor
-from mmx_bench.sensors import N_CAMS
-
-CENTER = 1
+from mmx_bench.sensors import CENTER_CAM, N_CAMS
 
 
 @register_network("lidar_only", paper_row="LiDAR only", paper_mflops=52.23)
@@ -37,7 +35,7 @@ class SingleCamera(SteeringNet):
 
     def forward_aux(self, cams: torch.Tensor, lidar: torch.Tensor) -> dict[str, torch.Tensor]:
         cams, lidar, nonfinite = read_inputs(cams, lidar)
-        return {"steer": self.head(self.cam_expert(camera_input(cams, CENTER))), "nonfinite": nonfinite}
+        return {"steer": self.head(self.cam_expert(camera_input(cams, CENTER_CAM))), "nonfinite": nonfinite}
 
 
 @register_network("three_cameras", paper_row="Three Cameras", paper_mflops=151.48)
