@@ -30,7 +30,7 @@ from torch import nn
 
 from mmx_bench.io import atomic_write_bytes
 from mmx_bench.nets.base import finite_lidar, read_inputs
-from mmx_bench.sensors import CAMS_SHAPE, LIDAR, LIDAR_SHAPE, N_CAMS, SENSOR_NAMES
+from mmx_bench.sensors import CAMS_SHAPE, LIDAR_INDEX, LIDAR_SHAPE, N_CAMS, SENSOR_NAMES
 
 MAX_BATCH = 4096
 
@@ -53,7 +53,7 @@ class _LidarRoute(nn.Module):
 
     def forward(self, lidar: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         v, g_l = self.mmen.lidar_feature(finite_lidar(lidar)[0])
-        route = torch.full_like(g_l, LIDAR, dtype=torch.long)
+        route = torch.full_like(g_l, LIDAR_INDEX, dtype=torch.long)
         return self.mmen.route_head(v, route), g_l
 
 
@@ -164,8 +164,8 @@ class OrtMMEN:
         self.routes.append(ort_session(parts["route_lidar"], threads))
 
     def _route(self, r: int, cams: np.ndarray, lidar: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-        if r == LIDAR:
-            steer, g_l = self.routes[LIDAR].run(None, {"lidar": lidar})
+        if r == LIDAR_INDEX:
+            steer, g_l = self.routes[LIDAR_INDEX].run(None, {"lidar": lidar})
             return steer, g_l
         return self.routes[r].run(None, {"cam": np.ascontiguousarray(cams[:, r])})[0], None
 

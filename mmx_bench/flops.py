@@ -100,7 +100,7 @@ class CountedRow:
                 "mflops": self.mflops, "rel_err": self.rel_err}
 
 
-def flops_rows() -> list[CountedRow]:
+def counted_rows() -> list[CountedRow]:
     out = []
     for row, spec in flop_rows():
         fc = count_flops(row_module(row, spec))
@@ -163,7 +163,7 @@ def main(out_dir: Path | None = None, log: bool = True) -> list[CountedRow]:
     out_dir = out_dir or results_root()
     if log:
         tracking.check_tracking_uri()
-    rows = flops_rows()
+    rows = counted_rows()
     csv_path, md_path = write_flops(rows, out_dir)
     print(md_path.read_text())
     if log:

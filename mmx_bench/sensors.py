@@ -25,7 +25,7 @@ LIDAR_RING_TOP_DEG, LIDAR_RING_STEP_DEG = 15.0, 2.0  # row 0 is +15 deg
 LIDAR_COL_STEP_DEG = 0.4  # column j covers azimuth (90 - 0.4 j, 90 - 0.4 (j + 1)]
 SENSOR_NAMES = ("left", "center", "right", "lidar")  # the gates' index order: x1..x4
 WINDOW_NAMES = ("leftmost", "left", "center", "right", "rightmost")  # step 1.1's five LiDAR windows
-LIDAR = 3
+LIDAR_INDEX = 3  # the LiDAR among the four sensors (SENSOR_NAMES): its gate output, route and feature block
 
 CAMS_SHAPE = (N_CAMS, 3, CAM_H, CAM_W)
 LIDAR_SHAPE = (2, LIDAR_RINGS, LIDAR_COLS)

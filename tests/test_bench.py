@@ -12,7 +12,7 @@ from mmx_bench import tracking
 from mmx_bench.bench import inference, inputs, report
 from mmx_bench.bench.timing import Timing
 from mmx_bench.nets import create_network, flop_rows
-from mmx_bench.sensors import LIDAR
+from mmx_bench.sensors import LIDAR_INDEX
 
 # The paper's counts stand in for fvcore's (tested in test_flops.py) to keep this fast; a top-2 pair is
 # MMEN's route plus one camera expert (as test_flops.py checks).
@@ -91,7 +91,7 @@ def test_runs_are_logged_to_the_bench_experiment_with_the_design_tags(quick_run)
 
 def test_paper_route_mix_is_lidar_when_lidar_is_on_and_a_camera_in_case_2() -> None:
     case, route = inputs.paper_route_mix(20)
-    assert ((case == 2) == (route != LIDAR)).all()
+    assert ((case == 2) == (route != LIDAR_INDEX)).all()
     assert route[case == 2].tolist() == [0, 1, 2, 0]  # the three cameras in turn
     assert inputs.route_fractions(route) == (0.8, pytest.approx(0.2))
 
@@ -114,7 +114,7 @@ def test_mixed_batch_uses_a_trained_gate_when_it_mixes_and_forces_the_mix_when_i
     assert (mixed.lidar[1] == 0).all() and (mixed.lidar[6] == 0).all()
 
     # A gate that mixes (here: LiDAR unless the LiDAR is off, as the paper's) is used as it is.
-    real = torch.tensor([1 if i % 5 == 1 else LIDAR for i in range(10)])
+    real = torch.tensor([1 if i % 5 == 1 else LIDAR_INDEX for i in range(10)])
     monkeypatch.setattr(type(net), "forward_aux", lambda self, cams, lidar, route=None: {"route": real})
     mixed, _ = inputs.mixed_batch(10, prof)
     assert mixed.route is None and mixed.source.startswith("trained MMEN") and "lidar 80%" in mixed.source

@@ -13,7 +13,7 @@ from mmx_bench import deploy
 from mmx_bench.bench.inputs import random_batch
 from mmx_bench.bench.runners import check_export
 from mmx_bench.nets import create_network
-from mmx_bench.sensors import LIDAR, LIDAR_COLS, WINDOW, crop_lidar, crop_start
+from mmx_bench.sensors import LIDAR_COLS, LIDAR_INDEX, WINDOW, crop_lidar, crop_start
 
 
 class _Crop(nn.Module):
@@ -67,8 +67,8 @@ def test_ort_mmen_runs_each_chosen_route_once_on_its_samples_and_scatters_back()
     np.testing.assert_array_equal(out["steer"], [13, 10, 13, 12, 11, 13])
     assert np.isnan(out["g_l"][[1, 3, 4]]).all() and (out["g_l"][[0, 2, 5]] == 0.5).all()  # G^L ran on LiDAR only
     assert [s.seen for s in m.routes] == [[1], [1], [1], [3]]
-    forced = m(cams, lidar, np.full(6, LIDAR))  # a forced route: one call on the whole batch
-    assert m.routes[LIDAR].seen[-1] == 6 and (forced["steer"] == 13).all()
+    forced = m(cams, lidar, np.full(6, LIDAR_INDEX))  # a forced route: one call on the whole batch
+    assert m.routes[LIDAR_INDEX].seen[-1] == 6 and (forced["steer"] == 13).all()
 
 
 def test_ort_mmen_refuses_missing_parts(tmp_path: Path) -> None:
@@ -89,8 +89,8 @@ def test_mmen_parts_on_onnx_runtime_equal_eager_on_every_route_and_read_nan_as_n
     lidar[0, :, 2:5, 100:140] = float("nan")
     lidar[1, 0, 0, 0] = float("inf")
     with torch.inference_mode():
-        want = net.forward_aux(cams, lidar, route=torch.full((6,), LIDAR))
-    got = runner(cams.numpy(), lidar.numpy(), np.full(6, LIDAR))
+        want = net.forward_aux(cams, lidar, route=torch.full((6,), LIDAR_INDEX))
+    got = runner(cams.numpy(), lidar.numpy(), np.full(6, LIDAR_INDEX))
     assert np.isfinite(got["steer"]).all()
     np.testing.assert_allclose(got["steer"], want["steer"].numpy().reshape(-1), atol=1e-4)
     np.testing.assert_allclose(got["g_l"], want["g_l"].numpy(), atol=1e-5)

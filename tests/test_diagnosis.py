@@ -12,7 +12,7 @@ from mmx_bench.nets import create_network
 from mmx_bench.nets.fusion import gated_fusion
 from mmx_bench.report import verdicts
 from mmx_bench.report.tables import stat
-from mmx_bench.sensors import CAMS_SHAPE, LIDAR, LIDAR_SHAPE
+from mmx_bench.sensors import CAMS_SHAPE, LIDAR_INDEX, LIDAR_SHAPE
 from mmx_bench.train import losses
 from mmx_bench.train.diagnosis import ForcedRoutes, mmen_routes_metrics, overlap_share
 
@@ -89,7 +89,8 @@ def test_overlap_share_of_the_crop_with_the_disabled_columns() -> None:
 
 def test_route_metrics_regret_against_the_best_fixed_route() -> None:
     y = np.array([0.0, 0.5, 1.0])
-    p = {"steer": y, "pred": y + 0.1, "route": np.array([LIDAR, LIDAR, 0]), "g_l_forced": np.array([-1.0, 0.0, 0.0]),
+    p = {"steer": y, "pred": y + 0.1, "route": np.array([LIDAR_INDEX, LIDAR_INDEX, 0]),
+         "g_l_forced": np.array([-1.0, 0.0, 0.0]),
          "steer_route0": y + 0.2, "steer_route1": y + 0.3, "steer_route2": y + 0.3, "steer_route3": y + 0.05}
     m = mmen_routes_metrics({3: p})
     assert m["test_mse_case3_best_route"] == pytest.approx(0.0025)

@@ -16,7 +16,7 @@ PAPER_ROWS = [(r, s) for r, s in ROWS if r.paper_mflops is not None]
 
 @pytest.fixture(scope="module")
 def counted() -> list[CountedRow]:
-    return flops.flops_rows()
+    return flops.counted_rows()
 
 
 def test_the_papers_nine_rows_in_its_order_then_the_rows_beyond_it(counted: list[CountedRow]) -> None:

@@ -6,7 +6,7 @@ from torch import nn
 
 from mmx_bench.nets import create_network, list_networks
 from mmx_bench.nets.inference import FusedExtractor, GroupedCameras, InferenceOptions, optimize_for_inference
-from mmx_bench.sensors import CAMS_SHAPE, LIDAR, LIDAR_SHAPE
+from mmx_bench.sensors import CAMS_SHAPE, LIDAR_INDEX, LIDAR_SHAPE
 
 
 def batch(b: int = 4, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
@@ -57,7 +57,7 @@ def test_optimized_copy_matches_eager(nid: str, opts: InferenceOptions) -> None:
         assert_same_outputs(net.forward_aux(cams[:1], lidar[:1]), fast.forward_aux(cams[:1], lidar[:1]))
 
 
-@pytest.mark.parametrize("route", [[0, 0, 0, 0], [1], [2, 2], [LIDAR] * 3, [3, 0, 3, 2, 1, 3]])
+@pytest.mark.parametrize("route", [[0, 0, 0, 0], [1], [2, 2], [LIDAR_INDEX] * 3, [3, 0, 3, 2, 1, 3]])
 def test_optimized_mmen_matches_on_every_route_and_mix(route: list[int]) -> None:
     net = trained_like("mmen")
     fast = optimize_for_inference(net)
@@ -142,7 +142,7 @@ def test_the_compiled_copy_matches_eager_on_both_mmen_routes() -> None:
     net = trained_like("mmen")
     fast = optimize_for_inference(net, InferenceOptions(onednn=False, compile=True))
     cams, lidar = batch(1)
-    for route in (1, LIDAR):
+    for route in (1, LIDAR_INDEX):
         r = torch.full((1,), route)
         with torch.inference_mode():
             want, got = net.forward_aux(cams, lidar, route=r), fast.forward_aux(cams, lidar, route=r)

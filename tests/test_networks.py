@@ -7,7 +7,7 @@ from mmx_bench.config import STAGE_DIRS, list_stages, load_stage
 from mmx_bench.nets import SteeringNet, create_network, list_networks, network_spec
 from mmx_bench.nets.base import check_inputs
 from mmx_bench.nets.fusion import sample_sensor_subsets
-from mmx_bench.sensors import CAMS_SHAPE, LIDAR, LIDAR_SHAPE
+from mmx_bench.sensors import CAMS_SHAPE, LIDAR_INDEX, LIDAR_SHAPE
 
 
 def batch(b: int = 3, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
@@ -65,7 +65,7 @@ def count_calls(net: torch.nn.Module, names: list[str]) -> dict[str, list[int]]:
 MMEN_PARTS = ["main_gate", "lidar_gate", "lidar_expert", "cam_experts.0", "cam_experts.1", "cam_experts.2"]
 
 
-@pytest.mark.parametrize("route", [0, 1, 2, LIDAR])
+@pytest.mark.parametrize("route", [0, 1, 2, LIDAR_INDEX])
 def test_mmen_runs_only_the_selected_expert(route: int) -> None:
     net = create_network("mmen").eval()
     calls = count_calls(net, MMEN_PARTS)
@@ -73,10 +73,10 @@ def test_mmen_runs_only_the_selected_expert(route: int) -> None:
     with torch.no_grad():
         out = net.forward_aux(cams, lidar, route=torch.full((5,), route))
     assert calls["main_gate"] == [5]  # the main gate runs on every sample
-    expected = {"lidar_gate": [5] if route == LIDAR else [], "lidar_expert": [5] if route == LIDAR else []}
+    expected = {"lidar_gate": [5] if route == LIDAR_INDEX else [], "lidar_expert": [5] if route == LIDAR_INDEX else []}
     expected |= {f"cam_experts.{i}": [5] if route == i else [] for i in range(3)}
     assert {k: v for k, v in calls.items() if k != "main_gate"} == expected
-    assert torch.isnan(out["g_l"]).all() == (route != LIDAR)
+    assert torch.isnan(out["g_l"]).all() == (route != LIDAR_INDEX)
 
 
 def test_mmen_mixed_batch_runs_each_expert_once_on_its_sub_batch_and_matches_per_sample() -> None:
@@ -99,7 +99,7 @@ def test_mmen_follows_its_main_gate_when_not_forced() -> None:
     with torch.no_grad():
         net.main_gate.fc.bias.copy_(torch.tensor([0.0, 0.0, 0.0, 1e4]))  # the gate always picks LiDAR
         out = net.forward_aux(*batch(4))
-    assert out["route"].tolist() == [LIDAR] * 4 and torch.isfinite(out["g_l"]).all()
+    assert out["route"].tolist() == [LIDAR_INDEX] * 4 and torch.isfinite(out["g_l"]).all()
 
 
 def test_mmen_feature_for_a_camera_has_zero_gl_slot_and_one_hot_gate() -> None:
@@ -160,7 +160,7 @@ def test_bf16_autocast_forward_works_on_a_mixed_batch(nid: str) -> None:
     assert out["steer"].shape == (6,) and torch.isfinite(out["steer"].float()).all()
 
 
-@pytest.mark.parametrize("route", [0, LIDAR])
+@pytest.mark.parametrize("route", [0, LIDAR_INDEX])
 def test_mmen_soft_relaxation_equals_the_routed_forward_when_the_gate_is_one_hot(route: int) -> None:
     """mmen_e2e trains through forward_soft; at a one-hot gate it must be the network it is tested as."""
     net = create_network("mmen").eval()

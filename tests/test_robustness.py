@@ -142,10 +142,10 @@ def test_every_network_sees_the_same_corrupted_bytes(tiny_dataset, source: Sourc
 @pytest.mark.parametrize("network", robustness_networks())
 def test_a_nonfinite_patch_reads_as_no_return_for_every_network(network: str, tiny_dataset, source: Source) -> None:
     from mmx_bench.nets import create_network
-    from mmx_bench.train.runtime import network_outputs
+    from mmx_bench.train.runtime import output_fn
 
     torch.manual_seed(0)
-    fn = network_outputs(create_network(network).eval())
+    fn = output_fn(create_network(network).eval())
     x = source.read(np.arange(4))
     dirty = corrupt(x, "lidar_nonfinite", 4, source)
     bad = ~torch.isfinite(dirty.lidar)

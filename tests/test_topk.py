@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from mmx_bench.nets import create_network
-from mmx_bench.sensors import LIDAR
+from mmx_bench.sensors import LIDAR_INDEX
 from tests.test_networks import MMEN_PARTS, batch, count_calls
 
 
@@ -20,7 +20,7 @@ def test_top2_is_the_soft_mixture_when_the_other_two_gate_values_vanish() -> Non
     with torch.no_grad():
         out = net.forward_aux(*batch(4))
         soft = net.forward_soft(*batch(4))
-    assert out["route"].tolist() == [LIDAR] * 4 and out["route2"].tolist() == [0] * 4
+    assert out["route"].tolist() == [LIDAR_INDEX] * 4 and out["route2"].tolist() == [0] * 4
     torch.testing.assert_close(out["gate"], soft["gate"], rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(out["steer"], soft["steer"], rtol=1e-5, atol=1e-6)
     assert (out["gate"][:, 1:3] == 0).all() and torch.allclose(out["gate"].sum(1), torch.ones(4))

@@ -14,7 +14,7 @@ Robustness on a shared machine: after a warm-up, the measurements are interleave
 (each round times every timing once with ``blocked_autorange``), so a burst of load hits all
 timings alike; the reported median is the median of the rounds' medians. Speed-ups are taken
 against ``baseline`` at the same batch and variant; FLOP ratios come from
-:func:`mmx_bench.flops.flops_rows`, which counts on the eager model.
+:func:`mmx_bench.flops.counted_rows`, which counts on the eager model.
 """
 
 from __future__ import annotations
@@ -155,7 +155,7 @@ def run_bench(out_dir: Path, *, batches: tuple[int, ...] = CURVE_BATCHES, thread
     torch.set_num_threads(threads)
     torch._logging.set_logs(dynamo=logging.ERROR)  # the compiled variant's expected graph breaks at MMEN's routing
     if mflops is None:
-        mflops = {r.network: r.mflops for r in flops.flops_rows()}
+        mflops = {r.network: r.mflops for r in flops.counted_rows()}
     stages = {row.id: spec.stage for row, spec in flop_rows()} | {"mmen": "s3"}
     mixed, mixed_net = mixed_batch(max(batches), profile)
     main = MAIN_VARIANTS if onnx else tuple(v for v in MAIN_VARIANTS if v != ONNXRUNTIME)

@@ -9,7 +9,7 @@ import torch
 
 from mmx_bench.config import data_root, runs_root
 from mmx_bench.nets import create_network
-from mmx_bench.sensors import CAMS_SHAPE, LIDAR, LIDAR_SHAPE, N_CAMS, SENSOR_NAMES
+from mmx_bench.sensors import CAMS_SHAPE, LIDAR_INDEX, LIDAR_SHAPE, N_CAMS, SENSOR_NAMES
 
 
 def random_batch(batch: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
@@ -27,7 +27,7 @@ def paper_route_mix(batch: int) -> tuple[torch.Tensor, torch.Tensor]:
     """
     i = torch.arange(batch)
     case = 1 + i % 5
-    route = torch.where(case == 2, (i // 5) % N_CAMS, torch.full_like(i, LIDAR))
+    route = torch.where(case == 2, (i // 5) % N_CAMS, torch.full_like(i, LIDAR_INDEX))
     return case, route
 
 
@@ -86,7 +86,7 @@ def _mix_text(route: torch.Tensor) -> str:
 
 def route_fractions(route: torch.Tensor) -> tuple[float, float]:
     """(LiDAR, camera) fractions of a batch's routes."""
-    lidar = float((route == LIDAR).double().mean())
+    lidar = float((route == LIDAR_INDEX).double().mean())
     return lidar, 1.0 - lidar
 
 

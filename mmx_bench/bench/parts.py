@@ -17,7 +17,7 @@ from mmx_bench.bench.timing import Timing
 from mmx_bench.nets import create_network
 from mmx_bench.nets.base import camera_input
 from mmx_bench.nets.inference import InferenceOptions, optimize_for_inference
-from mmx_bench.sensors import CENTER_CAM, LIDAR
+from mmx_bench.sensors import CENTER_CAM, LIDAR_INDEX
 
 
 def mmen_parts(net: torch.nn.Module, wrap: Callable[[Callable[..., object]], Callable[..., object]] = lambda f: f,
@@ -77,6 +77,6 @@ def onnx_part_timings(runners: OnnxRunners) -> list[Timing]:
     cam = np.ascontiguousarray(cams[:, CENTER_CAM])
     mflops = part_mflops()
     fns = {"main gate (every sample)": partial(mmen.gate.run, None, {"cams": cams, "lidar": lidar}),
-           "G^L + crop + LiDAR expert": partial(mmen.routes[LIDAR].run, None, {"lidar": lidar}),
+           "G^L + crop + LiDAR expert": partial(mmen.routes[LIDAR_INDEX].run, None, {"lidar": lidar}),
            "camera expert (center)": partial(mmen.routes[CENTER_CAM].run, None, {"cam": cam})}
     return [Timing(name, "-", 1, "onnxruntime", "s3", fn, mflops.get(name, math.nan)) for name, fn in fns.items()]

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from mmx_bench.drive.episodes import EpisodeLog
-from mmx_bench.sensors import LIDAR, N_CAMS, SENSOR_NAMES
+from mmx_bench.sensors import LIDAR_INDEX, N_CAMS, SENSOR_NAMES
 from mmx_bench.sim.driver import HZ
 
 YELLOW = np.array([255, 220, 0], np.uint8)
@@ -38,7 +38,7 @@ def _frame(cams: np.ndarray, lidar: np.ndarray, command: float, expert: float, r
     if 0 <= route < N_CAMS:  # frame the chosen camera
         x0, x1 = route * (w // N_CAMS), (route + 1) * (w // N_CAMS) - 1
         img[:2, x0:x1], img[h - 2:h, x0:x1], img[:h, x0:x0 + 2], img[:h, x1 - 1:x1 + 1] = YELLOW, YELLOW, YELLOW, YELLOW
-    elif route == LIDAR:
+    elif route == LIDAR_INDEX:
         img[h:h + 2], img[h + 30:h + 32], img[h:h + 32, :2], img[h:h + 32, -2:] = YELLOW, YELLOW, YELLOW, YELLOW
     pil = Image.fromarray(np.repeat(np.repeat(img, 2, 0), 2, 1))
     ImageDraw.Draw(pil).text((6, 4), text, fill=(255, 255, 0))

@@ -264,7 +264,7 @@ def constant_policy(value: float) -> Policy:
 
 
 def network_policy(outputs: Callable[[torch.Tensor, torch.Tensor], dict[str, torch.Tensor]]) -> Policy:
-    """A trained network's outputs function (``runtime.network_outputs``: eval mode, the profile's precision
+    """A trained network's outputs function (``runtime.output_fn``: eval mode, the profile's precision
     and layout, as the offline evaluation runs it): one batched forward per step; MMEN also reports its
     route. A module's ``forward_aux`` does as well (the tests)."""
 

@@ -114,7 +114,7 @@ def drive_network(network: str, profile: str, seed: int, data: Path | None = Non
           "steps each", flush=True)
     bar = tqdm(total=n_steps, unit="step", desc=f"drive {network} seed{seed}", file=sys.stderr, leave=False)
     t0 = time.perf_counter()
-    policy = network_policy(runtime.network_outputs(net, runtime.Runtime.of(prof)))
+    policy = network_policy(runtime.output_fn(net, runtime.Runtime.of(prof)))
     logs, frames = run_episodes(policy, maps, episodes, cfg, sim.sim, render_seed=seed,
                                 on_step=lambda t, n: bar.update(1), keep_frames=first_mixed)
     wall = time.perf_counter() - t0

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from mmx_bench.sensors import CAMS_SHAPE, LIDAR, LIDAR_SHAPE
+from mmx_bench.sensors import CAMS_SHAPE, LIDAR_INDEX, LIDAR_SHAPE
 
 HEAD_HIDDEN = 64  # the paper gives no head sizes; 64 keeps every head under 0.1% of its network's FLOPs
 
@@ -124,8 +124,8 @@ class FlopRow:
         if self.route is None:
             return ""
         if isinstance(self.route, int):
-            return "lidar" if self.route == LIDAR else "camera"
-        return "lidar_camera" if LIDAR in self.route else "cameras"
+            return "lidar" if self.route == LIDAR_INDEX else "camera"
+        return "lidar_camera" if LIDAR_INDEX in self.route else "cameras"
 
     def route_tensor(self, batch: int) -> torch.Tensor | None:
         """The forced route for a batch: ``[B]`` (MMEN) or ``[B, k]`` (top-k), None for a whole network."""

@@ -16,7 +16,7 @@ from mmx_bench.nets.base import FlopRow, Head, SteeringNet, pixels, read_inputs,
 from mmx_bench.nets.extractors import CAMERA_EXPERT, LIDAR_EXPERT, Extractor
 from mmx_bench.nets.fusion import FEAT, N_SENSORS, NetGated, fused_dim, gated_fusion
 from mmx_bench.nets.gates import GateMLP, LidarGate, MainGate
-from mmx_bench.sensors import CENTER_CAM, LIDAR, N_CAMS, WINDOW, WINDOW_STARTS, crop_lidar
+from mmx_bench.sensors import CENTER_CAM, LIDAR_INDEX, N_CAMS, WINDOW, WINDOW_STARTS, crop_lidar
 
 
 @register_network("s11", stage="s11")
@@ -119,7 +119,7 @@ class SensorExpertsConcat(SensorExperts):
     stage="s3",
     multimodal=True,
     rows=(
-        FlopRow("mmen_lidar", "Ours, chosen sensor LiDAR", 35.71, route=LIDAR),
+        FlopRow("mmen_lidar", "Ours, chosen sensor LiDAR", 35.71, route=LIDAR_INDEX),
         FlopRow("mmen_camera", "Ours, chosen sensor camera", 58.15, route=CENTER_CAM),
     ),
 )
@@ -197,7 +197,7 @@ class MMEN(SteeringNet):
 
         Only the input that sensor's expert reads is gathered (one camera, or the LiDAR scan).
         """
-        if r == LIDAR:
+        if r == LIDAR_INDEX:
             return self.lidar_feature(lidar if idx is None else lidar.index_select(0, idx))
         return self.camera_feature(r, cams[:, r] if idx is None else cams[:, r].index_select(0, idx)), None
 

@@ -16,7 +16,7 @@ import torch
 from mmx_bench.nets.base import FlopRow, read_inputs, register_network
 from mmx_bench.nets.experts import MMEN
 from mmx_bench.nets.fusion import FEAT, N_SENSORS
-from mmx_bench.sensors import CENTER_CAM, LIDAR
+from mmx_bench.sensors import CENTER_CAM, LIDAR_INDEX
 
 TOP_K = 2
 
@@ -27,7 +27,7 @@ TOP_K = 2
     multimodal=True,
     rows=(
         FlopRow("mmen_top2_lidar_camera", "Ours top-2 (beyond the paper), LiDAR and a camera", None,
-                route=(LIDAR, 1)),
+                route=(LIDAR_INDEX, 1)),
         FlopRow("mmen_top2_cameras", "Ours top-2 (beyond the paper), two cameras", None, route=(0, CENTER_CAM)),
     ),
 )

@@ -95,7 +95,7 @@ def robustness_network(network: str, profile: str, seed: int, data: Path | None 
     print(f"[robustness] {network} seed {seed}: clean and {len(CORRUPTIONS)} corruptions x {len(SEVERITIES)} "
           f"severities on {len(rows)} of {len(test)} test samples", flush=True)
     t0 = time.perf_counter()
-    metrics = robustness_metrics(runtime.network_outputs(net, rt), loader, Source.of(path, SPLIT), rt.device)
+    metrics = robustness_metrics(runtime.output_fn(net, rt), loader, Source.of(path, SPLIT), rt.device)
     wall = time.perf_counter() - t0
     tags = tracking.run_tags("robustness", spec.stage, network, tag, seed, ds.fingerprint) | {
         "mmx.robustness": digest()}

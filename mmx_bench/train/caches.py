@@ -15,7 +15,7 @@ from mmx_bench.io import atomic_write_bytes
 from mmx_bench.sensors import FAILURE_CASES, apply_failure
 from mmx_bench.train.checkpoints import StagePaths, load_stage_net
 from mmx_bench.train.modules import N_TEACHER_SLOTS, slot_inputs
-from mmx_bench.train.runtime import Runtime, network_outputs
+from mmx_bench.train.runtime import Runtime, output_fn
 
 
 def scored_by_s21(cfg: StageConfig) -> bool:
@@ -30,7 +30,7 @@ def load_teachers(cfg: StageConfig, paths: StagePaths, fingerprint: str, rt: Run
         return {}
     out = {}
     for n in cfg.needs:
-        out[n] = network_outputs(load_stage_net(n, paths, fingerprint), rt)
+        out[n] = output_fn(load_stage_net(n, paths, fingerprint), rt)
     return out
 
 

@@ -31,7 +31,15 @@ from mmx_bench.nets import SteeringNet
 from mmx_bench.nets.experts import MMEN, LidarGating, LidarWindowExperts
 from mmx_bench.nets.fusion import N_SENSORS
 from mmx_bench.nets.gates import window_gate_value
-from mmx_bench.sensors import FAILURE_CASES, LIDAR, SENSOR_NAMES, WINDOW, crop_lidar, crop_start, lidar_off_columns
+from mmx_bench.sensors import (
+    FAILURE_CASES,
+    LIDAR_INDEX,
+    SENSOR_NAMES,
+    WINDOW,
+    crop_lidar,
+    crop_start,
+    lidar_off_columns,
+)
 
 
 class TeacherCropped(SteeringNet):
@@ -66,7 +74,7 @@ class ForcedRoutes(SteeringNet):
         for r in range(N_SENSORS):
             forced = self.mmen.forward_aux(cams, lidar, route=torch.full_like(out["route"], r))
             res[f"steer_route{r}"] = forced["steer"]
-            if r == LIDAR:
+            if r == LIDAR_INDEX:
                 res["g_l_forced"] = forced["g_l"]
         return res
 
@@ -111,12 +119,12 @@ def mmen_routes_metrics(preds: dict[int, dict[str, np.ndarray]]) -> dict[str, fl
         if case not in (3, 4, 5):  # the cases that disable a part of the scan
             continue
         share = overlap_share(p["g_l_forced"], case)
-        to_lidar = p["route"] == LIDAR
+        to_lidar = p["route"] == LIDAR_INDEX
         hit = to_lidar & (share > 0)
         out[f"test_lidar_routed_case{case}"] = float(to_lidar.mean())
         out[f"test_crop_disabled_share_case{case}"] = float(share[to_lidar].mean()) if to_lidar.any() else np.nan
         out[f"test_crop_hits_disabled_case{case}"] = float(hit.mean())
-        out[f"test_mse_case{case}_crop_hits_disabled"] = float(err[hit, LIDAR].mean()) if hit.any() else np.nan
+        out[f"test_mse_case{case}_crop_hits_disabled"] = float(err[hit, LIDAR_INDEX].mean()) if hit.any() else np.nan
     return out
 
 
@@ -151,7 +159,7 @@ def run_diagnosis(stage: str, cfg: StageConfig, profile: Profile, seed: int, dat
     rt = runtime.Runtime.of(profile, cfg)
     dm = DriveDataModule(data_path, batch_size=profile.train.batch_size, samples_per_bin=1, seed=seed,
                          eval_batch_size=profile.train.eval_batch_size)
-    fn = runtime.network_outputs(net, rt)
+    fn = runtime.output_fn(net, rt)
     preds = {c: evaluate.predict(fn, dm.test_dataloader(), c, fp, "test", rt.device) for c in cases}
     metrics = summarise(preds)
     metrics["wall_time_s"] = time.time() - t0

@@ -15,16 +15,16 @@ from mmx_bench.config import StageConfig
 from mmx_bench.io import atomic_write_text
 from mmx_bench.nets import network_spec
 from mmx_bench.nets.gates import window_gate_value
-from mmx_bench.sensors import FAILURE_CASES, LIDAR
+from mmx_bench.sensors import FAILURE_CASES, LIDAR_INDEX
 from mmx_bench.train.caches import scored_by_s21
-from mmx_bench.train.runtime import Runtime, network_outputs
+from mmx_bench.train.runtime import Runtime, output_fn
 
 
 def evaluate_stage(
     stage: str, cfg: StageConfig, net: nn.Module, dm, fingerprint: str, out_dir: Path, rt: Runtime, teachers: dict,
 ) -> tuple[dict[str, float], list[Path]]:
     """Test metrics of docs/design.md section 6 and the per-sample predictions artifact."""
-    fn = network_outputs(net, rt)
+    fn = output_fn(net, rt)
     metrics: dict[str, float] = {}
     tables = []
     cases = eval_cases(cfg)
@@ -86,7 +86,7 @@ def _case_metrics(pred: dict[str, np.ndarray], case: int) -> dict[str, float]:
         for name, frac in evaluate.selection_fractions(pred["route"]).items():
             out[f"select_case{case}_{name}"] = frac
     if "route2" in pred and case != 0:  # top-2: the share whose pair includes LiDAR (its FLOPs)
-        out[f"pair_case{case}_lidar"] = float(np.mean((pred["route"] == LIDAR) | (pred["route2"] == LIDAR)))
+        out[f"pair_case{case}_lidar"] = float(np.mean((pred["route"] == LIDAR_INDEX) | (pred["route2"] == LIDAR_INDEX)))
     if "window_steer" in pred:
         out |= evaluate.window_metrics(pred)
     g = evaluate.gate_probabilities(pred)

@@ -54,13 +54,13 @@ class StageModule(L.LightningModule):
         cfg: StageConfig,
         seed: int,
         fingerprint: str,
-        teacher: dict[str, torch.Tensor] | None = None,  # split -> logits [N, slots, k]
+        teacher_logits: dict[str, torch.Tensor] | None = None,  # split -> the teachers' cached logits [N, slots, k]
         channels_last: bool = False,
     ) -> None:
         super().__init__()
         self.net, self.cfg, self.seed, self.fingerprint = net, cfg, seed, fingerprint
         self.frozen = freeze(net, cfg.frozen)
-        self.teacher = teacher or {}
+        self.teacher_logits = teacher_logits or {}
         self.channels_last = channels_last
         if channels_last:
             self.net.to(memory_format=torch.channels_last)
@@ -75,7 +75,7 @@ class StageModule(L.LightningModule):
         return self
 
     def on_fit_start(self) -> None:
-        self.teacher = {s: t.to(self.device) for s, t in self.teacher.items()}  # once, not every step
+        self.teacher_logits = {s: t.to(self.device) for s, t in self.teacher_logits.items()}  # once, not every step
 
     def on_train_epoch_start(self) -> None:
         for m in self.frozen:
@@ -118,7 +118,7 @@ class StageModule(L.LightningModule):
         on their argmax), against the teachers' cached logits."""
         cfg = self.cfg
         slot = teacher_slot(case, cam) if cfg.objective == "distill_main_gate" else torch.zeros_like(case)
-        t_logits = self.teacher[split][batch["index"], slot]
+        t_logits = self.teacher_logits[split][batch["index"], slot]
         if cfg.objective == "distill_lidar_gate":
             student = F.mse_loss(out["g_l"], window_gate_value(t_logits))
         else:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import copy
 import os
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -47,8 +48,12 @@ def channels_last_inputs(cams: torch.Tensor, lidar: torch.Tensor) -> tuple[torch
     return cams, lidar.contiguous(memory_format=torch.channels_last)
 
 
-def network_outputs(net: nn.Module, rt: Runtime = Runtime()):
-    """``fn(cams, lidar) -> outputs`` for the evaluation loop, in the profile's precision and layout.
+OutputFn = Callable[[torch.Tensor, torch.Tensor], dict[str, torch.Tensor]]  # (cams, lidar) -> named outputs
+
+
+def output_fn(net: nn.Module, rt: Runtime = Runtime()) -> OutputFn:
+    """The function ``fn(cams, lidar) -> outputs`` that the evaluation loop calls, in the profile's precision
+    and layout.
 
     It runs a copy of ``net`` on the runtime's device and layout; ``net`` itself is left as it was.
     """

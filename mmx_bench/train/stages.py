@@ -134,10 +134,10 @@ def _setup(stage: str, cfg: StageConfig, profile: Profile, seed: int, data_path:
     dm = DriveDataModule(data_path, batch_size=tp.batch_size, samples_per_bin=k, seed=seed,
                          num_workers=tp.num_workers, eval_batch_size=tp.eval_batch_size)
     teachers = load_teachers(cfg, paths, fp, rt)  # once, for the caches and the evaluation
-    teacher = None
+    teacher_logits = None
     if cfg.objective != "regress":
-        teacher = {s: teacher_cache(cfg, paths, dm, fp, s, rt, teachers) for s in ("train", "val")}
-    module = StageModule(net, cfg, seed, fp, teacher, channels_last=rt.channels_last)
+        teacher_logits = {s: teacher_cache(cfg, paths, dm, fp, s, rt, teachers) for s in ("train", "val")}
+    module = StageModule(net, cfg, seed, fp, teacher_logits, channels_last=rt.channels_last)
     params = {"stage": stage, "train_cases": ",".join(map(str, cfg.cases)), "epochs": epochs, "samples_per_bin": k,
               "data_dir": str(data_path), **{f"cfg.{a}": v for a, v in asdict(cfg).items()},
               **{f"train.{a}": v for a, v in asdict(tp).items()}}
