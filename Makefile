@@ -47,7 +47,7 @@ export MMX_THREADS
 
 .DEFAULT_GOAL := help
 .PHONY: help setup test test-fast check lint flops bench data matrix table1 table2 table3 figures smoke ui matrix-rules \
-	ablations table-ablations table-precision walltime fitness diagnose claims drive robustness
+	ablations table-ablations table-precision walltime fitness diagnose claims drive robustness register
 .DELETE_ON_ERROR:
 # Finished stages and the dataset are never remade as intermediates.
 .SECONDARY:
@@ -111,9 +111,12 @@ matrix: $(call stages_for,$(MATRIX_STAGES)) ## train and evaluate every stage an
 
 ablations: $(call stages_for,$(ABLATIONS_STAGES)) ## the paper's ablations (section IV-D) as extra stages (PROFILE, SEEDS)
 
+register: $(call stages_for,$(MATRIX_STAGES)) ## every trained network as an MLflow model; MMEN, BL, NG, SD in the registry as mmx-PROFILE-<network>
+	$(call TABLE_CMD,register)
+
 smoke: ## the whole matrix, the ablations and every table and figure on PROFILE=tiny
 	$(MAKE) PROFILE=tiny SEEDS=0 table1 table2 table3 figures table-ablations table-precision \
-		fitness diagnose drive robustness claims
+		fitness diagnose drive robustness claims register
 	$(MAKE) PROFILE=tiny SEEDS=0 walltime
 
 ui: $(STAMP) ## the MLflow UI on 127.0.0.1:PORT over the same store, with links to the runs tables

@@ -79,6 +79,14 @@ def _cmd_table(args: argparse.Namespace) -> None:
     print("wrote " + ", ".join(str(p) for p in paths))
 
 
+def _cmd_register(args: argparse.Namespace) -> None:
+    from mmx_bench import models
+
+    seeds = [int(x) for x in args.seeds.split()] if args.seeds else None
+    for line in models.register(args.profile, seeds, Path(args.data) if args.data else None):
+        print(line)
+
+
 def tracking_check() -> None:
     from mmx_bench.tracking import check_tracking_uri
 
@@ -162,6 +170,13 @@ def build_parser() -> argparse.ArgumentParser:
         s.add_argument("--data")
         s.add_argument("--seeds", default="", help="restrict to these seeds (default: every seed with a run)")
         s.set_defaults(func=_cmd_table, which=which)
+
+    s = sub.add_parser("register", help="log every trained network as an MLflow model and register MMEN, BL, NG and "
+                       "SD of each seed as mmx-<profile>-<network>")
+    s.add_argument("--profile", default="cpu")
+    s.add_argument("--data")
+    s.add_argument("--seeds", default="", help="these seeds (default: every seed with a run)")
+    s.set_defaults(func=_cmd_register)
 
     s = sub.add_parser("matrix-rules", help="regenerate experiments/matrix.mk from the stage files")
     s.set_defaults(func=_cmd_matrix_rules)

@@ -230,6 +230,29 @@ def test_robustness_is_tabled_from_its_runs_for_every_network_corruption_and_sev
     assert (out / "figures" / "robustness.png").stat().st_size > 10_000
 
 
+def test_registered_networks_load_as_mlflow_models(smoke) -> None:
+    """make register (in the smoke): every trained steering network has a model; MMEN, BL, NG, SD are
+    registered, one version per seed, and load with mlflow.pyfunc as a user would (in three lines)."""
+    import mlflow
+    import numpy as np
+
+    from mmx_bench import models, tracking
+    from mmx_bench.data.format import open_dataset
+
+    c = tracking.client(smoke["env"]["MLFLOW_TRACKING_URI"])
+    for r in tracking.find_runs(c, "mmx-tiny", "tags.`mmx.kind` = 'train'"):
+        if r.data.tags["mmx.network"] in ("mmen", "baseline", "lidar_only", "sensor_dropout"):
+            assert models.MODEL_TAG in r.data.tags, r.data.tags["mmx.network"]
+    test = open_dataset(smoke["root"] / "data/tiny").split("test")
+    batch = {"cams": np.asarray(test.cams[:3]), "lidar": np.asarray(test.lidar[:3], dtype=np.float32)}
+    mlflow.set_tracking_uri(smoke["env"]["MLFLOW_TRACKING_URI"])
+    for network in models.REGISTERED:
+        (v,) = c.search_model_versions(f"name = 'mmx-tiny-{network}'")
+        assert v.tags["mmx.seed"] == "0" and float(v.tags["test_mse_case0"]) > 0
+        steer = mlflow.pyfunc.load_model(f"models:/mmx-tiny-{network}/{v.version}").predict(batch)
+        assert steer.shape == (3,) and np.isfinite(steer).all()
+
+
 def test_a_finished_matrix_is_not_rerun(smoke) -> None:
     proc = subprocess.run(["make", "-n", "matrix", "PROFILE=tiny"], cwd=REPO_ROOT, env=smoke["env"],
                           capture_output=True, text=True, timeout=60)
