@@ -313,6 +313,11 @@ def test_ui_serves_the_runs_metrics_and_artifacts(smoke) -> None:
         assert any(m["key"] == "test_mse_avg" for m in mmen["data"]["metrics"])
         files = api(f"artifacts/list?run_id={mmen['info']['run_id']}")["files"]
         assert {"predictions_test.csv", "weights.pt"} <= {f["path"] for f in files}
+        # the Dataset and Models columns: the dataset input, and the model that make register logged
+        (inp,) = mmen["inputs"]["dataset_inputs"]
+        assert inp["dataset"]["name"] == "tiny" and inp["tags"] == [{"key": "mlflow.data.context", "value": "train"}]
+        logged = api("logged-models/search", {"experiment_ids": [exp["experiment_id"]], "max_results": 100})["models"]
+        assert mmen["info"]["run_id"] in {m["info"]["source_run_id"] for m in logged}
         got = urllib.request.urlopen(f"{base}/get-artifact?path=predictions_test.csv&run_uuid="
                                      f"{mmen['info']['run_id']}", timeout=10).read()
         assert got.startswith(b"index,case,cam_off,steer,pred")
