@@ -9,6 +9,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -276,7 +277,8 @@ def free_port() -> int:
 def test_ui_serves_the_runs_metrics_and_artifacts(smoke) -> None:
     port = free_port()
     proc = subprocess.Popen([sys.executable, "-m", "mmx_bench", "ui", "--port", str(port)], cwd=REPO_ROOT,
-                            env=smoke["env"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                            env=smoke["env"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            start_new_session=True)  # its own group: the server's workers go with it
     base = f"http://127.0.0.1:{port}"
     try:
         deadline = time.time() + 60
@@ -322,8 +324,12 @@ def test_ui_serves_the_runs_metrics_and_artifacts(smoke) -> None:
                                      f"{mmen['info']['run_id']}", timeout=10).read()
         assert got.startswith(b"index,case,cam_off,steer,pred")
     finally:
-        proc.terminate()
-        out = proc.communicate(timeout=30)[0]
+        os.killpg(proc.pid, signal.SIGTERM)
+        try:
+            out = proc.communicate(timeout=30)[0]
+        except subprocess.TimeoutExpired:  # a loaded machine: the server's workers may outlive their grace
+            os.killpg(proc.pid, signal.SIGKILL)
+            out = proc.communicate(timeout=30)[0]
     assert f"{base}/#/experiments/{exp['experiment_id']}/runs?workflowType=machine_learning" in out
 
 
