@@ -26,8 +26,8 @@ from pathlib import Path
 
 import torch
 
+import mmx_bench.bench.report as report  # the sibling module, not through the package (no cycle)
 from mmx_bench import deploy, tracking
-from mmx_bench.bench import report
 from mmx_bench.bench.inputs import MixedBatch, gate_routes, mixed_batch, random_batch, route_fractions
 from mmx_bench.bench.parts import mmen_part_timings, onnx_part_timings
 from mmx_bench.bench.runners import OnnxRunners, TorchRunners
