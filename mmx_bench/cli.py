@@ -67,11 +67,16 @@ def _cmd_robustness_net(args: argparse.Namespace) -> None:
                                             Path(args.data) if args.data else None, args.test_samples)))
 
 
+def _seeds(args: argparse.Namespace) -> list[int] | None:
+    """``--seeds "0 1 2"`` as a list; empty = every seed with a run."""
+    return [int(x) for x in args.seeds.split()] if args.seeds else None
+
+
 def _cmd_table(args: argparse.Namespace) -> None:
     from mmx_bench.report.commands import write_report
 
     tracking_check()
-    seeds = [int(x) for x in args.seeds.split()] if args.seeds else None
+    seeds = _seeds(args)
     paths = write_report(args.which, args.profile, Path(args.data) if args.data else None, seeds, results_root())
     for p in paths:
         if p.suffix == ".md":
@@ -82,7 +87,7 @@ def _cmd_table(args: argparse.Namespace) -> None:
 def _cmd_register(args: argparse.Namespace) -> None:
     from mmx_bench import models
 
-    seeds = [int(x) for x in args.seeds.split()] if args.seeds else None
+    seeds = _seeds(args)
     for line in models.register(args.profile, seeds, Path(args.data) if args.data else None):
         print(line)
 

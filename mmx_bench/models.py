@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from mmx_bench import tracking
+from mmx_bench.data.format import Dataset
 from mmx_bench.sensors import CAMS_SHAPE, LIDAR_SHAPE
 
 MODEL_NAME = "model"  # runs:/<id>/model
@@ -55,12 +56,10 @@ def signature():  # -> mlflow.models.ModelSignature
         outputs=Schema([TensorSpec(np.dtype(np.float32), (-1,), "steer")]))
 
 
-def input_example(data: Path | None) -> dict[str, np.ndarray]:
+def input_example(ds: Dataset | None) -> dict[str, np.ndarray]:
     """One raw test sample of the dataset (or zeros, every sensor disabled, when there is none)."""
-    if data is not None:
-        from mmx_bench.data.format import open_dataset
-
-        test = open_dataset(data).split("test")
+    if ds is not None:
+        test = ds.split("test")
         return {"cams": np.asarray(test.cams[:1]), "lidar": np.asarray(test.lidar[:1], dtype=np.float32)}
     return {"cams": np.zeros((1, *CAMS_SHAPE), np.uint8), "lidar": np.zeros((1, *LIDAR_SHAPE), np.float32)}
 
@@ -118,7 +117,7 @@ def register(profile: str, seeds: list[int] | None, data: Path | None) -> list[s
     tag = checkpoints.profile_tag(profile, data)
     idx = load_runs(profile, tag, ds.fingerprint, seeds)
     c = tracking.client()
-    example = input_example(ds.path)
+    example = input_example(ds)
     lines = []
     for (network, seed), run in sorted(idx.runs.items()):
         if network not in list_networks():

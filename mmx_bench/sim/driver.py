@@ -147,8 +147,11 @@ class _Hand:
     u: float = 0.0
     released: bool = False
 
+    def __post_init__(self) -> None:
+        self.lag = 1.0 - math.exp(-DT / self.habits.lag_s)  # first-order response per step
+
     def label(self, demand: float) -> float:
-        self.u += (1.0 - math.exp(-DT / self.habits.lag_s)) * (demand - self.u)  # first-order response per step
+        self.u += self.lag * (demand - self.u)
         if self.released and abs(demand) > 0.15:
             self.released = False
         elif not self.released and abs(demand) < 0.07 and abs(self.u) < 0.15:
