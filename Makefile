@@ -47,7 +47,7 @@ export MMX_THREADS
 
 .DEFAULT_GOAL := help
 .PHONY: help setup test test-fast check lint flops bench data matrix table1 table2 table3 figures smoke ui matrix-rules \
-	ablations table-ablations table-precision walltime fitness diagnose claims drive robustness register
+	ablations table-ablations table-precision walltime fitness diagnose claims drive robustness register report
 .DELETE_ON_ERROR:
 # Finished stages and the dataset are never remade as intermediates.
 .SECONDARY:
@@ -117,7 +117,7 @@ register: $(call stages_for,$(MATRIX_STAGES)) ## every trained network as an MLf
 smoke: ## the whole matrix, the ablations and every table and figure on PROFILE=tiny
 	$(MAKE) PROFILE=tiny SEEDS=0 table1 table2 table3 figures table-ablations table-precision \
 		fitness diagnose drive robustness claims register
-	$(MAKE) PROFILE=tiny SEEDS=0 walltime
+	$(MAKE) PROFILE=tiny SEEDS=0 walltime report
 
 ui: $(STAMP) ## the MLflow UI on 127.0.0.1:PORT over the same store, with links to the runs tables
 	$(PY) -m mmx_bench ui --port $(PORT)

@@ -227,3 +227,6 @@ drive: $(foreach s,$(SEEDS),$(foreach n,$(DRIVE_NETWORKS),$(RUNS)/seed$(s)/drive
 
 robustness: $(foreach s,$(SEEDS),$(foreach n,$(ROBUSTNESS_NETWORKS),$(RUNS)/seed$(s)/robustness/$(n).json)) ## every network under corruptions at severities 1-5 -> results/PROFILE/robustness.*
 	$(call TABLE_CMD,robustness)
+
+report: $(DATASET) | $(STAMP) ## every report and figure built so far on one self-contained page -> results/PROFILE/report.html
+	$(call TABLE_CMD,report)

@@ -76,6 +76,25 @@ def test_figures_are_written(smoke) -> None:
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
 
 
+def test_the_report_page_holds_every_report_and_figure_of_the_matrix(smoke) -> None:
+    """make report: each Markdown report of results/tiny a section, each figure embedded, nothing outside."""
+    import re
+
+    out = smoke["root"] / "results/tiny"
+    html = (out / "report.html").read_text()
+    for md in out.glob("*.md"):
+        assert f'<section id="{md.stem}">' in html, md.name
+    sources = re.findall(r'src="([^"]*)"', html)
+    assert len(sources) == len(list((out / "figures").glob("*.png"))) >= 9
+    assert all(s.startswith("data:image/png;base64,") for s in sources)
+    assert "Not built yet:</strong> <code>make flops</code>, <code>make bench</code>." in html
+    from mmx_bench import tracking
+
+    c = tracking.client(smoke["env"]["MLFLOW_TRACKING_URI"])
+    (run,) = tracking.find_runs(c, "mmx-tiny", "tags.`mmx.kind` = 'report'")
+    assert [a.path for a in c.list_artifacts(run.info.run_id)] == ["report.html"]
+
+
 def test_mlflow_holds_every_stage_with_the_design_tags(smoke) -> None:
     from mmx_bench import tracking
     from mmx_bench.config import list_stages

@@ -94,6 +94,12 @@ def _robustness(idx: RunIndex, out: Path, tag: str, ds: Dataset) -> list[Path]:
     return robustness.robustness_table(idx, out, tag, ds.fingerprint)
 
 
+def _page(idx: RunIndex, out: Path, tag: str, ds: Dataset) -> list[Path]:
+    from mmx_bench.report import page
+
+    return page.report_page(idx, out, tag, ds)
+
+
 _S21 = "s21_case1 s21_case2 s21_case3 s21_case4 s21_case5"
 _CHECKS = "$(foreach s,$(CHECK_SEEDS),$(foreach st,$(CHECK_STAGES),$(RUNS)/seed$(s)/$(st).pt))"
 
@@ -122,6 +128,9 @@ REPORTS: dict[str, Report] = {
                     "closed-loop driving under sensor failures, every network -> results/PROFILE/drive.*"),
     "robustness": Report(("robustness",), _robustness, _per_network("robustness", "ROBUSTNESS_NETWORKS"),
                          "every network under corruptions at severities 1-5 -> results/PROFILE/robustness.*"),
+    # last: it collects what the others wrote, so it is made after them (make report does not rebuild them)
+    "report": Report(("train",), _page, "$(DATASET) | $(STAMP)",
+                     "every report and figure built so far on one self-contained page -> results/PROFILE/report.html"),
 }
 
 

@@ -182,7 +182,7 @@ def _samples(idx: RunIndex) -> str:
 
 def keep_current(idx: RunIndex, digest: str) -> RunIndex:
     """``idx`` without the runs made with other corruptions than ``digest`` (a changed scale or function)."""
-    return RunIndex({k: r for k, r in idx.runs.items() if r.data.tags.get("mmx.robustness") == digest})
+    return RunIndex({k: r for k, r in idx.runs.items() if r.data.tags.get("mmx.robustness") == digest}, idx.profile)
 
 
 def _div(a: float, b: float) -> float:

@@ -32,6 +32,7 @@ class RunIndex:
     """The latest FINISHED run per (network, seed) of one profile and dataset."""
 
     runs: dict[tuple[str, int], object] = field(default_factory=dict)
+    profile: str = ""  # whose MLflow experiment the runs came from (set by load_runs)
 
     def seeds(self, network: str) -> list[int]:
         return sorted(s for n, s in self.runs if n == network)
@@ -59,7 +60,7 @@ def load_runs(profile: str, profile_tag: str, fingerprint: str, seeds: list[int]
               uri: str | None = None, kinds: tuple[str, ...] = ("train",)) -> RunIndex:
     """The runs of ``kinds`` (``train``: the main matrix; ``ablation``: ablations and checks)."""
     c = tracking.client(uri)
-    idx = RunIndex()
+    idx = RunIndex(profile=profile)
     for kind in kinds:  # ablation runs carry their stage as network id, so the kinds never share a key
         flt = (f"tags.`mmx.kind` = '{kind}' AND tags.`mmx.profile` = '{profile_tag}' "
                f"AND tags.`mmx.dataset` = '{fingerprint}'")
