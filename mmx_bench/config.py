@@ -84,6 +84,9 @@ class TrainConfig:
     strategy: str = "auto"
     num_workers: int = 0
     eval_batch_size: int = 128
+    # A stage that freezes a network's cacheable parts (s13: G^L; s3: both gates) computes their outputs once
+    # per dataset instead of in every step (train/caches.py); false: in every step, as written.
+    frozen_cache: bool = True
 
 
 @dataclass

@@ -38,6 +38,19 @@ def slot_inputs() -> list[tuple[int, int]]:
     return [(1, c) for c in (-1, 0, 1, 2)] + [(c, -1) for c in (2, 3, 4, 5)]
 
 
+def stage_slots(cases: list[int]) -> list[tuple[int, int]] | None:
+    """The input variants a stage on ``cases`` trains and validates on: clean inputs alone, or the 8 slots of
+    cases 1-5; None for a mix of clean and failed inputs (no stage has one)."""
+    if cases == [0]:
+        return [(0, -1)]
+    return slot_inputs() if 0 not in cases else None
+
+
+def stage_slot(cases: list[int], case: torch.Tensor, cam_choice: torch.Tensor) -> torch.Tensor:
+    """Each sample's slot of ``stage_slots(cases)``."""
+    return torch.zeros_like(case) if cases == [0] else teacher_slot(case, cam_choice)
+
+
 def freeze(net: nn.Module, prefixes: list[str]) -> list[nn.Module]:
     """No gradient and eval mode (BatchNorm's running statistics) for the modules under ``prefixes``."""
     mods = [net.get_submodule(p) if p else net for p in prefixes]
@@ -61,6 +74,8 @@ class StageModule(L.LightningModule):
         self.net, self.cfg, self.seed, self.fingerprint = net, cfg, seed, fingerprint
         self.frozen = freeze(net, cfg.frozen)
         self.teacher_logits = teacher_logits or {}
+        # split -> {name: [N, slots, ...]}: the frozen parts' outputs, when the stage caches them (stages._setup)
+        self.frozen_outputs: dict[str, dict[str, torch.Tensor]] = {}
         self.channels_last = channels_last
         if channels_last:
             self.net.to(memory_format=torch.channels_last)
@@ -76,6 +91,7 @@ class StageModule(L.LightningModule):
 
     def on_fit_start(self) -> None:
         self.teacher_logits = {s: t.to(self.device) for s, t in self.teacher_logits.items()}  # once, not every step
+        self.frozen_outputs = {s: {k: t.to(self.device) for k, t in d.items()} for s, d in self.frozen_outputs.items()}
 
     def on_train_epoch_start(self) -> None:
         for m in self.frozen:
@@ -100,8 +116,14 @@ class StageModule(L.LightningModule):
             cams, lidar = channels_last_inputs(cams, lidar)
         cfg = self.cfg
         if cfg.objective == "regress":
-            out = (self.net.forward_train(cams, lidar, self._step_generator(), cfg.gate_relaxation) if train
-                   else self.net.forward_aux(cams, lidar))
+            if split in self.frozen_outputs:  # the frozen parts' outputs read from their cache
+                slot = stage_slot(cfg.cases, case, cam)
+                cached = {k: t[batch["index"], slot] for k, t in self.frozen_outputs[split].items()}
+                out = self.net.forward_aux(cams, lidar, cached=cached)
+            elif train:
+                out = self.net.forward_train(cams, lidar, self._step_generator(), cfg.gate_relaxation)
+            else:
+                out = self.net.forward_aux(cams, lidar)
             return losses.regression_loss(out, batch["steer"], cfg.alpha, cfg.beta, cfg.sd_lambda, train), out
         out = self.net.forward_aux(cams, lidar)
         return self._distill(out, batch, case, cam, split), out
