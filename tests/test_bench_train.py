@@ -26,8 +26,23 @@ def test_training_rows_cover_each_stage_precision_and_source_and_derive_the_data
         assert r["data_path_overhead_pct"] == pytest.approx(100 * (mem / r["samples_per_s"] - 1), abs=0.2)
     base = by[("baseline", "32-true" + cl, "memory")]
     assert base["train_gflops"] == pytest.approx(3 * 205.0e6 * base["samples_per_s"] / 1e9, rel=0.01)
-    assert base["matmul_peak_gflops"] > 0 and "train_gflops" not in by[("s3", "32-true" + cl, "memory")]
+    assert base["matmul_peak_gflops"] > 0 and base["train_mflops_per_sample"] == pytest.approx(615.0)
+    s3 = by[("s3", "32-true" + cl, "memory")]
+    per_route = bench_train.s3_training_mflops()
+    lo, hi = sorted(per_route.values())
+    assert lo <= s3["train_mflops_per_sample"] <= hi  # a mix of its two routes' costs
+    assert s3["train_gflops"] == pytest.approx(s3["train_mflops_per_sample"] * s3["samples_per_s"] / 1e3, rel=0.01)
     assert "Simulator:" in md and "Data path cost" in md and "| s3 |" in md
+
+
+def test_s3_trains_its_gates_forward_only_and_the_chosen_expert_three_times() -> None:
+    from mmx_bench.sensors import CENTER_CAM, LIDAR_INDEX
+
+    mflops = bench_train.s3_training_mflops()
+    # Table III's routes (paper convention, 35.7 and 58.2 MFLOPs) with everything but the gates counted 3 x;
+    # the main gate costs about 7.5 MFLOPs and G^L about 2 (forward only)
+    assert set(mflops) == {LIDAR_INDEX, CENTER_CAM}
+    assert 35.7 * 2 < mflops[LIDAR_INDEX] < 35.7 * 3 and 58.2 * 2 < mflops[CENTER_CAM] < 58.2 * 3
 
 
 def test_matmul_peak_is_a_rate() -> None:

@@ -7,8 +7,9 @@
   training draws; the profile's workers) and once fed one batch held in memory. The difference
   is the data path's cost; the masking itself runs inside the training step in both, and is
   timed on its own as well.
-- Achieved training GFLOP/s of the baseline: 3 x its forward FLOPs (forward + backward, the usual
-  estimate) x samples/s, beside the matmul peak of the same dtype.
+- Achieved training GFLOP/s per stage, beside the matmul peak of the same dtype: the baseline's 3 x its
+  forward FLOPs (forward + backward, the usual estimate) x samples/s; s3's frozen gates once (forward only)
+  and the chosen expert and head 3 x, weighted by the routes its batches took.
 
 Runs interleave the variants in rounds and report medians, like the inference half.
 """
@@ -40,6 +41,7 @@ class TrainCase:
     channels_last: bool
     source: str  # loader (the real data path) | memory (one batch held in memory)
     rates: list[float] = field(default_factory=list)  # samples/s per round
+    lidar_shares: list[float] = field(default_factory=list)  # s3: the share of samples routed to LiDAR, per round
 
     @property
     def label(self) -> str:
@@ -81,8 +83,29 @@ class StepThroughput(L.Callback):
         return self.n / (self.t1 - self.t0)
 
 
+def s3_training_mflops() -> dict[int, float]:
+    """Training MFLOPs per sample of stage s3 on each of MMEN's routes (paper convention, batch 1): the frozen
+    gates' forward once, the chosen expert and the head 3 x their forward (forward + backward)."""
+    from mmx_bench.flops import count_flops, example_inputs, row_module
+    from mmx_bench.nets import network_spec
+    from mmx_bench.sensors import LIDAR_INDEX
+
+    spec = network_spec("mmen")
+    net = spec.cls().eval()
+    cams, lidar = example_inputs(1)
+    main_gate = count_flops(net.main_gate, (cams, lidar)).paper / 1e6
+    lidar_gate = count_flops(net.lidar_gate, (lidar,)).paper / 1e6
+    out = {}
+    for row in spec.rows:  # one LiDAR route and one camera route: the three cameras cost alike
+        total = count_flops(row_module(row, spec), (cams, lidar)).paper / 1e6
+        frozen = main_gate + (lidar_gate if row.route == LIDAR_INDEX else 0.0)
+        out[int(row.route)] = frozen + 3 * (total - frozen)
+    return out
+
+
 def train_rate(case: TrainCase, data: Path, batch: int, steps: int, skip: int, num_workers: int) -> float:
-    """Training samples/s of ``case.stage`` (random weights; its frozen parts frozen) for ``steps`` batches."""
+    """Training samples/s of ``case.stage`` (random weights; its frozen parts frozen) for ``steps`` batches;
+    for s3 the share of samples its main gate routed to LiDAR goes to ``case.lidar_shares``."""
     from mmx_bench.data.batches import batch_loader
     from mmx_bench.data.module import DriveDataModule
     from mmx_bench.train.checkpoints import build_net
@@ -101,11 +124,18 @@ def train_rate(case: TrainCase, data: Path, batch: int, steps: int, skip: int, n
         one = next(iter(batch_loader(dm.data("train"), batch, dm.train_sampler())))
         loader = DataLoader([one] * steps, batch_size=None)  # the same collated batch, no reads
     timer = StepThroughput(skip)
+    routes: list[torch.Tensor] = []
+    if hasattr(net, "main_gate"):
+        net.main_gate.register_forward_hook(lambda m, i, o: routes.append(o.argmax(1)))
     trainer = L.Trainer(max_steps=steps, limit_val_batches=0, num_sanity_val_steps=0, logger=False,
                         enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False,
                         accelerator="cpu", devices=1, precision=resolve_precision(case.precision, "cpu"),
                         callbacks=[timer])
     trainer.fit(module, train_dataloaders=loader)
+    if routes:
+        from mmx_bench.sensors import LIDAR_INDEX
+
+        case.lidar_shares.append(float((torch.cat(routes) == LIDAR_INDEX).float().mean()))
     return timer.rate
 
 
@@ -147,6 +177,7 @@ def run_training_bench(threads: int = 2, rounds: int = 3, batch: int = 64, steps
                 c.rates.append(train_rate(c, data, batch, steps, skip, num_workers))
             print(f"bench: training round {r + 1}/{rounds} done", flush=True)
     rate = {(c.stage, c.precision, c.source): statistics.median(c.rates) for c in cases}
+    s3_mflops = s3_training_mflops()
     rows = []
     for c in cases:
         sps = rate[(c.stage, c.precision, c.source)]
@@ -155,11 +186,24 @@ def run_training_bench(threads: int = 2, rounds: int = 3, batch: int = 64, steps
                "samples_per_s": round(sps, 2), "data_path_overhead_pct": round(100 * (mem / sps - 1), 1),
                "masking_ms_per_batch": round(mask_ms[c.stage], 3), "rounds": len(c.rates), "threads": threads,
                "workers": num_workers}
-        if c.stage == "baseline" and baseline_mflops:
-            gflops = 3 * baseline_mflops * 1e6 * sps / 1e9
-            row |= {"train_gflops": round(gflops, 1), "matmul_peak_gflops": round(peaks[c.precision], 1)}
+        mflops = _train_mflops(c, baseline_mflops, s3_mflops)
+        if mflops is not None:
+            row |= {"train_mflops_per_sample": round(mflops, 2), "train_gflops": round(mflops * sps / 1e3, 1),
+                    "matmul_peak_gflops": round(peaks[c.precision], 1)}
         rows.append(row)
     return rows, training_markdown(rows, fps, peaks, batch, threads, num_workers, mask_ms, rate)
+
+
+def _train_mflops(c: TrainCase, baseline_mflops: float | None, s3_mflops: dict[int, float]) -> float | None:
+    """Training MFLOPs per sample of the case's stage (the baseline: 3 x forward; s3: by its route mix)."""
+    from mmx_bench.sensors import CENTER_CAM, LIDAR_INDEX
+
+    if c.stage == "baseline":
+        return 3 * baseline_mflops if baseline_mflops else None
+    if c.stage == "s3" and c.lidar_shares:
+        share = statistics.median(c.lidar_shares)
+        return share * s3_mflops[LIDAR_INDEX] + (1 - share) * s3_mflops[CENTER_CAM]
+    return None
 
 
 def training_markdown(rows: list[dict[str, object]], fps: float, peaks: dict[str, float], batch: int, threads: int,
@@ -167,7 +211,7 @@ def training_markdown(rows: list[dict[str, object]], fps: float, peaks: dict[str
     from mmx_bench.train.runtime import cpu_has_native_bf16
 
     table = markdown_table(
-        ("stage", "precision", "data", "samples/s", "data path cost", "GFLOP/s (3 x fwd)", "matmul peak"),
+        ("stage", "precision", "data", "samples/s", "data path cost", "training GFLOP/s", "matmul peak"),
         [(r["stage"], r["precision"], "real DataModule" if r["source"] == "loader" else "one batch in memory",
           f"{r['samples_per_s']:.1f}", f"{r['data_path_overhead_pct']:+.1f}%" if r["source"] == "loader" else "",
           f"{r['train_gflops']:.0f}" if "train_gflops" in r else "",
@@ -186,4 +230,8 @@ def training_markdown(rows: list[dict[str, object]], fps: float, peaks: dict[str
                "fallback, so it measures nothing of bf16.\n") +
             f"Data path cost = samples/s with one batch in memory / samples/s with the real DataModule - 1 "
             f"(DataLoader workers: {workers}); the training draws and masks, inside every step, take "
-            + ", ".join(f"{ms:.1f} ms per batch for {s}" for s, ms in mask_ms.items()) + ".\n\n" + table)
+            + ", ".join(f"{ms:.1f} ms per batch for {s}" for s, ms in mask_ms.items()) + ".\n"
+            "Training GFLOP/s = training MFLOPs per sample (paper convention) x samples/s: the baseline's 3 x its "
+            "forward (forward + backward); s3's frozen gates once and the chosen expert and head 3 x, weighted by "
+            "the share of samples its (random-weight) main gate routed to LiDAR (`train_mflops_per_sample` in "
+            "bench_train.csv).\n\n" + table)
