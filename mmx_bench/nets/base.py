@@ -16,7 +16,7 @@ from torch import nn
 
 from mmx_bench.sensors import CAMS_SHAPE, LIDAR_INDEX, LIDAR_SHAPE
 
-HEAD_HIDDEN = 64  # the paper gives no head sizes; 64 keeps every head under 0.1% of its network's FLOPs
+HEAD_HIDDEN = 64  # the paper gives no head sizes; 64 keeps every head at 0.1-0.25% of its network's FLOPs
 
 
 def check_inputs(cams: torch.Tensor, lidar: torch.Tensor) -> None:
