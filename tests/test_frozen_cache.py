@@ -5,13 +5,16 @@ from __future__ import annotations
 
 from types import SimpleNamespace
 
+import numpy as np
 import pytest
 import torch
 
 from mmx_bench.config import load_profile, load_stage
+from mmx_bench.data.batches import BalancedSampler, balanced_indices
 from mmx_bench.nets import create_network, list_networks
-from mmx_bench.train.caches import frozen_cache_splits
-from mmx_bench.train.modules import slot_inputs, stage_slot, stage_slots, teacher_slot
+from mmx_bench.sensors import train_draws
+from mmx_bench.train.caches import frozen_cache_splits, read_pairs
+from mmx_bench.train.modules import cached, slot_inputs, stage_slot, stage_slots, teacher_slot
 from tests.test_networks import MMEN_PARTS, batch, count_calls
 
 CACHEABLE = [n for n in list_networks() if create_network(n).FROZEN_PARTS]
@@ -46,18 +49,46 @@ def test_the_slots_of_a_stage_are_its_input_variants() -> None:
     assert stage_slot([0], torch.zeros(3, dtype=torch.long), torch.tensor([-1, 0, 2])).tolist() == [0, 0, 0]
 
 
-def _dm(train: int, val: int, draws: int) -> SimpleNamespace:
-    split = {"train": [0] * train, "val": [0] * val}  # a split's length: its frames
-    return SimpleNamespace(train_sampler=lambda: [0] * draws, dataset=SimpleNamespace(split=split.__getitem__))
+def _dm(train: int, val: int, k: int) -> SimpleNamespace:
+    """A DataModule stand-in: splits of ``train`` / ``val`` frames, steering spread over every bin."""
+    class Split(SimpleNamespace):
+        def __len__(self) -> int:
+            return len(self.steer)
+
+    splits = {"train": Split(steer=np.linspace(-1, 1, train).round(2)), "val": Split(steer=np.zeros(val))}
+    return SimpleNamespace(dataset=SimpleNamespace(split=splits.__getitem__), samples_per_bin=k, fingerprint="f" * 64,
+                           train_sampler=lambda: BalancedSampler(splits["train"].steer, k, 0))
 
 
-def test_a_split_is_cached_only_where_it_is_read_more_often_than_the_cache_computes() -> None:
+def test_the_cache_plans_exactly_the_pairs_the_stage_reads() -> None:
+    dm = _dm(240, 24, 8)
+    pairs = read_pairs(load_stage("s3"), dm, seed=3, epochs=2, split="train")
+    want = set()
+    for epoch in range(2):
+        idx = torch.from_numpy(balanced_indices(dm.dataset.split("train").steer, 8, 3, epoch))
+        case, cam = train_draws(3, epoch, idx, [1, 2, 3, 4, 5])
+        want |= set(zip(idx.tolist(), stage_slot([1, 2, 3, 4, 5], case, cam).tolist(), strict=True))
+    assert {tuple(p) for p in pairs.tolist()} == want and len(pairs) == len(want)
+    val = read_pairs(load_stage("s3"), dm, seed=3, epochs=2, split="val")
+    assert len(val) == 24 * 5 and set(val[:, 1].tolist()) <= set(range(8))  # each sample once per case
+    assert read_pairs(load_stage("s13"), dm, seed=3, epochs=2, split="val")[:, 1].tolist() == [0] * 24
+
+
+def test_reading_a_pair_the_cache_did_not_plan_is_an_error() -> None:
+    table = torch.full((4, 8, 3), float("nan"))
+    table[1, 2] = 1.0
+    assert cached(table, torch.tensor([1]), torch.tensor([2]), "teacher").tolist() == [[1.0, 1.0, 1.0]]
+    with pytest.raises(RuntimeError, match=r"teacher cache has no entry for samples \[3\]"):
+        cached(table, torch.tensor([1, 3]), torch.tensor([2, 2]), "teacher")
+
+
+def test_a_split_is_cached_only_where_each_pair_is_read_twice_on_average() -> None:
     cpu = load_profile("cpu")
-    dm = _dm(cpu.data.train, cpu.data.val, 7 * cpu.train.samples_per_bin)  # 24,000 / 600 frames, 3,500 draws
-    splits = {st: frozen_cache_splits(load_stage(st), create_network(load_stage(st).network), dm, cpu.train.epochs,
+    dm = _dm(cpu.data.train, cpu.data.val, cpu.train.samples_per_bin)  # 24,000 / 600 frames, 3,500 draws an epoch
+    splits = {st: frozen_cache_splits(load_stage(st), create_network(load_stage(st).network), dm, 0, cpu.train.epochs,
                                       True) for st in ("s13", "s3", "s3_top2", "baseline", "mmen_e2e", "s11")}
-    # s13: one variant, 16 x 3,500 draws > 24,000 frames; s3: 8 variants, 56,000 draws < 192,000
+    # s13: one variant, 16 x 3,500 draws of 24,000 frames; s3: eight variants, nearly every draw a new pair
     assert splits == {"s13": ["train", "val"], "s3": ["val"], "s3_top2": ["val"], "baseline": [], "mmen_e2e": [],
                       "s11": []}
-    assert frozen_cache_splits(load_stage("s13"), create_network("lidar_gating"), dm, 16, False) == []
-    assert frozen_cache_splits(load_stage("s3"), create_network("mmen"), _dm(24000, 600, 3500), 1, True) == []
+    assert frozen_cache_splits(load_stage("s13"), create_network("lidar_gating"), dm, 0, 16, False) == []
+    assert frozen_cache_splits(load_stage("s3"), create_network("mmen"), dm, 0, 1, True) == []

@@ -1,21 +1,28 @@
 """Teachers and their caches: the output functions of the stages a stage needs, the teacher logits of the
-distillation stages (s12, s22), and the outputs of a stage's frozen parts (s13's G^L, s3's two gates), each
-computed once per dataset and checkpoint."""
+distillation stages (s12, s22), and the outputs of a stage's frozen parts (s13's G^L, s3's two gates).
+
+A cache holds what the stage will read and nothing else: the (sample, input variant) pairs of every
+epoch's training draws, and each validation sample in each of the stage's cases. Those are pure
+functions of the seed, the epochs and the dataset, so they are known before training starts. Pairs the
+stage never reads stay NaN, and reading one is an error (``modules.cached``).
+"""
 
 from __future__ import annotations
 
 import hashlib
 import io
 import json
+from collections.abc import Callable
+from pathlib import Path
 
 import torch
 
 from mmx_bench.config import StageConfig
-from mmx_bench.data.batches import batch_loader
+from mmx_bench.data.batches import balanced_indices, batch_loader
 from mmx_bench.io import atomic_write_bytes
-from mmx_bench.sensors import FAILURE_CASES, apply_failure
+from mmx_bench.sensors import FAILURE_CASES, apply_failure, eval_camera_choice, train_draws
 from mmx_bench.train.checkpoints import StagePaths, load_stage_net
-from mmx_bench.train.modules import N_TEACHER_SLOTS, slot_inputs, stage_slots
+from mmx_bench.train.modules import stage_slot, stage_slots
 from mmx_bench.train.runtime import Runtime, channels_last_inputs, output_fn
 
 
@@ -35,45 +42,50 @@ def load_teachers(cfg: StageConfig, paths: StagePaths, fingerprint: str, rt: Run
     return out
 
 
-def teacher_cache(cfg: StageConfig, paths: StagePaths, dm, fingerprint: str, split: str, rt: Runtime,
-                  teachers: dict) -> torch.Tensor:
-    """Teacher logits for every sample of ``split``: ``[N, slots, k]``.
-
-    s12: the s11 gate on clean inputs (1 slot). s22: each case's s21 teacher on that case's
-    inputs, case 1 with all four camera draws (8 slots, see ``modules.slot_inputs``).
-    """
-    names = cfg.needs
-    key = _key(fingerprint, split, paths, names)
-    path = paths.cache(f"{'+'.join(names) if len(names) == 1 else 's21'}-{split}-{key}")
-    if path.is_file():
-        return torch.load(path, weights_only=True)
-    if cfg.objective == "distill_lidar_gate":
-        slots = [(0, -1, teachers[names[0]])]
+def read_pairs(cfg: StageConfig, dm, seed: int, epochs: int, split: str) -> torch.Tensor:
+    """``[P, 2]`` (sample index, slot of ``modules.stage_slots``): every pair the stage reads from ``split``,
+    each once. Training: each epoch's balanced draw with its cases and camera draws; validation: each
+    sample in each of the stage's cases, case 1 with the sample's fixed camera."""
+    idx, case, cam = [], [], []
+    if split == "train":
+        steer = dm.dataset.split("train").steer
+        for epoch in range(epochs):
+            i = torch.from_numpy(balanced_indices(steer, dm.samples_per_bin, seed, epoch))
+            c, k = train_draws(seed, epoch, i, cfg.cases)
+            idx, case, cam = [*idx, i], [*case, c], [*cam, k]
     else:
-        slots = [(c, cam, teachers[f"s21_case{c}"]) for c, cam in slot_inputs()]
-        assert len(slots) == N_TEACHER_SLOTS
-    print(f"[{cfg.network}] caching teacher outputs on {split}: {len(slots)} input variants", flush=True)
+        i = torch.arange(len(dm.dataset.split(split)))
+        k = eval_camera_choice(dm.fingerprint, split, i)
+        for c in cfg.cases:
+            idx, case, cam = [*idx, i], [*case, torch.full_like(i, c)], [*cam, k]
+    i, c, k = torch.cat(idx), torch.cat(case), torch.cat(cam)
+    return torch.unique(torch.stack([i, stage_slot(cfg.cases, c, k)], 1), dim=0)
+
+
+def _path(cfg: StageConfig, paths: StagePaths, dm, split: str, name: str, seed: int, epochs: int) -> Path:
+    """A cache's file, keyed by the dataset, the split, what is read (seed, epochs, K, cases) and the bytes of
+    every checkpoint it was computed from."""
+    key = hashlib.sha256(json.dumps([dm.fingerprint, split, seed, epochs, dm.samples_per_bin, cfg.cases, [
+        hashlib.sha256(paths.final(n).read_bytes()).hexdigest() for n in cfg.needs]]).encode()).hexdigest()[:16]
+    return paths.cache(f"{name}-{split}-{key}")
+
+
+def _compute(dm, split: str, rt: Runtime, pairs: torch.Tensor, slots: list[tuple[int, int]],
+             fn: Callable[[int, torch.Tensor, torch.Tensor], dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
+    """``fn(slot, cams, lidar)`` on each pair's sample under its slot's failure case: ``{name: [N, slots, ...]}``,
+    NaN where no pair is."""
     n = len(dm.dataset.split(split))
-    out = None
+    out: dict[str, torch.Tensor] = {}
     with torch.inference_mode():
-        for batch in batch_loader(dm.data(split), dm.eval_batch_size):
-            idx = batch["index"]
-            for j, (case, cam, t) in enumerate(slots):
+        for j, (case, cam) in enumerate(slots):
+            wanted = pairs[pairs[:, 1] == j, 0].tolist()
+            for batch in batch_loader(dm.data(split), dm.eval_batch_size, wanted) if wanted else []:
+                idx = batch["index"]
                 cams, lidar = apply_failure(batch["cams"].to(rt.device), batch["lidar"].to(rt.device),
                                             torch.full_like(idx, case), torch.full_like(idx, cam))
-                logits = t(cams, lidar)["gate_logits"].cpu()
-                if out is None:
-                    out = torch.zeros(n, len(slots), logits.shape[1])
-                out[idx, j] = logits.float()
-    assert out is not None
-    _save(path, out)
+                for k, v in fn(j, cams, lidar).items():
+                    out.setdefault(k, torch.full((n, len(slots), *v.shape[1:]), float("nan")))[idx, j] = v.float().cpu()
     return out
-
-
-def _key(fingerprint: str, split: str, paths: StagePaths, needs: list[str]) -> str:
-    """A cache's key: the dataset, the split and the bytes of every checkpoint it was computed from."""
-    return hashlib.sha256(json.dumps([fingerprint, split, [
-        hashlib.sha256(paths.final(n).read_bytes()).hexdigest() for n in needs]]).encode()).hexdigest()[:16]
 
 
 def _save(path, obj: object) -> None:
@@ -82,49 +94,66 @@ def _save(path, obj: object) -> None:
     atomic_write_bytes(path, buf.getvalue())
 
 
-def frozen_cache_splits(cfg: StageConfig, net: torch.nn.Module, dm, epochs: int, enabled: bool) -> list[str]:
+def teacher_cache(cfg: StageConfig, paths: StagePaths, dm, split: str, rt: Runtime, teachers: dict, seed: int,
+                  epochs: int) -> torch.Tensor:
+    """Teacher logits ``[N, slots, k]`` of the pairs the stage reads from ``split``.
+
+    s12: the s11 gate on clean inputs (1 slot). s22: each case's s21 teacher on that case's
+    inputs, case 1 with each of its four camera draws (8 slots, see ``modules.slot_inputs``).
+    """
+    names = cfg.needs
+    path = _path(cfg, paths, dm, split, "+".join(names) if len(names) == 1 else "s21", seed, epochs)
+    if path.is_file():
+        return torch.load(path, weights_only=True)
+    slots = stage_slots(cfg.cases)
+    assert slots is not None
+    slot_teacher = [teachers[names[0]] if cfg.objective == "distill_lidar_gate" else teachers[f"s21_case{c}"]
+                    for c, _ in slots]
+    pairs = read_pairs(cfg, dm, seed, epochs, split)
+    print(f"[{cfg.network}] caching teacher outputs on {split}: {len(pairs)} (sample, input variant) pairs",
+          flush=True)
+    out = _compute(dm, split, rt, pairs, slots,
+                   lambda j, cams, lidar: {"t": slot_teacher[j](cams, lidar)["gate_logits"]})
+    _save(path, out["t"])
+    return out["t"]
+
+
+def frozen_cache_splits(cfg: StageConfig, net: torch.nn.Module, dm, seed: int, epochs: int,
+                        enabled: bool) -> list[str]:
     """The splits whose frozen-part outputs the stage reads from a cache.
 
     Only a stage that freezes every part the network can cache, and trains as the network runs (no
-    relaxation) on clean inputs or on cases 1-5, has one; and only for a split it reads more often than the
-    cache would compute (every sample in every input variant): validation reads its fixed samples in
-    every epoch and case, so it gains; training draws fresh samples and variants, so on a large set (the
-    cpu profile's s3: 16 x 3,500 draws against 24,000 x 8 variants) computing in the step is cheaper.
+    relaxation) on clean inputs or on cases 1-5, has one; and only for a split that reads each cached
+    pair at least twice on average: validation reads its fixed pairs in every epoch; training draws fresh
+    samples and variants, so the cpu profile's s13 (one variant) gains and its s3 (eight) does not.
     """
     parts = getattr(net, "FROZEN_PARTS", ())
-    slots = stage_slots(cfg.cases)
     if not (enabled and parts and set(parts) <= set(cfg.frozen) and cfg.objective == "regress"
-            and cfg.gate_relaxation == "none" and slots is not None):
+            and cfg.gate_relaxation == "none" and stage_slots(cfg.cases) is not None):
         return []
     reads = {"train": epochs * len(dm.train_sampler()), "val": epochs * len(dm.dataset.split("val")) * len(cfg.cases)}
-    return [s for s, n in reads.items() if n > len(dm.dataset.split(s)) * len(slots)]
+    return [s for s, n in reads.items() if n >= 2 * len(read_pairs(cfg, dm, seed, epochs, s))]
 
 
-def frozen_cache(cfg: StageConfig, paths: StagePaths, dm, fingerprint: str, split: str, rt: Runtime,
-                 net: torch.nn.Module) -> dict[str, torch.Tensor]:
-    """``net.frozen_parts`` on every sample of ``split`` and input variant of the stage:
-    ``{name: [N, slots, ...]}``, slots as ``modules.stage_slots``. Computed as a step computes them (the
-    stage's memory layout, the frozen parts in eval mode, on the device the stage trains on), in fp32, where
-    a bf16 profile's step would run them in bf16."""
-    slots = stage_slots(cfg.cases)
-    assert slots is not None
-    path = paths.cache(f"frozen-{cfg.network}-{split}-{_key(fingerprint, split, paths, cfg.needs)}")
+def frozen_cache(cfg: StageConfig, paths: StagePaths, dm, split: str, rt: Runtime, net: torch.nn.Module,
+                 seed: int, epochs: int) -> dict[str, torch.Tensor]:
+    """``net.frozen_parts`` on the pairs the stage reads from ``split``: ``{name: [N, slots, ...]}``.
+    Computed as a step computes them (the stage's memory layout, the frozen parts in eval mode, on the
+    device the stage trains on), in fp32, where a bf16 profile's step would run them in bf16."""
+    path = _path(cfg, paths, dm, split, f"frozen-{cfg.network}", seed, epochs)
     if path.is_file():
         return torch.load(path, weights_only=True)
-    print(f"[{cfg.network}] caching its frozen parts' outputs on {split}: {len(slots)} input variants", flush=True)
-    n = len(dm.dataset.split(split))
-    out: dict[str, torch.Tensor] = {}
+    slots = stage_slots(cfg.cases)
+    assert slots is not None
+    pairs = read_pairs(cfg, dm, seed, epochs, split)
+    print(f"[{cfg.network}] caching its frozen parts' outputs on {split}: {len(pairs)} (sample, input variant) "
+          "pairs", flush=True)
+
+    def parts(j: int, cams: torch.Tensor, lidar: torch.Tensor) -> dict[str, torch.Tensor]:
+        return net.frozen_parts(*(channels_last_inputs(cams, lidar) if rt.channels_last else (cams, lidar)))
+
     net.to(rt.device)
-    with torch.inference_mode():
-        for batch in batch_loader(dm.data(split), dm.eval_batch_size):
-            idx = batch["index"]
-            for j, (case, cam) in enumerate(slots):
-                cams, lidar = apply_failure(batch["cams"].to(rt.device), batch["lidar"].to(rt.device),
-                                            torch.full_like(idx, case), torch.full_like(idx, cam))
-                if rt.channels_last:
-                    cams, lidar = channels_last_inputs(cams, lidar)
-                for k, v in net.frozen_parts(cams, lidar).items():
-                    out.setdefault(k, torch.zeros(n, len(slots), *v.shape[1:]))[idx, j] = v.float().cpu()
+    out = _compute(dm, split, rt, pairs, slots, parts)
     net.cpu()
     _save(path, out)
     return out

@@ -24,11 +24,9 @@ from mmx_bench.sensors import apply_failure, eval_camera_choice, keyed_uniform_i
 from mmx_bench.train import losses
 from mmx_bench.train.runtime import channels_last_inputs
 
-# Teacher outputs of the main-gate distillation are cached per sample in 8 slots: case 1
-# with each of its 4 camera draws (none, left, center, right), then cases 2..5.
-N_TEACHER_SLOTS = 8
 
-
+# Cached outputs of a stage on cases 1-5 (the main-gate distillation's teachers, s3's frozen gates) are held
+# per sample in 8 slots: case 1 with each of its 4 camera draws (none, left, center, right), then cases 2..5.
 def teacher_slot(case: torch.Tensor, cam_choice: torch.Tensor) -> torch.Tensor:
     return torch.where(case == 1, cam_choice + 1, case + 2)
 
@@ -49,6 +47,17 @@ def stage_slots(cases: list[int]) -> list[tuple[int, int]] | None:
 def stage_slot(cases: list[int], case: torch.Tensor, cam_choice: torch.Tensor) -> torch.Tensor:
     """Each sample's slot of ``stage_slots(cases)``."""
     return torch.zeros_like(case) if cases == [0] else teacher_slot(case, cam_choice)
+
+
+def cached(table: torch.Tensor, index: torch.Tensor, slot: torch.Tensor, what: str) -> torch.Tensor:
+    """The rows of a cache (``[N, slots, ...]``, train/caches.py) for these samples and slots; a pair the
+    cache did not plan for (NaN) is an error, not a silent zero."""
+    rows = table[index, slot]
+    if torch.isnan(rows).any():
+        bad = index[torch.isnan(rows.flatten(1)).any(1)][:4].tolist()
+        raise RuntimeError(f"the {what} cache has no entry for samples {bad}: the stage read a (sample, input "
+                           "variant) pair its cache was not computed for; delete the stage's cache/ folder")
+    return rows
 
 
 def freeze(net: nn.Module, prefixes: list[str]) -> list[nn.Module]:
@@ -117,9 +126,9 @@ class StageModule(L.LightningModule):
         cfg = self.cfg
         if cfg.objective == "regress":
             if split in self.frozen_outputs:  # the frozen parts' outputs read from their cache
-                slot = stage_slot(cfg.cases, case, cam)
-                cached = {k: t[batch["index"], slot] for k, t in self.frozen_outputs[split].items()}
-                out = self.net.forward_aux(cams, lidar, cached=cached)
+                slot, tables = stage_slot(cfg.cases, case, cam), self.frozen_outputs[split]
+                parts = {k: cached(t, batch["index"], slot, "frozen parts'") for k, t in tables.items()}
+                out = self.net.forward_aux(cams, lidar, cached=parts)
             elif train:
                 out = self.net.forward_train(cams, lidar, self._step_generator(), cfg.gate_relaxation)
             else:
@@ -139,8 +148,7 @@ class StageModule(L.LightningModule):
         """Steps 1.2 (G^L learns the s11 gate: KD + MSE on g_L) and 2.2 (G^M learns the five s21 gates: KD + CE
         on their argmax), against the teachers' cached logits."""
         cfg = self.cfg
-        slot = teacher_slot(case, cam) if cfg.objective == "distill_main_gate" else torch.zeros_like(case)
-        t_logits = self.teacher_logits[split][batch["index"], slot]
+        t_logits = cached(self.teacher_logits[split], batch["index"], stage_slot(cfg.cases, case, cam), "teacher")
         if cfg.objective == "distill_lidar_gate":
             student = F.mse_loss(out["g_l"], window_gate_value(t_logits))
         else:

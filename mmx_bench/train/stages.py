@@ -136,10 +136,10 @@ def _setup(stage: str, cfg: StageConfig, profile: Profile, seed: int, data_path:
     teachers = load_teachers(cfg, paths, fp, rt)  # once, for the caches and the evaluation
     teacher_logits = None
     if cfg.objective != "regress":
-        teacher_logits = {s: teacher_cache(cfg, paths, dm, fp, s, rt, teachers) for s in ("train", "val")}
+        teacher_logits = {s: teacher_cache(cfg, paths, dm, s, rt, teachers, seed, epochs) for s in ("train", "val")}
     module = StageModule(net, cfg, seed, fp, teacher_logits, channels_last=rt.channels_last)  # freezes, lays out
-    module.frozen_outputs = {s: frozen_cache(cfg, paths, dm, fp, s, rt, net)
-                             for s in frozen_cache_splits(cfg, net, dm, epochs, tp.frozen_cache)}
+    module.frozen_outputs = {s: frozen_cache(cfg, paths, dm, s, rt, net, seed, epochs)
+                             for s in frozen_cache_splits(cfg, net, dm, seed, epochs, tp.frozen_cache)}
     params = {"stage": stage, "train_cases": ",".join(map(str, cfg.cases)), "epochs": epochs, "samples_per_bin": k,
               "data_dir": str(data_path), **{f"cfg.{a}": v for a, v in asdict(cfg).items()},
               **{f"train.{a}": v for a, v in asdict(tp).items()}}
