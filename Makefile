@@ -69,8 +69,8 @@ setup: $(STAMP) ## create .venv and install the suite (automatic for every targe
 # worker beside it (pytest-xdist) it took 26 minutes instead of 15 on 2 cores, so nothing was gained.
 PYTEST := $(PY) -m pytest
 
-test: $(STAMP) ## run the whole test suite, the tiny end-to-end run included (CI)
-	$(PYTEST)
+test: $(STAMP) ## run the whole test suite, the tiny end-to-end run included (CI); lists the slowest tests
+	$(PYTEST) --durations=15
 
 test-fast: $(STAMP) ## the quick inner loop: tests not marked slow
 	$(PYTEST) -m "not slow"
