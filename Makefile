@@ -47,7 +47,7 @@ export MMX_THREADS
 
 .DEFAULT_GOAL := help
 .PHONY: help setup test test-fast check lint flops bench data matrix table1 table2 table3 figures smoke ui matrix-rules \
-	ablations table-ablations table-precision walltime fitness diagnose claims drive robustness register report
+	ablations table-ablations table-precision walltime fitness diagnose claims drive robustness register report results
 .DELETE_ON_ERROR:
 # Finished stages and the dataset are never remade as intermediates.
 .SECONDARY:
@@ -113,6 +113,15 @@ ablations: $(call stages_for,$(ABLATIONS_STAGES)) ## the paper's ablations (sect
 
 register: $(call stages_for,$(MATRIX_STAGES)) ## every trained network as an MLflow model; MMEN, BL, NG, SD in the registry as mmx-PROFILE-<network>
 	$(call TABLE_CMD,register)
+
+# Everything results/PROFILE/ holds, one step after the other so that `make -j2` runs each step's stages in
+# parallel but never a report before its runs (hours on the cpu profile; every step resumes).
+results: ## the data's fitness, the matrix, every table and figure, drive, robustness, the ablations, the report (PROFILE, SEEDS)
+	$(MAKE) flops fitness
+	$(MAKE) matrix
+	$(MAKE) table1 table2 table3 figures diagnose drive robustness claims
+	$(MAKE) ablations
+	$(MAKE) table-ablations table-precision register walltime report
 
 smoke: ## the whole matrix, the ablations and every table and figure on PROFILE=tiny
 	$(MAKE) PROFILE=tiny SEEDS=0 table1 table2 table3 figures table-ablations table-precision \

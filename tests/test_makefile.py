@@ -1,0 +1,29 @@
+"""The Makefile's plan: `make results` runs each step after the one it needs (dry runs, nothing trained)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+from pathlib import Path
+
+from mmx_bench.config import REPO_ROOT
+from mmx_bench.report.commands import REPORTS
+
+
+def _make(tmp_path: Path, *args: str) -> subprocess.CompletedProcess:
+    env = {**os.environ, "MMX_RUNS_DIR": str(tmp_path / "runs"), "MMX_DATA_DIR": str(tmp_path / "data"),
+           "MMX_RESULTS_DIR": str(tmp_path / "results")}
+    return subprocess.run(["make", "--no-print-directory", *args, "PROFILE=tiny", "SEEDS=0 1"], cwd=REPO_ROOT,
+                          env=env, capture_output=True, text=True, timeout=120)
+
+
+def test_make_results_runs_its_steps_in_order_and_every_report(tmp_path: Path) -> None:
+    # MAKE=echo shows the steps the recipe runs, one sub-make each, without running them
+    steps = [line.split()[1:] for line in _make(tmp_path, "-n", "results", "MAKE=echo make").stdout.splitlines()
+             if line.startswith("make ")]
+    assert steps == [["flops", "fitness"], ["matrix"],
+                     ["table1", "table2", "table3", "figures", "diagnose", "drive", "robustness", "claims"],
+                     ["ablations"], ["table-ablations", "table-precision", "register", "walltime", "report"]]
+    assert {t for s in steps for t in s} >= set(REPORTS)  # every report of the suite is made
+    dry = _make(tmp_path, "-n", "results")  # and each step's targets exist and plan their stages
+    assert dry.returncode == 0 and "mmx_bench train s3 " in dry.stdout and "mmx_bench report " in dry.stdout
