@@ -324,11 +324,11 @@ def test_ui_serves_the_runs_metrics_and_artifacts(smoke) -> None:
         from mmx_bench.robust.run import robustness_networks
 
         # one run per stage (the matrix, ablations, checks, diagnoses), two per network and seed that drive,
-        # and one per network and seed measured under the corruptions
+        # one per network and seed measured under the corruptions, and make report's page
         assert kinds.count("drive") == 2 * len(drive_networks())
-        assert kinds.count("robustness") == len(robustness_networks())
-        assert len(runs) - kinds.count("drive") - kinds.count("robustness") == sum(len(list_stages(w))
-                                                                                 for w in STAGE_DIRS)
+        assert kinds.count("robustness") == len(robustness_networks()) and kinds.count("report") == 1
+        others = kinds.count("drive") + kinds.count("robustness") + kinds.count("report")
+        assert len(runs) - others == sum(len(list_stages(w)) for w in STAGE_DIRS)
         mmen = next(r for r in runs if {"key": "mmx.network", "value": "mmen"} in r["data"]["tags"]
                     and {"key": "mmx.kind", "value": "train"} in r["data"]["tags"])
         assert any(m["key"] == "test_mse_avg" for m in mmen["data"]["metrics"])
