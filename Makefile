@@ -121,12 +121,14 @@ results: ## the data's fitness, the matrix, every table and figure, drive, robus
 	$(MAKE) matrix
 	$(MAKE) table1 table2 table3 figures diagnose drive robustness claims
 	$(MAKE) ablations
-	$(MAKE) table-ablations table-precision register walltime report
+	$(MAKE) table-ablations table-precision register walltime
+	$(MAKE) report
 
 smoke: ## the whole matrix, the ablations and every table and figure on PROFILE=tiny
 	$(MAKE) PROFILE=tiny SEEDS=0 table1 table2 table3 figures table-ablations table-precision \
 		fitness diagnose drive robustness claims register
-	$(MAKE) PROFILE=tiny SEEDS=0 walltime report
+	$(MAKE) PROFILE=tiny SEEDS=0 walltime
+	$(MAKE) PROFILE=tiny SEEDS=0 report
 
 ui: $(STAMP) ## the MLflow UI on 127.0.0.1:PORT over the same store, with links to the runs tables
 	$(PY) -m mmx_bench ui --port $(PORT)

@@ -12,7 +12,7 @@ import torch
 from mmx_bench.config import load_profile, load_stage
 from mmx_bench.data.batches import BalancedSampler, balanced_indices
 from mmx_bench.nets import create_network, list_networks
-from mmx_bench.sensors import train_draws
+from mmx_bench.sensors import eval_camera_choice, train_draws
 from mmx_bench.train.caches import frozen_cache_splits, read_pairs
 from mmx_bench.train.modules import cached, slot_inputs, stage_slot, stage_slots, teacher_slot
 from tests.test_networks import MMEN_PARTS, batch, count_calls
@@ -24,17 +24,25 @@ def test_the_cacheable_networks_are_lidar_gating_and_mmen() -> None:
     assert CACHEABLE == ["lidar_gating", "mmen", "mmen_top2"]
 
 
+MIXED = {"mmen": torch.tensor([3, 0, 3, 2, 1, 3, 0, 3, 2]), "mmen_top2": torch.tensor(
+    [[3, 0], [0, 1], [3, 2], [2, 1], [1, 3], [3, 1], [0, 2], [2, 3], [1, 0]])}
+
+
 @pytest.mark.parametrize("nid", CACHEABLE)
-def test_reading_the_frozen_parts_outputs_gives_the_networks_own_forward(nid: str) -> None:
+@pytest.mark.parametrize("forced", [False, True], ids=["own-route", "mixed-routes"])
+def test_reading_the_frozen_parts_outputs_gives_the_networks_own_forward(nid: str, forced: bool) -> None:
+    if forced and nid not in MIXED:
+        pytest.skip("lidar_gating has no route")
     torch.manual_seed(0)
     net = create_network(nid).eval()
     cams, lidar = batch(9, seed=2)
+    kw = {"route": MIXED[nid]} if forced else {}  # every expert on a sub-batch: the cached g_L gathered by route
     with torch.no_grad():
-        want = net.forward_aux(cams, lidar)
-        cached = net.frozen_parts(cams, lidar)
+        want = net.forward_aux(cams, lidar, **kw)
+        cached_parts = net.frozen_parts(cams, lidar)
         calls = count_calls(net, [p for p in MMEN_PARTS if p in dict(net.named_modules())])
-        got = net.forward_aux(cams, lidar, cached=cached)
-    assert set(cached) == ({"g_l"} if nid == "lidar_gating" else {"gate_logits", "g_l"})
+        got = net.forward_aux(cams, lidar, cached=cached_parts, **kw)
+    assert set(cached_parts) == ({"g_l"} if nid == "lidar_gating" else {"gate_logits", "g_l"})
     assert calls.get("main_gate", []) == [] and calls["lidar_gate"] == []  # the frozen parts do not run
     torch.testing.assert_close(got["steer"], want["steer"], rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(got["g_l"], want["g_l"], equal_nan=True)
@@ -74,12 +82,31 @@ def test_the_cache_plans_exactly_the_pairs_the_stage_reads() -> None:
     assert read_pairs(load_stage("s13"), dm, seed=3, epochs=2, split="val")[:, 1].tolist() == [0] * 24
 
 
-def test_reading_a_pair_the_cache_did_not_plan_is_an_error() -> None:
-    table = torch.full((4, 8, 3), float("nan"))
+@pytest.mark.parametrize("shape", [(4, 8, 3), (4, 8)], ids=["logits", "g_l"])
+def test_reading_a_pair_the_cache_did_not_plan_is_an_error(shape: tuple[int, ...]) -> None:
+    table = torch.full(shape, float("nan"))
     table[1, 2] = 1.0
-    assert cached(table, torch.tensor([1]), torch.tensor([2]), "teacher").tolist() == [[1.0, 1.0, 1.0]]
+    assert cached(table, torch.tensor([1]), torch.tensor([2]), "teacher").flatten().tolist() == [1.0] * (
+        shape[2] if len(shape) == 3 else 1)
     with pytest.raises(RuntimeError, match=r"teacher cache has no entry for samples \[3\]"):
         cached(table, torch.tensor([1, 3]), torch.tensor([2, 2]), "teacher")
+
+
+def test_every_pair_a_rank_of_ddp_reads_is_planned() -> None:
+    """What Lightning feeds the steps: each rank's share of the epoch's draw (padded), and validation in
+    each case with the sample's fixed camera (case 1: slot camera + 1)."""
+    dm, cases = _dm(240, 24, 8), [1, 2, 3, 4, 5]
+    planned = {tuple(p) for p in read_pairs(load_stage("s3"), dm, seed=3, epochs=2, split="train").tolist()}
+    for rank in range(3):
+        sampler = BalancedSampler(dm.dataset.split("train").steer, 8, 3, num_replicas=3, rank=rank)
+        for epoch in range(2):
+            sampler.set_epoch(epoch)
+            idx = torch.tensor(list(sampler))
+            case, cam = train_draws(3, epoch, idx, cases)
+            assert set(zip(idx.tolist(), stage_slot(cases, case, cam).tolist(), strict=True)) <= planned
+    val = {tuple(p) for p in read_pairs(load_stage("s3"), dm, seed=3, epochs=2, split="val").tolist()}
+    cam = eval_camera_choice(dm.fingerprint, "val", torch.arange(24))
+    assert {(i, int(cam[i]) + 1) for i in range(24)} | {(i, c + 2) for i in range(24) for c in (2, 3, 4, 5)} == val
 
 
 def test_a_split_is_cached_only_where_each_pair_is_read_twice_on_average() -> None:

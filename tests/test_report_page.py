@@ -36,8 +36,9 @@ def _dataset(tmp_path: Path) -> SimpleNamespace:
 
 def _runs() -> list[SimpleNamespace]:
     return [SimpleNamespace(data=SimpleNamespace(tags={"mmx.kind": kind, "mmx.seed": str(seed),
-                                                       "mlflow.source.git.commit": "abc123"}))
-            for kind, seed in (("train", 0), ("train", 1), ("robustness", 1))]
+                                                       "mlflow.source.git.commit": commit}))
+            for kind, seed, commit in (("train", 0, "abc123"), ("train", 1, "abc123"), ("robustness", 1,
+                                                                                       "0123456789abcdef-dirty"))]
 
 
 def test_the_page_holds_every_table_and_figure_it_has_and_names_the_rest(tmp_path: Path) -> None:
@@ -53,9 +54,12 @@ def test_the_page_holds_every_table_and_figure_it_has_and_names_the_rest(tmp_pat
     assert not re.search(r'(src|href)="(https?:|//|file:)', html)
     assert all(h.startswith("#") for h in re.findall(r'href="([^"]*)"', html))
     assert "table1" in missing and "claims" in missing and "table2" not in missing
-    assert "<code>make table1</code>" in html
+    # each missing section by the target that writes it
+    assert {"diagnose", "table-ablations", "table-precision", "bench"} <= set(missing) and "diagnosis" not in missing
+    assert "<code>make table1</code>" in html and "<code>make table-ablations</code>" in html
     assert FINGERPRINT in html and ("frames: train 240, val 24, test 40), seeds 0, 1; "
-                                    "3 MLflow runs of kinds robustness, train from commit(s) abc123") in html
+                                    "3 MLflow runs of kinds robustness, train from commit(s) 0123456789ab-dirty, "
+                                    "abc123") in html
 
 
 def test_the_report_is_logged_as_a_report_run_and_refuses_an_empty_store(tmp_path: Path,

@@ -16,10 +16,13 @@ from mmx_bench.data.format import Dataset
 from mmx_bench.io import atomic_write_text
 from mmx_bench.report.tables import IncompleteTable, RunIndex, load_runs
 
-# The sections in reading order: the paper's tables first, then what the suite adds. Each is a Markdown
-# file of the results folder (``../<name>`` : one of the whole results tree, not of a profile).
-SECTIONS = ("table1", "table2", "table3", "../flops", "fitness", "diagnosis", "claims", "drive", "robustness",
-            "ablations", "precision", "walltime", "../bench")
+# The sections in reading order, the paper's tables first, then what the suite adds: each a Markdown file of
+# the results folder (``../<name>``: of the whole results tree, shared by the profiles) and the make target
+# that writes it.
+SECTIONS = (("table1", "table1"), ("table2", "table2"), ("table3", "table3"), ("../flops", "flops"),
+            ("fitness", "fitness"), ("diagnosis", "diagnose"), ("claims", "claims"), ("drive", "drive"),
+            ("robustness", "robustness"), ("ablations", "table-ablations"), ("precision", "table-precision"),
+            ("walltime", "walltime"), ("../bench", "bench"))
 PAGE = "report.html"
 KINDS = ("train", "ablation", "diagnosis", "drive", "robustness")  # the runs the reports are made of
 
@@ -60,40 +63,50 @@ def report_runs(idx: RunIndex, tag: str, fingerprint: str) -> list:
     return runs
 
 
+def _short(commit: str) -> str:
+    """A commit's first 12 characters, keeping git_commit's "-dirty" mark of a run from a changed tree."""
+    return commit[:12] + ("-dirty" if commit.endswith("-dirty") else "")
+
+
 def _provenance(runs: list, tag: str, ds: Dataset) -> str:
     seeds = sorted({r.data.tags.get("mmx.seed", "?") for r in runs})
-    commits = sorted({r.data.tags.get("mlflow.source.git.commit", "?")[:12] for r in runs})
+    commits = sorted({_short(r.data.tags.get("mlflow.source.git.commit", "?")) for r in runs})
     kinds = sorted({r.data.tags.get("mmx.kind", "?") for r in runs})
     frames = ", ".join(f"{split} {n}" for split, n in ds.frames.items())
     return (f"<p>Profile <code>{html.escape(tag)}</code>, dataset <code>{ds.fingerprint}</code> "
             f"({html.escape(str(ds.path))}; frames: {frames}), seeds {', '.join(seeds)}; "
             f"{len(runs)} MLflow runs of kinds {', '.join(kinds)} from commit(s) {', '.join(commits)}. "
-            "Every table below was built from those runs by the make target in its title.</p>")
+            "Each table below was built from MLflow runs by the make target in its title, and its own provenance "
+            "line names the commits of the runs it read; FLOPs and the benchmark are shared by every profile.</p>")
 
 
 def page_html(runs: list, out: Path, tag: str, ds: Dataset) -> tuple[str, list[str]]:
-    """The page's HTML and the sections it has no file for (reports not built yet)."""
+    """The page's HTML and the make targets of the sections it has no file for (reports not built yet)."""
     present, missing = [], []
-    for name in SECTIONS:
+    for name, target in SECTIONS:
         md = (out / f"{name}.md").resolve()
-        (present if md.is_file() else missing).append((name, md))
-    nav = " ".join(f'<a href="#{Path(n).name}">{Path(n).name}</a>' for n, _ in present)
+        if md.is_file():
+            present.append((Path(name).name, md))
+        else:
+            missing.append(target)
+    nav = " ".join(f'<a href="#{n}">{n}</a>' for n, _ in present)
     figures = sorted((out / "figures").glob("*.png"))
     if figures:
         nav += ' <a href="#figures">figures</a>'
     body = [f"<h1>mmx-bench report: <code>{html.escape(tag)}</code></h1>", _provenance(runs, tag, ds),
             f"<nav>{nav}</nav>"]
     if missing:
-        body.append("<p><strong>Not built yet:</strong> " + ", ".join(
-            f"<code>make {Path(n).name}</code>" for n, _ in missing) + ".</p>")
+        body.append("<p><strong>Not built yet:</strong> " + ", ".join(f"<code>make {t}</code>" for t in missing)
+                    + ".</p>")
     for name, md in present:
-        body.append(f'<section id="{Path(name).name}">{_markdown_html(md.read_text())}</section>')
+        text = md.read_text(encoding="utf-8", errors="replace")
+        body.append(f'<section id="{name}">{_markdown_html(text)}</section>')
     if figures:
         body.append('<section id="figures"><h1>Figures</h1>' + "".join(_figure(p) for p in figures) + "</section>")
     page = ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
             f"<title>mmx-bench report {html.escape(tag)}</title><style>{_STYLE}</style></head>\n<body>\n"
             + "\n".join(body) + "\n</body></html>\n")
-    return page, [Path(n).name for n, _ in missing]
+    return page, missing
 
 
 def report_page(idx: RunIndex, out: Path, tag: str, ds: Dataset) -> list[Path]:

@@ -62,11 +62,12 @@ def read_pairs(cfg: StageConfig, dm, seed: int, epochs: int, split: str) -> torc
     return torch.unique(torch.stack([i, stage_slot(cfg.cases, c, k)], 1), dim=0)
 
 
-def _path(cfg: StageConfig, paths: StagePaths, dm, split: str, name: str, seed: int, epochs: int) -> Path:
-    """A cache's file, keyed by the dataset, the split, what is read (seed, epochs, K, cases) and the bytes of
-    every checkpoint it was computed from."""
-    key = hashlib.sha256(json.dumps([dm.fingerprint, split, seed, epochs, dm.samples_per_bin, cfg.cases, [
-        hashlib.sha256(paths.final(n).read_bytes()).hexdigest() for n in cfg.needs]]).encode()).hexdigest()[:16]
+def _path(cfg: StageConfig, paths: StagePaths, dm, split: str, name: str, pairs: torch.Tensor) -> Path:
+    """A cache's file, keyed by the dataset, the split, the pairs it holds and the bytes of every checkpoint the
+    stage reads or starts from (its teachers, its frozen parts)."""
+    sources = sorted(set(cfg.needs) | {src.split(":", 1)[0] for src in cfg.init.values()})
+    key = hashlib.sha256(json.dumps([dm.fingerprint, split, hashlib.sha256(pairs.numpy().tobytes()).hexdigest(), [
+        hashlib.sha256(paths.final(n).read_bytes()).hexdigest() for n in sources]]).encode()).hexdigest()[:16]
     return paths.cache(f"{name}-{split}-{key}")
 
 
@@ -84,7 +85,9 @@ def _compute(dm, split: str, rt: Runtime, pairs: torch.Tensor, slots: list[tuple
                 cams, lidar = apply_failure(batch["cams"].to(rt.device), batch["lidar"].to(rt.device),
                                             torch.full_like(idx, case), torch.full_like(idx, cam))
                 for k, v in fn(j, cams, lidar).items():
-                    out.setdefault(k, torch.full((n, len(slots), *v.shape[1:]), float("nan")))[idx, j] = v.float().cpu()
+                    if k not in out:
+                        out[k] = torch.full((n, len(slots), *v.shape[1:]), float("nan"))
+                    out[k][idx, j] = v.float().cpu()
     return out
 
 
@@ -102,14 +105,14 @@ def teacher_cache(cfg: StageConfig, paths: StagePaths, dm, split: str, rt: Runti
     inputs, case 1 with each of its four camera draws (8 slots, see ``modules.slot_inputs``).
     """
     names = cfg.needs
-    path = _path(cfg, paths, dm, split, "+".join(names) if len(names) == 1 else "s21", seed, epochs)
+    pairs = read_pairs(cfg, dm, seed, epochs, split)
+    path = _path(cfg, paths, dm, split, "+".join(names) if len(names) == 1 else "s21", pairs)
     if path.is_file():
         return torch.load(path, weights_only=True)
     slots = stage_slots(cfg.cases)
     assert slots is not None
     slot_teacher = [teachers[names[0]] if cfg.objective == "distill_lidar_gate" else teachers[f"s21_case{c}"]
                     for c, _ in slots]
-    pairs = read_pairs(cfg, dm, seed, epochs, split)
     print(f"[{cfg.network}] caching teacher outputs on {split}: {len(pairs)} (sample, input variant) pairs",
           flush=True)
     out = _compute(dm, split, rt, pairs, slots,
@@ -140,12 +143,12 @@ def frozen_cache(cfg: StageConfig, paths: StagePaths, dm, split: str, rt: Runtim
     """``net.frozen_parts`` on the pairs the stage reads from ``split``: ``{name: [N, slots, ...]}``.
     Computed as a step computes them (the stage's memory layout, the frozen parts in eval mode, on the
     device the stage trains on), in fp32, where a bf16 profile's step would run them in bf16."""
-    path = _path(cfg, paths, dm, split, f"frozen-{cfg.network}", seed, epochs)
+    pairs = read_pairs(cfg, dm, seed, epochs, split)
+    path = _path(cfg, paths, dm, split, f"frozen-{cfg.network}", pairs)
     if path.is_file():
         return torch.load(path, weights_only=True)
     slots = stage_slots(cfg.cases)
     assert slots is not None
-    pairs = read_pairs(cfg, dm, seed, epochs, split)
     print(f"[{cfg.network}] caching its frozen parts' outputs on {split}: {len(pairs)} (sample, input variant) "
           "pairs", flush=True)
 

@@ -54,7 +54,7 @@ def cached(table: torch.Tensor, index: torch.Tensor, slot: torch.Tensor, what: s
     cache did not plan for (NaN) is an error, not a silent zero."""
     rows = table[index, slot]
     if torch.isnan(rows).any():
-        bad = index[torch.isnan(rows.flatten(1)).any(1)][:4].tolist()
+        bad = index[torch.isnan(rows.reshape(rows.shape[0], -1)).any(1)][:4].tolist()
         raise RuntimeError(f"the {what} cache has no entry for samples {bad}: the stage read a (sample, input "
                            "variant) pair its cache was not computed for; delete the stage's cache/ folder")
     return rows
