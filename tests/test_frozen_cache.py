@@ -28,11 +28,9 @@ MIXED = {"mmen": torch.tensor([3, 0, 3, 2, 1, 3, 0, 3, 2]), "mmen_top2": torch.t
     [[3, 0], [0, 1], [3, 2], [2, 1], [1, 3], [3, 1], [0, 2], [2, 3], [1, 0]])}
 
 
-@pytest.mark.parametrize("nid", CACHEABLE)
-@pytest.mark.parametrize("forced", [False, True], ids=["own-route", "mixed-routes"])
+@pytest.mark.parametrize(("nid", "forced"), [(n, False) for n in CACHEABLE] + [(n, True) for n in MIXED],
+                         ids=[*CACHEABLE, *(f"{n}-mixed-routes" for n in MIXED)])
 def test_reading_the_frozen_parts_outputs_gives_the_networks_own_forward(nid: str, forced: bool) -> None:
-    if forced and nid not in MIXED:
-        pytest.skip("lidar_gating has no route")
     torch.manual_seed(0)
     net = create_network(nid).eval()
     cams, lidar = batch(9, seed=2)
