@@ -13,7 +13,7 @@ from mmx_bench.config import load_profile, load_stage
 from mmx_bench.data.batches import BalancedSampler, balanced_indices
 from mmx_bench.nets import create_network, list_networks
 from mmx_bench.sensors import eval_camera_choice, train_draws
-from mmx_bench.train.caches import frozen_cache_splits, read_pairs
+from mmx_bench.train.caches import frozen_cache_plan, read_pairs
 from mmx_bench.train.modules import cached, slot_inputs, stage_slot, stage_slots, teacher_slot
 from tests.test_networks import MMEN_PARTS, batch, count_calls
 
@@ -110,10 +110,13 @@ def test_every_pair_a_rank_of_ddp_reads_is_planned() -> None:
 def test_a_split_is_cached_only_where_each_pair_is_read_twice_on_average() -> None:
     cpu = load_profile("cpu")
     dm = _dm(cpu.data.train, cpu.data.val, cpu.train.samples_per_bin)  # 24,000 / 600 frames, 3,500 draws an epoch
-    splits = {st: frozen_cache_splits(load_stage(st), create_network(load_stage(st).network), dm, 0, cpu.train.epochs,
-                                      True) for st in ("s13", "s3", "s3_top2", "baseline", "mmen_e2e", "s11")}
+    plans = {st: frozen_cache_plan(load_stage(st), create_network(load_stage(st).network), dm, 0, cpu.train.epochs,
+                                   True) for st in ("s13", "s3", "s3_top2", "baseline", "mmen_e2e", "s11")}
+    splits = {st: list(plan) for st, plan in plans.items()}
     # s13: one variant, 16 x 3,500 draws of 24,000 frames; s3: eight variants, nearly every draw a new pair
     assert splits == {"s13": ["train", "val"], "s3": ["val"], "s3_top2": ["val"], "baseline": [], "mmen_e2e": [],
                       "s11": []}
-    assert frozen_cache_splits(load_stage("s13"), create_network("lidar_gating"), dm, 0, 16, False) == []
-    assert frozen_cache_splits(load_stage("s3"), create_network("mmen"), dm, 0, 1, True) == []
+    # the plan hands the cache the pairs the stage reads
+    assert torch.equal(plans["s13"]["train"], read_pairs(load_stage("s13"), dm, 0, cpu.train.epochs, "train"))
+    assert frozen_cache_plan(load_stage("s13"), create_network("lidar_gating"), dm, 0, 16, False) == {}
+    assert frozen_cache_plan(load_stage("s3"), create_network("mmen"), dm, 0, 1, True) == {}

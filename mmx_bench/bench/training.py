@@ -30,6 +30,7 @@ from torch.utils.data import DataLoader
 
 from mmx_bench.config import DataConfig, load_stage
 from mmx_bench.io import markdown_table
+from mmx_bench.sensors import CENTER_CAM, LIDAR_INDEX
 
 TRAIN_STAGES = ("baseline", "s3")
 
@@ -88,7 +89,6 @@ def s3_training_mflops() -> dict[int, float]:
     gates' forward once, the chosen expert and the head 3 x their forward (forward + backward)."""
     from mmx_bench.flops import count_flops, example_inputs, row_module
     from mmx_bench.nets import network_spec
-    from mmx_bench.sensors import LIDAR_INDEX
 
     spec = network_spec("mmen")
     net = spec.cls().eval()
@@ -133,8 +133,6 @@ def train_rate(case: TrainCase, data: Path, batch: int, steps: int, skip: int, n
                         callbacks=[timer])
     trainer.fit(module, train_dataloaders=loader)
     if routes:
-        from mmx_bench.sensors import LIDAR_INDEX
-
         case.lidar_shares.append(float((torch.cat(routes) == LIDAR_INDEX).float().mean()))
     return timer.rate
 
@@ -196,8 +194,6 @@ def run_training_bench(threads: int = 2, rounds: int = 3, batch: int = 64, steps
 
 def _train_mflops(c: TrainCase, baseline_mflops: float | None, s3_mflops: dict[int, float]) -> float | None:
     """Training MFLOPs per sample of the case's stage (the baseline: 3 x forward; s3: by its route mix)."""
-    from mmx_bench.sensors import CENTER_CAM, LIDAR_INDEX
-
     if c.stage == "baseline":
         return 3 * baseline_mflops if baseline_mflops else None
     if c.stage == "s3" and c.lidar_shares:

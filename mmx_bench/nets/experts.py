@@ -159,6 +159,14 @@ class MMEN(SteeringNet):
         cams, lidar, _ = read_inputs(cams, lidar)
         return {"gate_logits": self.main_gate(cams, lidar), "g_l": self.lidar_gate(lidar)[1]}
 
+    def gate_outputs(self, cams: torch.Tensor, lidar: torch.Tensor, cached: dict[str, torch.Tensor] | None
+                     ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The main gate's logits (run on the raw cams: each extractor converts what it reads) and G^L's
+        cached g_L: ``cached``'s, or the main gate run here and None (G^L then runs on the LiDAR route)."""
+        if cached is None:
+            return self.main_gate(cams, lidar), None
+        return cached["gate_logits"], cached["g_l"]
+
     def forward_aux(
         self, cams: torch.Tensor, lidar: torch.Tensor, route: torch.Tensor | None = None,
         cached: dict[str, torch.Tensor] | None = None,
@@ -166,9 +174,7 @@ class MMEN(SteeringNet):
         """``route`` (``[B]`` sensor indices) overrides the main gate's choice (FLOP counting); ``cached``:
         ``frozen_parts``'s outputs for these samples, read instead of running the two gates."""
         cams, lidar, nonfinite = read_inputs(cams, lidar)
-        # the raw cams: each extractor converts what it reads
-        gate_logits = self.main_gate(cams, lidar) if cached is None else cached["gate_logits"]
-        cached_g_l = None if cached is None else cached["g_l"]
+        gate_logits, cached_g_l = self.gate_outputs(cams, lidar, cached)
         if route is None:
             route = gate_logits.argmax(1)
         b = lidar.shape[0]

@@ -45,7 +45,7 @@ class MMENTop2(MMEN):
         ``route2`` the second; ``gate`` the two weights in place, zero elsewhere.
         """
         cams, lidar, nonfinite = read_inputs(cams, lidar)
-        gate_logits = self.main_gate(cams, lidar) if cached is None else cached["gate_logits"]
+        gate_logits, cached_g_l = self.gate_outputs(cams, lidar, cached)
         if route is None:
             route = gate_logits.topk(TOP_K, 1).indices  # [B, 2], the larger first
         w = gate_logits.gather(1, route).float().softmax(1)  # renormalised over the two
@@ -58,8 +58,7 @@ class MMENTop2(MMEN):
             idx = (route == r).any(1).nonzero().squeeze(1)
             if idx.numel() == 0:
                 continue
-            feat, g = self._branch(r, cams, lidar, None if idx.numel() == b else idx,
-                                   None if cached is None else cached["g_l"])
+            feat, g = self._branch(r, cams, lidar, None if idx.numel() == b else idx, cached_g_l)
             v = v.index_add(0, idx, feat.float() * gate[idx, r, None])
             if g is not None:
                 g_l = g_l.index_copy(0, idx, g.to(g_l.dtype))

@@ -46,20 +46,17 @@ def read_pairs(cfg: StageConfig, dm, seed: int, epochs: int, split: str) -> torc
     """``[P, 2]`` (sample index, slot of ``modules.stage_slots``): every pair the stage reads from ``split``,
     each once. Training: each epoch's balanced draw with its cases and camera draws; validation: each
     sample in each of the stage's cases, case 1 with the sample's fixed camera."""
-    idx, case, cam = [], [], []
+    reads = []  # (sample indices, their slots), per epoch or per case
     if split == "train":
         steer = dm.dataset.split("train").steer
         for epoch in range(epochs):
             i = torch.from_numpy(balanced_indices(steer, dm.samples_per_bin, seed, epoch))
-            c, k = train_draws(seed, epoch, i, cfg.cases)
-            idx, case, cam = [*idx, i], [*case, c], [*cam, k]
+            reads.append((i, stage_slot(cfg.cases, *train_draws(seed, epoch, i, cfg.cases))))
     else:
         i = torch.arange(len(dm.dataset.split(split)))
-        k = eval_camera_choice(dm.fingerprint, split, i)
-        for c in cfg.cases:
-            idx, case, cam = [*idx, i], [*case, torch.full_like(i, c)], [*cam, k]
-    i, c, k = torch.cat(idx), torch.cat(case), torch.cat(cam)
-    return torch.unique(torch.stack([i, stage_slot(cfg.cases, c, k)], 1), dim=0)
+        cam = eval_camera_choice(dm.fingerprint, split, i)
+        reads += [(i, stage_slot(cfg.cases, torch.full_like(i, c), cam)) for c in cfg.cases]
+    return torch.unique(torch.cat([torch.stack(r, 1) for r in reads]), dim=0)
 
 
 def _path(cfg: StageConfig, paths: StagePaths, dm, split: str, name: str, pairs: torch.Tensor) -> Path:
@@ -79,8 +76,8 @@ def _compute(dm, split: str, rt: Runtime, pairs: torch.Tensor, slots: list[tuple
     out: dict[str, torch.Tensor] = {}
     with torch.inference_mode():
         for j, (case, cam) in enumerate(slots):
-            wanted = pairs[pairs[:, 1] == j, 0].tolist()
-            for batch in batch_loader(dm.data(split), dm.eval_batch_size, wanted) if wanted else []:
+            wanted = pairs[pairs[:, 1] == j, 0].tolist()  # an empty sampler: no batch
+            for batch in batch_loader(dm.data(split), dm.eval_batch_size, wanted):
                 idx = batch["index"]
                 cams, lidar = apply_failure(batch["cams"].to(rt.device), batch["lidar"].to(rt.device),
                                             torch.full_like(idx, case), torch.full_like(idx, cam))
@@ -121,9 +118,9 @@ def teacher_cache(cfg: StageConfig, paths: StagePaths, dm, split: str, rt: Runti
     return out["t"]
 
 
-def frozen_cache_splits(cfg: StageConfig, net: torch.nn.Module, dm, seed: int, epochs: int,
-                        enabled: bool) -> list[str]:
-    """The splits whose frozen-part outputs the stage reads from a cache.
+def frozen_cache_plan(cfg: StageConfig, net: torch.nn.Module, dm, seed: int, epochs: int,
+                      enabled: bool) -> dict[str, torch.Tensor]:
+    """The splits whose frozen-part outputs the stage reads from a cache, with the pairs to compute.
 
     Only a stage that freezes every part the network can cache, and trains as the network runs (no
     relaxation) on clean inputs or on cases 1-5, has one; and only for a split that reads each cached
@@ -133,17 +130,17 @@ def frozen_cache_splits(cfg: StageConfig, net: torch.nn.Module, dm, seed: int, e
     parts = getattr(net, "FROZEN_PARTS", ())
     if not (enabled and parts and set(parts) <= set(cfg.frozen) and cfg.objective == "regress"
             and cfg.gate_relaxation == "none" and stage_slots(cfg.cases) is not None):
-        return []
+        return {}
     reads = {"train": epochs * len(dm.train_sampler()), "val": epochs * len(dm.dataset.split("val")) * len(cfg.cases)}
-    return [s for s, n in reads.items() if n >= 2 * len(read_pairs(cfg, dm, seed, epochs, s))]
+    pairs = {s: read_pairs(cfg, dm, seed, epochs, s) for s in reads}
+    return {s: pairs[s] for s, n in reads.items() if n >= 2 * len(pairs[s])}
 
 
 def frozen_cache(cfg: StageConfig, paths: StagePaths, dm, split: str, rt: Runtime, net: torch.nn.Module,
-                 seed: int, epochs: int) -> dict[str, torch.Tensor]:
-    """``net.frozen_parts`` on the pairs the stage reads from ``split``: ``{name: [N, slots, ...]}``.
+                 pairs: torch.Tensor) -> dict[str, torch.Tensor]:
+    """``net.frozen_parts`` on ``pairs`` of ``split`` (``frozen_cache_plan``'s): ``{name: [N, slots, ...]}``.
     Computed as a step computes them (the stage's memory layout, the frozen parts in eval mode, on the
     device the stage trains on), in fp32, where a bf16 profile's step would run them in bf16."""
-    pairs = read_pairs(cfg, dm, seed, epochs, split)
     path = _path(cfg, paths, dm, split, f"frozen-{cfg.network}", pairs)
     if path.is_file():
         return torch.load(path, weights_only=True)
