@@ -18,7 +18,7 @@ from torch import nn
 
 from mmx_bench import tracking
 from mmx_bench.config import results_root
-from mmx_bench.io import atomic_write_text, markdown_table
+from mmx_bench.io import as_is, atomic_write_text, csv_text, markdown_table
 from mmx_bench.nets import FlopRow, NetworkSpec, SteeringNet, flop_rows
 from mmx_bench.sensors import CAMS_SHAPE, LIDAR_SHAPE
 
@@ -122,8 +122,7 @@ def counted_rows() -> list[CountedRow]:
 def write_flops(rows: list[CountedRow], out_dir: Path) -> tuple[Path, Path]:
     csv_path, md_path = out_dir / "flops.csv", out_dir / "flops.md"
     cells = [r.as_row() for r in rows]
-    lines = [",".join(COLUMNS)] + [",".join("" if c[k] is None else str(c[k]) for k in COLUMNS) for c in cells]
-    atomic_write_text(csv_path, "\n".join(lines) + "\n")
+    atomic_write_text(csv_path, csv_text(COLUMNS, ([c[k] for k in COLUMNS] for c in cells), as_is))
     body = [
         (r.network, r.paper_row, _paper_cell(r.paper_mflops), f"{r.fvcore_mflops:.2f}", f"{r.mflops:.2f}",
          "-" if r.rel_err is None else f"{100 * r.rel_err:+.2f}%")

@@ -1,10 +1,14 @@
-"""Small file helpers: atomic writes (temp file, then rename) and Markdown tables."""
+"""Small file helpers: atomic writes (temp file, then rename), CSV text and Markdown tables."""
 
 from __future__ import annotations
 
+import csv
+import io
+import math
+import numbers
 import os
 import tempfile
-from collections.abc import Sequence
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 
 
@@ -48,6 +52,31 @@ def write_all(files: dict[Path, str | bytes]) -> None:
         raise
     for tmp, path in tmps:
         os.replace(tmp, path)
+
+
+def csv_cell(x: object) -> str:
+    """A value as the suite's CSV files hold it: floats (numpy's too) to 6 significant digits, NaN and
+    None as an empty cell, anything else as ``str``."""
+    if x is None:
+        return ""
+    if isinstance(x, numbers.Real) and not isinstance(x, numbers.Integral):
+        return "" if math.isnan(x) else f"{x:.6g}"
+    return str(x)
+
+
+def as_is(x: object) -> str:
+    """A value exactly as ``str`` writes it (results already rounded where they were measured); None empty."""
+    return "" if x is None else str(x)
+
+
+def csv_text(header: Sequence[str], rows: Iterable[Sequence[object]], cell: Callable[[object], str] = csv_cell) -> str:
+    """The one CSV writer: a header, then the rows with each value through ``cell``; the csv module
+    quotes a value that holds a comma, a quote or a line break."""
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(header)
+    w.writerows([cell(v) for v in r] for r in rows)
+    return buf.getvalue()
 
 
 def markdown_table(header: Sequence[str], rows: Sequence[Sequence[object]], align: str | None = None) -> str:

@@ -2,8 +2,10 @@
 
 import math
 
+import numpy as np
 import pytest
 
+from mmx_bench.io import as_is, csv_text
 from mmx_bench.report.tables import stat
 from mmx_bench.train import matrix
 
@@ -15,6 +17,20 @@ def test_stat_mean_std_and_t_interval() -> None:
     one = stat([0.5])
     assert one.n == 1 and math.isnan(one.std) and one.cell() == "0.500"
     assert stat([]).cell() == "missing"
+
+
+def test_the_one_csv_writer_formats_numbers_once_and_quotes_what_needs_it() -> None:
+    rows = [["lidar_only", 3, 0.123456789, math.nan, np.float32(0.25), None, np.int64(7)],
+            ["a, b", True, 1e-7, 2.0, np.float64(1 / 3), "say \"hi\"", "line\nbreak"]]
+    text = csv_text(["network", "n", "x", "y", "z", "note", "k"], rows)
+    assert text.splitlines()[:2] == ["network,n,x,y,z,note,k", "lidar_only,3,0.123457,,0.25,,7"]
+    # a comma, a quote or a line break is quoted, so the file reads back as written
+    import csv
+    import io
+    back = list(csv.reader(io.StringIO(text)))
+    assert back[2] == ["a, b", "True", "1e-07", "2", "0.333333", 'say "hi"', "line\nbreak"]
+    # results rounded where they were measured are written as they are
+    assert csv_text(["ms", "iqr"], [[368.3414, None]], as_is) == "ms,iqr\n368.3414,\n"
 
 
 def test_matrix_rules_are_in_sync_with_the_stage_files() -> None:

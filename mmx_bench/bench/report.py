@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING, SupportsFloat, SupportsIndex, SupportsInt
 import torch
 
 from mmx_bench import tracking
-from mmx_bench.io import atomic_write_bytes, atomic_write_text, markdown_table
+from mmx_bench.io import as_is, atomic_write_bytes, atomic_write_text, csv_text, markdown_table
 
 if TYPE_CHECKING:
     from mmx_bench.bench.timing import Timing
@@ -42,7 +42,7 @@ def _int(row: Mapping[str, object], key: str) -> int:
 
 def rows_csv(cols: tuple[str, ...] | list[str], rows: list[dict[str, object]]) -> str:
     """CSV text of dict rows in column order, values as they are (a missing key is an empty cell)."""
-    return "\n".join([",".join(cols)] + [",".join(str(r.get(c, "")) for c in cols) for r in rows]) + "\n"
+    return csv_text(cols, ([r.get(c) for c in cols] for r in rows), as_is)
 
 
 def write_bench(rows: list[dict[str, object]], out_dir: Path, mixed_source: str, threads: int,

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from mmx_bench import tracking
-from mmx_bench.io import markdown_table, write_all
+from mmx_bench.io import csv_text, markdown_table, write_all
 from mmx_bench.nets import flop_rows
 from mmx_bench.sensors import FAILURE_CASES
 
@@ -103,16 +103,6 @@ def stat(values: list[float]) -> Stat:
     std = float(np.std(values, ddof=1))
     half = (_T975[n - 2] if n - 2 < len(_T975) else 1.96) * std / math.sqrt(n)
     return Stat(mean, std, mean - half, mean + half, n)
-
-
-def _num(x: float) -> str:
-    return "" if math.isnan(x) else f"{x:.6g}"
-
-
-def csv_text(header: list[str], rows: list[list[object]]) -> str:
-    """CSV text of a header and rows; floats with :func:`_num`'s significant digits (the report modules share it)."""
-    return "\n".join([",".join(header)] + [",".join(_num(v) if isinstance(v, float) else str(v) for v in r)
-                                           for r in rows]) + "\n"
 
 
 def _finish(missing: list[str], paths: list[Path]) -> list[Path]:

@@ -12,7 +12,7 @@ from torch import nn
 
 from mmx_bench import evaluate
 from mmx_bench.config import StageConfig
-from mmx_bench.io import atomic_write_text
+from mmx_bench.io import atomic_write_text, csv_text
 from mmx_bench.nets import network_spec
 from mmx_bench.nets.gates import window_gate_value
 from mmx_bench.sensors import FAILURE_CASES, LIDAR_INDEX
@@ -98,12 +98,12 @@ def _case_metrics(pred: dict[str, np.ndarray], case: int) -> dict[str, float]:
 def predictions_csv(tables: list[dict[str, np.ndarray]]) -> str:
     """Per-sample tables (one per case, flattened) as one CSV; a column a table lacks is empty there."""
     cols = list(dict.fromkeys(k for t in tables for k in t))
-    rows = [",".join(cols)]
+    rows = []
     for t in tables:
         n = len(t["index"])
         arrs = [t.get(c, np.full(n, np.nan)) for c in cols]
-        rows += [",".join(_fmt(a[i]) for a in arrs) for i in range(n)]
-    return "\n".join(rows) + "\n"
+        rows += [[a[i] for a in arrs] for i in range(n)]
+    return csv_text(cols, rows)
 
 
 def _per_case(key: str, case: int) -> str:
@@ -111,12 +111,6 @@ def _per_case(key: str, case: int) -> str:
     if key.startswith("usage_"):
         return f"usage_case{case}_{key.removeprefix('usage_')}"
     return f"{key}_case{case}"
-
-
-def _fmt(x: object) -> str:
-    if isinstance(x, float | np.floating):
-        return "" if np.isnan(x) else f"{x:.6g}"
-    return str(x)
 
 
 def flop_metrics(cfg: StageConfig, net: nn.Module, metrics: dict[str, float]) -> dict[str, float]:
