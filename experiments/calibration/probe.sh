@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # One probe of the simulator's calibration (docs/calibration.md): simulate the cpu profile's
 # dataset with some SimConfig settings changed, train the section-8 reference networks on it
-# and write its fitness table to results/cpu-<name>/fitness.md.
+# and write its fitness table to results/calibration/cpu-<name>/fitness.md.
 #   [SEEDS="0 1"] [JOBS=2] experiments/calibration/probe.sh NAME [KEY=VALUE ...] [-- STAGES]
 set -euo pipefail
 name=$1; shift
@@ -16,4 +16,4 @@ data=${MMX_DATA_DIR:-data}/probes/$name
 seeds=${SEEDS:-0}
 targets=$(for seed in $seeds; do for s in $stages; do echo "${MMX_RUNS_DIR:-$PWD/runs}/cpu-$name/seed$seed/$s.pt"; done; done)
 make -j"${JOBS:-2}" MMX_THREADS=1 PROFILE=cpu DATA="$data" SEEDS="$seeds" $targets
-.venv/bin/python -m mmx_bench fitness --profile cpu --data "$data" || true
+MMX_RESULTS_DIR=${MMX_RESULTS_DIR:-results}/calibration .venv/bin/python -m mmx_bench fitness --profile cpu --data "$data" || true
