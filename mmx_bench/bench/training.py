@@ -202,6 +202,11 @@ def _train_mflops(c: TrainCase, baseline_mflops: float | None, s3_mflops: dict[i
     return None
 
 
+def _gflops(x: float) -> str:
+    """Whole GFLOP/s, but two digits below 10: an emulated bf16 peak of 0.3 must not read as 0."""
+    return f"{x:.0f}" if x >= 10 else f"{x:.2g}"
+
+
 def training_markdown(rows: list[dict[str, object]], fps: float, peaks: dict[str, float], batch: int, threads: int,
                       workers: int, mask_ms: dict[str, float], rate: dict[tuple[str, str, str], float]) -> str:
     from mmx_bench.train.runtime import cpu_has_native_bf16
@@ -211,15 +216,15 @@ def training_markdown(rows: list[dict[str, object]], fps: float, peaks: dict[str
         [(r["stage"], r["precision"], "real DataModule" if r["source"] == "loader" else "one batch in memory",
           f"{r['samples_per_s']:.1f}", f"{r['data_path_overhead_pct']:+.1f}%" if r["source"] == "loader" else "",
           f"{r['train_gflops']:.0f}" if "train_gflops" in r else "",
-          f"{r['matmul_peak_gflops']:.0f}" if "matmul_peak_gflops" in r else "") for r in rows],
+          _gflops(r["matmul_peak_gflops"]) if "matmul_peak_gflops" in r else "") for r in rows],
         "lllrrrr")
     fp32 = rate[("baseline", "32-true", "memory")]
     bf16 = rate[("baseline", "bf16-mixed", "memory")]
     return (f"\n## Training (batch {batch}, {threads} threads, Adam, Lightning fit)\n\n"
             f"Simulator: {fps:.0f} frames/s (2 workers, writing included), simulating the data the runs below "
             f"train on.\n"
-            f"Matmul peak (2048 x 2048, {threads} threads): fp32 {peaks['32-true']:.0f} GFLOP/s, bf16 "
-            f"{peaks['bf16-mixed']:.0f} GFLOP/s.\n"
+            f"Matmul peak (2048 x 2048, {threads} threads): fp32 {_gflops(peaks['32-true'])} GFLOP/s, bf16 "
+            f"{_gflops(peaks['bf16-mixed'])} GFLOP/s.\n"
             + (f"bf16 autocast trains the baseline {bf16 / fp32:.2f}x as fast as fp32 (both channels_last: "
                f"{bf16:.0f} vs {fp32:.0f} samples/s).\n" if cpu_has_native_bf16() else
                "This CPU has no native bf16 (AVX-512 BF16 / AMX): the bf16 row trained in fp32, the suite's "
