@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import dataclasses
+import os
+import platform
+import subprocess
+import sys
 from pathlib import Path
 
 import conftest_data
@@ -13,6 +17,7 @@ from scipy.ndimage import gaussian_filter
 
 from mmx_bench import sensors
 from mmx_bench.data.bins import bin_counts
+from mmx_bench.data.format import open_dataset
 from mmx_bench.sim import layout, rays, render, textures, world
 from mmx_bench.sim.driver import drive
 from mmx_bench.sim.generate import plan, simulate_dataset
@@ -189,6 +194,23 @@ def test_other_seed_gives_other_data(tmp_path: Path) -> None:
     a = simulate_dataset(tmp_path / "a", cfg, workers=1, progress=False)
     b = simulate_dataset(tmp_path / "b", cfg2, workers=1, progress=False)
     assert (a / "train/cams.npy").read_bytes() != (b / "train/cams.npy").read_bytes()
+
+
+@pytest.mark.slow  # the tiny profile's dataset three times, about 30 s
+@pytest.mark.skipif(platform.machine() != "x86_64", reason="the BLAS core types and NumPy dispatch names are x86's")
+def test_same_seed_gives_the_same_bytes_whatever_the_cpu_kernels(tmp_path: Path) -> None:
+    # Each child takes other kernels: OpenBLAS's for an old CPU (no FMA), NumPy without its AVX2 paths
+    # (and without AVX-512, as the suite's default). Before the simulator gave up ``@``, the BLAS one
+    # changed the tiny dataset's fingerprint (a rounding that flips a stored byte is rare: 112 frames did not show it).
+    envs = [{}, {"OPENBLAS_CORETYPE": "Sandybridge"},
+            {"NPY_DISABLE_CPU_FEATURES": "X86_V3 X86_V4 AVX512_ICL AVX512_SPR"}]
+    prints = set()
+    for i, extra in enumerate(envs):
+        out = tmp_path / str(i)
+        subprocess.run([sys.executable, "-m", "mmx_bench", "data", "simulate", "--profile", "tiny", "--out", str(out)],
+                       env={**os.environ, **extra}, capture_output=True, check=True)
+        prints.add(open_dataset(out).fingerprint)
+    assert len(prints) == 1, prints
 
 
 @pytest.mark.parametrize("bad", [{"train": 5, "maps_train": 6}, {"maps_val": 0}])

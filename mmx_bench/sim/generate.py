@@ -30,7 +30,7 @@ from mmx_bench.sim.render import Renderer, geometry
 from mmx_bench.sim.textures import make_style
 from mmx_bench.sim.world import World, make_world
 
-SIM_VERSION = 4  # bump when the simulator's output changes for the same config
+SIM_VERSION = 5  # bump when the simulator's output changes for the same config
 CHUNK = 128  # frames per work item
 _SPLIT_CODE = {"train": 1, "val": 2, "test": 3}
 

@@ -13,6 +13,17 @@ import numpy as np
 
 from mmx_bench.sim.textures import FAMILY_BOX, FAMILY_PILLAR, Style
 
+
+def rotate(xy: np.ndarray, yaw: float) -> np.ndarray:
+    """Points or directions ``[N, 2]`` turned by ``yaw`` (counter-clockwise).
+
+    Written out rather than as a matrix product: ``@`` goes to BLAS, whose kernels (chosen per CPU)
+    round differently, and the same seed must simulate the same bytes on every machine.
+    """
+    c, s = np.cos(yaw), np.sin(yaw)
+    x, y = xy[..., 0], xy[..., 1]
+    return np.stack([x * c - y * s, x * s + y * c], axis=-1)
+
 CELL = 0.1  # occupancy grid resolution (m)
 DIRS = np.array([(1.0, 0.0), (0.0, 1.0), (-1.0, 0.0), (0.0, -1.0)])  # a leg's direction: east, north, west, south
 
@@ -94,8 +105,7 @@ def polygon_segments(centre: np.ndarray, half: np.ndarray, yaw: float, n_sides: 
     else:
         a = (np.arange(n_sides) + 0.5) * 2 * np.pi / n_sides
         corners = np.stack([np.cos(a), np.sin(a)], 1) * half
-    c, s = np.cos(yaw), np.sin(yaw)
-    pts = centre + corners @ np.array([[c, s], [-s, c]])
+    pts = centre + rotate(corners, yaw)
     p0, p1 = pts, np.roll(pts, -1, axis=0)
     e = p1 - p0
     normal = np.stack([e[:, 1], -e[:, 0]], 1) / np.linalg.norm(e, axis=1, keepdims=True)  # outward for CCW

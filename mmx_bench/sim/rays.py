@@ -5,13 +5,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from mmx_bench.sim.layout import rotate
 from mmx_bench.sim.world import World
 
-
-def rotate(dirs: np.ndarray, yaw: float) -> np.ndarray:
-    """Ray directions ``[R, 2]`` of the rig turned by ``yaw`` (counter-clockwise)."""
-    c, s = np.cos(yaw), np.sin(yaw)
-    return dirs @ np.array([[c, s], [-s, c]])
+__all__ = ["rotate"]  # the rig's ray directions are turned with the floor plan's rotation
 
 
 def visible_segments(w: World, o: np.ndarray, yaw: float, max_range: float) -> np.ndarray:

@@ -91,7 +91,8 @@ def _noise(rng: np.random.Generator, amp: float, shape: tuple[int, int] = (TEX_H
 
 
 def _lum(rgb: np.ndarray) -> np.ndarray:
-    return rgb @ np.array([0.3, 0.59, 0.11], dtype=np.float32)
+    # not ``rgb @ weights``: BLAS kernels round per CPU, and the bytes must not (layout.rotate)
+    return rgb[..., 0] * np.float32(0.3) + rgb[..., 1] * np.float32(0.59) + rgb[..., 2] * np.float32(0.11)
 
 
 def _wall_texture(rng: np.random.Generator, st: Style, paint: np.ndarray, kind: str) -> tuple[np.ndarray, np.ndarray]:
