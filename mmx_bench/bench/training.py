@@ -158,8 +158,9 @@ def run_training_bench(threads: int = 2, rounds: int = 3, batch: int = 64, steps
                        quick: bool = False) -> tuple[list[dict[str, object]], str]:
     """Rows for ``bench_train.csv`` and the markdown section for ``bench.md``."""
     torch.set_num_threads(threads)
-    if quick:
-        rounds, steps, skip, train_frames, batch = 1, 4, 1, 96, 8
+    peak_n = 2048
+    if quick:  # a check of the pipeline; an emulated bf16 matmul of 2048 x 2048 alone takes a minute
+        rounds, steps, skip, train_frames, batch, peak_n = 1, 4, 1, 96, 8, 256
     # fp32 + channels_last is what the cpu profile trains; bf16 beside it on the baseline (a CPU with AMX / AVX-512
     # BF16 trains it about 2.2x as fast, one without emulates it, slower than fp32)
     cases = [TrainCase("baseline", "32-true", True, "memory"), TrainCase("baseline", "32-true", True, "loader"),
@@ -168,7 +169,8 @@ def run_training_bench(threads: int = 2, rounds: int = 3, batch: int = 64, steps
     with tempfile.TemporaryDirectory(prefix="mmx-bench-") as tmp:
         print(f"bench: simulating {train_frames} frames for the training runs", flush=True)
         data, fps = simulate_bench_data(Path(tmp), train_frames, workers=min(threads, 2))
-        peaks = {"32-true": matmul_gflops(torch.float32, threads), "bf16-mixed": matmul_gflops(torch.bfloat16, threads)}
+        peaks = {p: matmul_gflops(dtype, threads, n=peak_n, min_run_time=1.0 if peak_n == 2048 else 0.1)
+                 for p, dtype in (("32-true", torch.float32), ("bf16-mixed", torch.bfloat16))}
         mask_ms = {s: masking_ms(data, batch, load_stage(s).cases, threads) for s in TRAIN_STAGES}
         for r in range(rounds):
             for c in cases[r % len(cases):] + cases[: r % len(cases)]:  # rotated each round, like the inference half
@@ -189,7 +191,7 @@ def run_training_bench(threads: int = 2, rounds: int = 3, batch: int = 64, steps
             row |= {"train_mflops_per_sample": round(mflops, 2), "train_gflops": round(mflops * sps / 1e3, 1),
                     "matmul_peak_gflops": round(peaks[c.precision], 1)}
         rows.append(row)
-    return rows, training_markdown(rows, fps, peaks, batch, threads, num_workers, mask_ms, rate)
+    return rows, training_markdown(rows, fps, peaks, peak_n, batch, threads, num_workers, mask_ms, rate)
 
 
 def _train_mflops(c: TrainCase, baseline_mflops: float | None, s3_mflops: dict[int, float]) -> float | None:
@@ -207,8 +209,9 @@ def _gflops(x: float) -> str:
     return f"{x:.0f}" if x >= 10 else f"{x:.2g}"
 
 
-def training_markdown(rows: list[dict[str, object]], fps: float, peaks: dict[str, float], batch: int, threads: int,
-                      workers: int, mask_ms: dict[str, float], rate: dict[tuple[str, str, str], float]) -> str:
+def training_markdown(rows: list[dict[str, object]], fps: float, peaks: dict[str, float], peak_n: int, batch: int,
+                      threads: int, workers: int, mask_ms: dict[str, float],
+                      rate: dict[tuple[str, str, str], float]) -> str:
     from mmx_bench.train.runtime import cpu_has_native_bf16
 
     table = markdown_table(
@@ -223,7 +226,7 @@ def training_markdown(rows: list[dict[str, object]], fps: float, peaks: dict[str
     return (f"\n## Training (batch {batch}, {threads} threads, Adam, Lightning fit)\n\n"
             f"Simulator: {fps:.0f} frames/s (2 workers, writing included), simulating the data the runs below "
             f"train on.\n"
-            f"Matmul peak (2048 x 2048, {threads} threads): fp32 {_gflops(peaks['32-true'])} GFLOP/s, bf16 "
+            f"Matmul peak ({peak_n} x {peak_n}, {threads} threads): fp32 {_gflops(peaks['32-true'])} GFLOP/s, bf16 "
             f"{_gflops(peaks['bf16-mixed'])} GFLOP/s.\n"
             + (f"bf16 autocast trains the baseline {bf16 / fp32:.2f}x as fast as fp32 (both channels_last: "
                f"{bf16:.0f} vs {fp32:.0f} samples/s).\n" if cpu_has_native_bf16() else
