@@ -7,6 +7,7 @@ import os
 import platform
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import conftest_data
@@ -196,6 +197,19 @@ def test_other_seed_gives_other_data(tmp_path: Path) -> None:
     assert (a / "train/cams.npy").read_bytes() != (b / "train/cams.npy").read_bytes()
 
 
+# A child that reports the kernels it runs on, then simulates the tiny profile through the command line.
+_CHILD = """
+import sys
+import mmx_bench
+import threadpoolctl
+from mmx_bench.cli import main
+from mmx_bench.sim.generate import numpy_math_paths
+blas = [i.get("architecture") for i in threadpoolctl.threadpool_info() if i["internal_api"] == "openblas"]
+print("KERNELS", blas[0] if blas else "none", numpy_math_paths()["sin"], flush=True)
+sys.exit(main())
+"""
+
+
 @pytest.mark.slow  # the tiny profile's dataset three times, about 30 s
 @pytest.mark.skipif(platform.machine() != "x86_64", reason="the BLAS core types and NumPy dispatch names are x86's")
 def test_same_seed_gives_the_same_bytes_whatever_the_cpu_kernels(tmp_path: Path) -> None:
@@ -204,13 +218,38 @@ def test_same_seed_gives_the_same_bytes_whatever_the_cpu_kernels(tmp_path: Path)
     # changed the tiny dataset's fingerprint (a rounding that flips a stored byte is rare: 112 frames did not show it).
     envs = [{}, {"OPENBLAS_CORETYPE": "Sandybridge"},
             {"NPY_DISABLE_CPU_FEATURES": "X86_V3 X86_V4 AVX512_ICL AVX512_SPR"}]
-    prints = set()
+    prints, kernels = set(), []
     for i, extra in enumerate(envs):
         out = tmp_path / str(i)
-        subprocess.run([sys.executable, "-m", "mmx_bench", "data", "simulate", "--profile", "tiny", "--out", str(out)],
-                       env={**os.environ, **extra}, capture_output=True, check=True)
+        run = subprocess.run([sys.executable, "-c", _CHILD, "data", "simulate", "--profile", "tiny", "--out", str(out)],
+                             env={**os.environ, **extra}, capture_output=True, text=True)
+        assert run.returncode == 0, run.stderr[-2000:]
+        kernels.append(next(ln for ln in run.stdout.splitlines() if ln.startswith("KERNELS")).split()[1:])
         prints.add(open_dataset(out).fingerprint)
+    (_, sin), (blas_old, _), (_, sin_base) = kernels  # each child really ran on other kernels
+    assert blas_old == "Sandybridge", kernels
+    assert sin_base.startswith("baseline") and (sin != sin_base or sin.startswith("baseline")), kernels
     assert len(prints) == 1, prints
+
+
+def test_the_simulator_does_no_matrix_products() -> None:
+    # BLAS picks its kernels by CPU and they round differently, so a matrix product (or a norm of a whole
+    # array, which is a dot product) would make the simulated bytes depend on the machine
+    import re
+
+    product = re.compile(r"[\w)\]]\s*@\s*[\w(\[]|np\.(dot|matmul|einsum|inner|tensordot|vdot)\b|\.dot\(")
+    hits = []
+    for path in sorted(Path(rays.__file__).parent.glob("*.py")):
+        for n, line in enumerate(path.read_text().splitlines(), 1):
+            code = line.split("#")[0]
+            if product.search(code) or ("linalg.norm(" in code and "axis=" not in code):
+                hits.append(f"{path.name}:{n}: {line.strip()}")
+    assert hits == []
+
+
+def test_rotate_turns_counter_clockwise() -> None:
+    got = layout.rotate(np.array([[1.0, 0.0], [0.0, 2.0]]), np.pi / 2)
+    assert np.allclose(got, [[0.0, 1.0], [-2.0, 0.0]])
 
 
 @pytest.mark.parametrize("bad", [{"train": 5, "maps_train": 6}, {"maps_val": 0}])
@@ -218,3 +257,15 @@ def test_impossible_sizes_are_refused(bad: dict, tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="maps"):
         simulate_dataset(tmp_path / "x", dataclasses.replace(TINY, **bad), workers=1, progress=False)
     assert not (tmp_path / "x").exists()
+
+
+def test_the_simulator_warns_when_numpy_runs_its_avx512_math(monkeypatch: pytest.MonkeyPatch) -> None:
+    from mmx_bench.sim import generate
+
+    monkeypatch.setattr(generate, "numpy_math_paths", lambda: {"sin": "X86_V4", "cos": "baseline(X86_V2)"})
+    with pytest.warns(UserWarning, match="NumPy runs sin on its AVX-512 code"):
+        generate._warn_if_avx512()
+    monkeypatch.setattr(generate, "numpy_math_paths", lambda: {"sin": "X86_V3"})
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # any warning fails the test
+        generate._warn_if_avx512()

@@ -169,8 +169,7 @@ def run_training_bench(threads: int = 2, rounds: int = 3, batch: int = 64, steps
     with tempfile.TemporaryDirectory(prefix="mmx-bench-") as tmp:
         print(f"bench: simulating {train_frames} frames for the training runs", flush=True)
         data, fps = simulate_bench_data(Path(tmp), train_frames, workers=min(threads, 2))
-        peaks = {p: matmul_gflops(dtype, threads, n=peak_n, min_run_time=1.0 if peak_n == 2048 else 0.1)
-                 for p, dtype in (("32-true", torch.float32), ("bf16-mixed", torch.bfloat16))}
+        peaks = _matmul_peaks(threads, peak_n, min_run_time=0.1 if quick else 1.0)
         mask_ms = {s: masking_ms(data, batch, load_stage(s).cases, threads) for s in TRAIN_STAGES}
         for r in range(rounds):
             for c in cases[r % len(cases):] + cases[: r % len(cases)]:  # rotated each round, like the inference half
@@ -204,6 +203,17 @@ def _train_mflops(c: TrainCase, baseline_mflops: float | None, s3_mflops: dict[i
     return None
 
 
+def _matmul_peaks(threads: int, n: int, min_run_time: float) -> dict[str, float]:
+    """fp32 and bf16 matmul GFLOP/s. Without native bf16 the bf16 row trains in fp32 (the suite's fallback),
+    so its peak is fp32's; timing the emulated bf16 matmul would only cost minutes."""
+    from mmx_bench.train.runtime import cpu_has_native_bf16
+
+    fp32 = matmul_gflops(torch.float32, threads, n=n, min_run_time=min_run_time)
+    native = cpu_has_native_bf16()
+    return {"32-true": fp32,
+            "bf16-mixed": matmul_gflops(torch.bfloat16, threads, n=n, min_run_time=min_run_time) if native else fp32}
+
+
 def _gflops(x: float) -> str:
     """Whole GFLOP/s, but two digits below 10: an emulated bf16 peak of 0.3 must not read as 0."""
     return f"{x:.0f}" if x >= 10 else f"{x:.2g}"
@@ -226,8 +236,9 @@ def training_markdown(rows: list[dict[str, object]], fps: float, peaks: dict[str
     return (f"\n## Training (batch {batch}, {threads} threads, Adam, Lightning fit)\n\n"
             f"Simulator: {fps:.0f} frames/s (2 workers, writing included), simulating the data the runs below "
             f"train on.\n"
-            f"Matmul peak ({peak_n} x {peak_n}, {threads} threads): fp32 {_gflops(peaks['32-true'])} GFLOP/s, bf16 "
-            f"{_gflops(peaks['bf16-mixed'])} GFLOP/s.\n"
+            f"Matmul peak ({peak_n} x {peak_n}, {threads} threads): fp32 {_gflops(peaks['32-true'])} GFLOP/s"
+            + (f", bf16 {_gflops(peaks['bf16-mixed'])} GFLOP/s.\n" if cpu_has_native_bf16() else
+               " (the bf16 row's too: no native bf16 here).\n")
             + (f"bf16 autocast trains the baseline {bf16 / fp32:.2f}x as fast as fp32 (both channels_last: "
                f"{bf16:.0f} vs {fp32:.0f} samples/s).\n" if cpu_has_native_bf16() else
                "This CPU has no native bf16 (AVX-512 BF16 / AMX): the bf16 row trained in fp32, the suite's "

@@ -15,6 +15,7 @@ import multiprocessing as mp
 import os
 import sys
 import time
+import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -173,6 +174,27 @@ def source_of(cfg: DataConfig) -> dict:
     return {"generator": "mmx_bench.sim", "sim_version": SIM_VERSION, "config": dataclasses.asdict(cfg)}
 
 
+# float64 functions the simulator calls, by the NumPy dispatch signature of their loops
+_MATH = {"sin": "dd", "cos": "dd", "exp": "dd", "log": "dd", "arctan2": "ddd"}
+
+
+def numpy_math_paths() -> dict[str, str]:
+    """The code path NumPy runs each of the simulator's float64 functions on (``X86_V3``, ``baseline``, ...)."""
+    try:
+        from numpy._core._multiarray_umath import __cpu_targets_info__ as info
+    except ImportError:  # another NumPy: nothing to say
+        return {}
+    return {f: info.get(f, {}).get(sig, {}).get("current", "") for f, sig in _MATH.items()}
+
+
+def _warn_if_avx512() -> None:
+    on = [f for f, path in numpy_math_paths().items() if "AVX512" in path or "X86_V4" in path]
+    if on:
+        warnings.warn(f"NumPy runs {', '.join(on)} on its AVX-512 code here, so the simulated bytes will differ "
+                      "from other machines' (import mmx_bench before numpy, or set NPY_DISABLE_CPU_FEATURES)",
+                      stacklevel=3)
+
+
 def simulate_dataset(out: Path, cfg: DataConfig, workers: int = 2, progress: bool = True,
                      overwrite: bool = False) -> Path:
     """Simulate ``cfg``'s dataset into folder ``out`` (atomically) and return its path.
@@ -191,6 +213,7 @@ def simulate_dataset(out: Path, cfg: DataConfig, workers: int = 2, progress: boo
             return out
         raise DatasetError(f"{out}: holds a dataset made with other settings "
                            f"({existing.manifest.get('source')}); pass overwrite=True to replace it")
+    _warn_if_avx512()
     chunks = plan(cfg)
     sizes = {s: n for s, (n, _) in split_sizes(cfg).items()}
     maps = {s: sorted({c.map_id for c in chunks if c.split == s}) for s in SPLITS}

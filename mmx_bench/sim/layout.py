@@ -15,7 +15,7 @@ from mmx_bench.sim.textures import FAMILY_BOX, FAMILY_PILLAR, Style
 
 
 def rotate(xy: np.ndarray, yaw: float) -> np.ndarray:
-    """Points or directions ``[N, 2]`` turned by ``yaw`` (counter-clockwise).
+    """Points or directions ``[..., 2]`` turned by ``yaw`` (counter-clockwise).
 
     Written out rather than as a matrix product: ``@`` goes to BLAS, whose kernels (chosen per CPU)
     round differently, and the same seed must simulate the same bytes on every machine.
@@ -23,6 +23,7 @@ def rotate(xy: np.ndarray, yaw: float) -> np.ndarray:
     c, s = np.cos(yaw), np.sin(yaw)
     x, y = xy[..., 0], xy[..., 1]
     return np.stack([x * c - y * s, x * s + y * c], axis=-1)
+
 
 CELL = 0.1  # occupancy grid resolution (m)
 DIRS = np.array([(1.0, 0.0), (0.0, 1.0), (-1.0, 0.0), (0.0, -1.0)])  # a leg's direction: east, north, west, south

@@ -5,10 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from mmx_bench.sim.layout import rotate
+from mmx_bench.sim.layout import rotate as rotate  # the rig's rays turn with the floor plan's rotation
 from mmx_bench.sim.world import World
-
-__all__ = ["rotate"]  # the rig's ray directions are turned with the floor plan's rotation
 
 
 def visible_segments(w: World, o: np.ndarray, yaw: float, max_range: float) -> np.ndarray:
