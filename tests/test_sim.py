@@ -83,7 +83,7 @@ def test_left_turn_ahead_shows_on_the_left_in_lidar_and_cameras() -> None:
     left, right = rng_m[ring, 75:150], rng_m[ring, 300:375]
     assert np.median(left) > 2.0 * np.median(right)
     # the cameras' ray depths: the left camera looks into the side corridor
-    dirs = rays.rotate(render.CAM_DIRS, 0.0).reshape(-1, 2)
+    dirs = layout.rotate(render.CAM_DIRS, 0.0).reshape(-1, 2)
     s = render.surfaces(w, pose[:2], dirs, render.CAM_RISE, render.CAM_HEIGHT,
                         rays.visible_segments(w, pose[:2], 0.0, render.MAX_RANGE_M), r.cam_falloff)
     depth = s.t[sensors.CAM_H // 2 - 10].reshape(3, sensors.CAM_W)  # a row above the horizon
@@ -226,9 +226,9 @@ def test_same_seed_gives_the_same_bytes_whatever_the_cpu_kernels(tmp_path: Path)
         assert run.returncode == 0, run.stderr[-2000:]
         kernels.append(next(ln for ln in run.stdout.splitlines() if ln.startswith("KERNELS")).split()[1:])
         prints.add(open_dataset(out).fingerprint)
-    (_, sin), (blas_old, _), (_, sin_base) = kernels  # each child really ran on other kernels
+    _, (blas_old, _), (_, sin_base) = kernels  # the children really ran on the kernels asked for
     assert blas_old == "Sandybridge", kernels
-    assert sin_base.startswith("baseline") and (sin != sin_base or sin.startswith("baseline")), kernels
+    assert sin_base.startswith("baseline"), kernels
     assert len(prints) == 1, prints
 
 

@@ -233,16 +233,16 @@ def training_markdown(rows: list[dict[str, object]], fps: float, peaks: dict[str
         "lllrrrr")
     fp32 = rate[("baseline", "32-true", "memory")]
     bf16 = rate[("baseline", "bf16-mixed", "memory")]
+    native = cpu_has_native_bf16()
     return (f"\n## Training (batch {batch}, {threads} threads, Adam, Lightning fit)\n\n"
             f"Simulator: {fps:.0f} frames/s (2 workers, writing included), simulating the data the runs below "
             f"train on.\n"
             f"Matmul peak ({peak_n} x {peak_n}, {threads} threads): fp32 {_gflops(peaks['32-true'])} GFLOP/s"
-            + (f", bf16 {_gflops(peaks['bf16-mixed'])} GFLOP/s.\n" if cpu_has_native_bf16() else
-               " (the bf16 row's too: no native bf16 here).\n")
-            + (f"bf16 autocast trains the baseline {bf16 / fp32:.2f}x as fast as fp32 (both channels_last: "
-               f"{bf16:.0f} vs {fp32:.0f} samples/s).\n" if cpu_has_native_bf16() else
-               "This CPU has no native bf16 (AVX-512 BF16 / AMX): the bf16 row trained in fp32, the suite's "
-               "fallback, so it measures nothing of bf16.\n") +
+            + (f", bf16 {_gflops(peaks['bf16-mixed'])} GFLOP/s.\nbf16 autocast trains the baseline "
+               f"{bf16 / fp32:.2f}x as fast as fp32 (both channels_last: {bf16:.0f} vs {fp32:.0f} samples/s).\n"
+               if native else
+               " (the bf16 row's too: no native bf16 here).\nThis CPU has no native bf16 (AVX-512 BF16 / AMX): "
+               "the bf16 row trained in fp32, the suite's fallback, so it measures nothing of bf16.\n") +
             f"Data path cost = samples/s with one batch in memory / samples/s with the real DataModule - 1 "
             f"(DataLoader workers: {workers}); the training draws and masks, inside every step, take "
             + ", ".join(f"{ms:.1f} ms per batch for {s}" for s, ms in mask_ms.items()) + ".\n"

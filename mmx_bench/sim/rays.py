@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from mmx_bench.sim.layout import rotate as rotate  # the rig's rays turn with the floor plan's rotation
 from mmx_bench.sim.world import World
 
 

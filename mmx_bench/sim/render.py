@@ -26,7 +26,8 @@ import numpy as np
 from scipy.ndimage import gaussian_filter
 
 from mmx_bench import sensors
-from mmx_bench.sim.rays import cast, rotate, visible_segments
+from mmx_bench.sim.layout import rotate
+from mmx_bench.sim.rays import cast, visible_segments
 from mmx_bench.sim.textures import FAMILY_WALL, N_VARIANTS, TEX_H, TEX_W, WALL_PERIOD
 from mmx_bench.sim.world import World
 
