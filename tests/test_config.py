@@ -1,5 +1,7 @@
 """Profiles load strictly: unknown keys, wrong types and unknown names are refused, naming what."""
 
+import dataclasses
+
 import pytest
 
 from mmx_bench import config
@@ -56,6 +58,9 @@ def test_ablation_stages_extend_the_regular_ones_and_change_only_their_keys() ->
     assert (concat.network, concat.cases, concat.alpha) == ("s21_concat", [3], config.load_stage("s21_case3").alpha)
     clean = config.load_stage("baseline_clean")
     assert (clean.network, clean.cases) == ("baseline", [0])
+    s3, s3_lr = config.load_stage("s3"), config.load_stage("s3_lr")
+    assert s3_lr.lr == 1e-3 and s3.lr == 1e-4
+    assert dataclasses.replace(s3_lr, lr=s3.lr) == s3  # the rate is all that differs
     fp32 = config.load_stage("baseline_fp32")
     assert (fp32.precision, fp32.channels_last, fp32.cases) == ("32-true", False, config.load_stage("baseline").cases)
 
@@ -66,7 +71,7 @@ def test_stage_groups_are_disjoint_and_per_case_files_expand() -> None:
     assert {f"s21_{v}_case{c}" for c in range(1, 6) for v in ("noreg", "concat")} | {
         "mmen_e2e", "s11_noreg", "s11_nosparsity", "s11_noentropy", "s11_concat"} == set(groups["ablations"])
     assert set(groups["checks"]) >= {"baseline_fp32", "baseline_clean"}
-    assert "windows" in groups["diagnosis"]
+    assert {"windows", "mmen_routes", "teacher_crop", "s3_lr"} <= set(groups["diagnosis"])
     with pytest.raises(ConfigError, match="unknown stage 's21_noreg'"):
         config.load_stage("s21_noreg")  # a per-case file names no stage by itself
 

@@ -5,7 +5,9 @@
 (b) the crop toward the true turn side, and the mean of the five windows' predictions;
 (c) s13 cropping where the s11 teacher points, and s12's agreement with the teacher;
 (d) the trained MMEN with the route forced to each sensor, per case, and the gate's regret;
-(e) in cases 3-5, how much of the LiDAR crop falls on the disabled columns.
+(e) in cases 3-5, how much of the LiDAR crop falls on the disabled columns;
+(f) step 3 at the learning rate of steps 1 and 2 (``s3_lr``, 1e-3) against the paper's 1e-4 (``mmen``):
+    step 3's head is new and must learn to read g_L, which the LiDAR route's head leans on most.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from mmx_bench.io import markdown_table, write_all
 from mmx_bench.report.tables import IncompleteTable, RunIndex, _banner, csv_text, provenance, stat
 from mmx_bench.sensors import FAILURE_CASES, SENSOR_NAMES, WINDOW_NAMES, WINDOW_R
 
-NEEDED = ("windows", "lidar_only", "lidar_gating", "lidar_gate", "teacher_crop", "mmen_routes")
+NEEDED = ("windows", "lidar_only", "lidar_gating", "lidar_gate", "teacher_crop", "mmen_routes", "s3_lr", "mmen")
 
 
 @dataclass
@@ -35,14 +37,14 @@ class _Cells:
 
 
 def diagnosis_table(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str) -> list[Path]:
-    """Write ``diagnosis.{csv,md}``: sections (a)-(e) of the module docstring, one csv row per cell shown."""
+    """Write ``diagnosis.{csv,md}``: sections (a)-(f) of the module docstring, one csv row per cell shown."""
     missing = [n for n in NEEDED if not idx.seeds(n)]
     cell = _Cells(idx)
     # the sections fill cell.rows as they are built, so diagnosis.csv follows diagnosis.md
     md = ["# Diagnosis (`make diagnose`)\n\n", provenance(idx, profile_tag, fingerprint), _banner(missing),
           "\nTest MSE, mean ± std over seeds (95% intervals in diagnosis.csv).\n",
           _fixed_windows(cell), _choosing_the_window(cell), _distillation(cell), _forced_routes(cell),
-          _crop_on_disabled(cell)]
+          _crop_on_disabled(cell), _step3_rate(cell)]
     paths = [out / "diagnosis.csv", out / "diagnosis.md"]
     write_all({paths[0]: csv_text(["part", "network", "case", "metric", "mean", "std", "ci95_low", "ci95_high",
                                    "n_seeds"], cell.rows),
@@ -113,3 +115,17 @@ def _crop_on_disabled(cell: _Cells) -> str:
     return ("\n## (e) The LiDAR crop on disabled columns (cases 3-5)\n\n"
             + markdown_table(("case", "routed to LiDAR", "disabled share of its crop", "frames: LiDAR and crop on "
                               "disabled columns", "LiDAR MSE on those frames", "LiDAR MSE, all frames"), t, "lrrrrr"))
+
+
+def _step3_rate(cell: _Cells) -> str:
+    """(f) Step 3 at 1e-3 against the paper's 1e-4, per case, next to the LiDAR route's starting point (s13)."""
+    t = [(f"({c})", cell("mmen", f"test_mse_case{c}", "f", c), cell("s3_lr", f"test_mse_case{c}", "f", c))
+         for c in FAILURE_CASES]
+    t += [("Avg.", cell("mmen", "test_mse_avg", "f", "avg"), cell("s3_lr", "test_mse_avg", "f", "avg"))]
+    return ("\n## (f) Step 3's learning rate\n\n"
+            "Step 3 starts its LiDAR route from s13's expert but with a new head, which must learn anew to read "
+            "the expert's features and g_L (the crop's position). Is what MMEN loses against s13 the rate that "
+            "head learns at? MMEN as the paper trains it (1e-4) against the same stage at the rate of steps 1 "
+            f"and 2 (1e-3, `s3_lr`); s13 alone, clean: "
+            f"{cell('lidar_gating', 'test_mse_case0', 'f', 0)}.\n\n"
+            + markdown_table(("case", "MMEN, step 3 at 1e-4 (the paper)", "step 3 at 1e-3"), t, "lrr"))
