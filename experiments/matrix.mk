@@ -198,10 +198,10 @@ $(RUNS)/seed%/robustness/mmen_top2.json: $(RUNS)/seed%/s3_top2.pt $(DATASET) $(C
 table1: $(call stages_for,s22) ## Table I (main gate accuracy) -> results/PROFILE/table1.*
 	$(call TABLE_CMD,table1)
 
-table2: $(call stages_for,s3 baseline netgated sensor_dropout) ## Table II (MSE per failure case) -> results/PROFILE/table2.*
+table2: $(call stages_for,s3 s3_top2 baseline netgated sensor_dropout) ## Table II (MSE per failure case) -> results/PROFILE/table2.*
 	$(call TABLE_CMD,table2)
 
-table3: $(call stages_for,lidar_only single_camera three_cameras baseline netgated sensor_dropout s13 s3) ## Table III (MSE and FLOPs) -> results/PROFILE/table3.*
+table3: $(call stages_for,lidar_only single_camera three_cameras baseline netgated sensor_dropout s13 s3 s3_top2) ## Table III (MSE and FLOPs) -> results/PROFILE/table3.*
 	$(call TABLE_CMD,table3)
 
 figures: $(call stages_for,s11 s13 s21_case1 s21_case2 s21_case3 s21_case4 s21_case5 s3) ## Fig. 5-7 -> results/PROFILE/figures/

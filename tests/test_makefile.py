@@ -28,3 +28,11 @@ def test_make_results_runs_its_steps_in_order_and_every_report(tmp_path: Path) -
     assert {t for s in steps for t in s} >= set(REPORTS)  # every report of the suite is made
     dry = _make(tmp_path, "-n", "results")  # and each step's targets exist and plan their stages
     assert dry.returncode == 0 and "mmx_bench train s3 " in dry.stdout and "mmx_bench report " in dry.stdout
+
+
+def test_the_tables_that_show_mmen_top2_train_it_first(tmp_path: Path) -> None:
+    # table2.csv and table3 have mmen_top2 rows: a rule that did not name s3_top2 left them empty (table2) or
+    # failed (table3) on a matrix whose s3_top2 had not been trained yet
+    for target in ("table2", "table3"):
+        dry = _make(tmp_path, "-n", target)
+        assert dry.returncode == 0 and "mmx_bench train s3_top2 " in dry.stdout, target

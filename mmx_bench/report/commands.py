@@ -106,10 +106,10 @@ _CHECKS = "$(foreach s,$(CHECK_SEEDS),$(foreach st,$(CHECK_STAGES),$(RUNS)/seed$
 REPORTS: dict[str, Report] = {
     "table1": Report(("train",), _tables("table1"), _stages("s22"),
                      "Table I (main gate accuracy) -> results/PROFILE/table1.*"),
-    "table2": Report(("train",), _tables("table2"), _stages("s3 baseline netgated sensor_dropout"),
+    "table2": Report(("train",), _tables("table2"), _stages("s3 s3_top2 baseline netgated sensor_dropout"),
                      "Table II (MSE per failure case) -> results/PROFILE/table2.*"),
     "table3": Report(("train",), _tables("table3"),
-                     _stages("lidar_only single_camera three_cameras baseline netgated sensor_dropout s13 s3"),
+                     _stages("lidar_only single_camera three_cameras baseline netgated sensor_dropout s13 s3 s3_top2"),
                      "Table III (MSE and FLOPs) -> results/PROFILE/table3.*"),
     "figures": Report(("train",), _figures, _stages(f"s11 s13 {_S21} s3"), "Fig. 5-7 -> results/PROFILE/figures/"),
     "table-ablations": Report(("train", "ablation"), _ablations, _stages(f"$(ABLATIONS_STAGES) s11 {_S21} s22 s3"),
