@@ -119,6 +119,7 @@ class StageConfig:
     channels_last: bool | None = None  # None: the profile's
     per_case: bool = False  # one stage per failure case: <stem>_case1 .. <stem>_case5, each with cases [N]
     gate_relaxation: str = "none"  # mmen only: "soft" trains the main gate jointly (see train/modules.py)
+    frozen_cache: bool | None = None  # None: the profile's (a check times the stage without its cache)
 
 
 @dataclass

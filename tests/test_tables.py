@@ -90,3 +90,25 @@ def test_table1_and_table3_missing_cells_name_what_is_missing(tmp_path) -> None:
     with pytest.raises(tables.IncompleteTable, match="lidar_only"):
         tables.table3(idx, tmp_path, "cpu", "fp")
     assert "missing" in (tmp_path / "table3.md").read_text()
+
+
+def test_walltime_sets_each_cached_stage_beside_its_check_without_the_cache(tmp_path) -> None:
+    from types import SimpleNamespace
+
+    from mmx_bench.report.tables import RunIndex, walltime
+
+    def run(net: str, **metrics: float) -> SimpleNamespace:
+        return SimpleNamespace(data=SimpleNamespace(metrics=metrics, params={}, tags={
+            "mmx.kind": "train", "mmx.stage": net, "mlflow.source.git.commit": "abc"}))
+
+    runs = {("mmen", 0): run("mmen", wall_time_s=600.0, test_mse_case1=0.1, test_mse_avg=0.09),
+            ("s3_nocache", 0): run("s3_nocache", wall_time_s=900.0, test_mse_case1=0.1, test_mse_avg=0.0904),
+            ("lidar_gating", 0): run("lidar_gating", wall_time_s=300.0, test_mse_case0=0.06)}  # no check: no row
+    walltime(RunIndex(runs), tmp_path, "cpu", "f" * 64)
+    md = (tmp_path / "walltime.md").read_text()
+    section = md.split("## The frozen-part cache")[1]
+    assert "| mmen | s3_nocache | 0 | 10.0 | 15.0 | 1.50 | 0.0004 (2 metrics) |" in section
+    assert "lidar_gating |" not in section
+    del runs[("s3_nocache", 0)]
+    walltime(RunIndex(runs), tmp_path, "cpu", "f" * 64)
+    assert "frozen-part cache" not in (tmp_path / "walltime.md").read_text()  # nothing to compare: no section

@@ -116,8 +116,11 @@ REPORTS: dict[str, Report] = {
                               "the ablations' table -> results/PROFILE/ablations.* and figures/fig8_*"),
     "table-precision": Report(("train", "ablation"), _precision, _stages("baseline baseline_fp32"),
                               "bf16 vs fp32 test MSE over SEEDS -> results/PROFILE/precision.*"),
-    "walltime": Report(("train", "ablation", "diagnosis"), _tables("walltime"), "$(DATASET) | $(STAMP)",
-                       "per-stage wall time of every finished stage run, from MLflow -> results/PROFILE/walltime.*"),
+    "walltime": Report(("train", "ablation", "diagnosis"), _tables("walltime"),
+                       "$(foreach s,$(CHECK_SEEDS),$(RUNS)/seed$(s)/s13_nocache.pt $(RUNS)/seed$(s)/s3_nocache.pt) "
+                       "$(DATASET) | $(STAMP)",
+                       "per-stage wall time of every finished stage run, and the cached stages without their "
+                       "cache, from MLflow -> results/PROFILE/walltime.*"),
     "fitness": Report(("train", "ablation", "diagnosis"), _fitness, f"{_stages('$(FITNESS_STAGES)')} {_CHECKS}",
                       "is the data fit for the comparison? reference networks only -> results/PROFILE/fitness.*"),
     "diagnose": Report(("train", "diagnosis"), _diagnosis, _stages("$(DIAGNOSIS_STAGES) lidar_only s12 s13"),
