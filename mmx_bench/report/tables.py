@@ -274,7 +274,8 @@ def _cache_section(idx: RunIndex) -> str:
         return ""
     return ("\n## The frozen-part cache\n\nEach stage that reads its frozen parts' outputs from a cache, against the "
             "same stage computing them in every step (`frozen_cache: false`), on the same seed. Times are as each "
-            "run recorded them, whatever ran beside it.\n\n"
+            "run recorded them, whatever ran beside it: the ratio means something only where both ran under the "
+            "same conditions. A difference of 0 says the cache changed no test metric.\n\n"
             + markdown_table(("network", "check", "seed", "minutes, cached", "minutes, not cached", "ratio",
                               "largest test-MSE difference"), rows, "llrrrrl"))
 
