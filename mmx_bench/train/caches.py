@@ -125,7 +125,8 @@ def frozen_cache_plan(cfg: StageConfig, net: torch.nn.Module, dm, seed: int, epo
     Only a stage that freezes every part the network can cache, and trains as the network runs (no
     relaxation) on clean inputs or on cases 1-5, has one; and only for a split that reads each cached
     pair at least twice on average: validation reads its fixed pairs in every epoch; training draws fresh
-    samples and variants, so the cpu profile's s13 (one variant) gains and its s3 (eight) does not.
+    samples and variants, so the cpu profile's s13 (one variant) caches its training pairs and its s3
+    (eight) does not. Timed on the cpu profile, neither stage gains from its cache (README, the training).
     """
     parts = getattr(net, "FROZEN_PARTS", ())
     if not (enabled and parts and set(parts) <= set(cfg.frozen) and cfg.objective == "regress"
