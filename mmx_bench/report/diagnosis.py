@@ -7,7 +7,7 @@
 (d) the trained MMEN with the route forced to each sensor, per case, and the gate's regret;
 (e) in cases 3-5, how much of the LiDAR crop falls on the disabled columns;
 (f) step 3 at the learning rate of steps 1 and 2 (``s3_lr``, 1e-3) against the paper's 1e-4 (``mmen``):
-    step 3's head is new and must learn to read g_L, which the LiDAR route's head leans on most.
+    step 3's head is new and must learn anew to read the experts' features and g_L.
 """
 
 from __future__ import annotations

@@ -16,6 +16,7 @@ import numpy as np
 from mmx_bench import tracking
 from mmx_bench.io import csv_text, markdown_table, write_all
 from mmx_bench.nets import flop_rows
+from mmx_bench.report.commands import CACHE_CHECKS
 from mmx_bench.sensors import FAILURE_CASES
 
 TABLE2_NETWORKS = ("mmen", "baseline", "netgated", "sensor_dropout")
@@ -253,10 +254,6 @@ def walltime(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str) -> li
                       + _cache_section(idx))
     write_all({paths[k]: t for k, t in texts.items()})  # all or none
     return paths
-
-
-# The stages whose frozen parts are cached (train/caches.py), by network id, and their checks without the cache.
-CACHE_CHECKS = {"lidar_gating": "s13_nocache", "mmen": "s3_nocache"}
 
 
 def _cache_section(idx: RunIndex) -> str:
