@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from mmx_bench.config import ConfigError, results_root
+from mmx_bench.config import ConfigError, profile_tag, results_root
 
 
 def _cmd_networks(args: argparse.Namespace) -> None:
@@ -32,11 +32,14 @@ def _cmd_bench(args: argparse.Namespace) -> None:
 
 
 def _cmd_train(args: argparse.Namespace) -> None:
+    from mmx_bench.train.preflight import open_request
+
+    data = Path(args.data) if args.data else None
+    open_request(args.stage, args.profile, data)  # a bad request is refused before the imports below
     from mmx_bench.train import checkpoints, matrix, runtime, stages
 
     runtime.threads_from_env()
-    data = Path(args.data) if args.data else None
-    tag = checkpoints.profile_tag(args.profile, data)
+    tag = profile_tag(args.profile, data)
     seeds = [int(s) for s in args.matrix_seeds.split()] if args.matrix_seeds else [args.seed]
     print(matrix.progress({s: checkpoints.stage_paths(tag, s) for s in seeds}, args.stage, args.seed), flush=True)
     stages.run_stage(args.stage, args.profile, args.seed, data)

@@ -29,6 +29,16 @@ def data_root() -> Path:
     return Path(os.environ.get("MMX_DATA_DIR") or REPO_ROOT / "data")
 
 
+def profile_tag(profile: str, data_dir: Path | None) -> str:
+    """``<profile>``, or ``<profile>-<folder>`` when training on a user's dataset (docs/design.md section 7)."""
+    return profile if data_dir is None else f"{profile}-{Path(data_dir).resolve().name}"
+
+
+def default_data_dir(profile: str) -> Path:
+    """A profile's simulated dataset: ``data/<profile>``."""
+    return data_root() / profile
+
+
 def results_root() -> Path:
     return Path(os.environ.get("MMX_RESULTS_DIR") or REPO_ROOT / "results")
 

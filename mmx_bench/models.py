@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from mmx_bench import tracking
+from mmx_bench.config import default_data_dir, profile_tag
 from mmx_bench.data.format import Dataset
 from mmx_bench.sensors import CAMS_SHAPE, LIDAR_SHAPE
 
@@ -110,11 +111,10 @@ def register(profile: str, seeds: list[int] | None, data: Path | None) -> list[s
     from mmx_bench.data.format import open_dataset
     from mmx_bench.nets import list_networks
     from mmx_bench.report.tables import load_runs
-    from mmx_bench.train import checkpoints
 
     tracking.check_tracking_uri()
-    ds = open_dataset(data if data is not None else checkpoints.default_data_dir(profile))
-    tag = checkpoints.profile_tag(profile, data)
+    ds = open_dataset(data if data is not None else default_data_dir(profile))
+    tag = profile_tag(profile, data)
     idx = load_runs(profile, tag, ds.fingerprint, seeds)
     c = tracking.client()
     example = input_example(ds)

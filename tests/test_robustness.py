@@ -305,7 +305,7 @@ def test_robustness_net_logs_one_run_of_a_trained_network_under_its_profile_tag(
     import json
 
     from mmx_bench import tracking
-    from mmx_bench.config import load_stage
+    from mmx_bench.config import load_stage, profile_tag
     from mmx_bench.data.format import open_dataset
     from mmx_bench.robust.corruptions import digest
     from mmx_bench.robust.run import robustness_network
@@ -314,7 +314,7 @@ def test_robustness_net_logs_one_run_of_a_trained_network_under_its_profile_tag(
     uri = f"sqlite:///{tmp_path}/mlflow.db"
     monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
     monkeypatch.setenv("MMX_RUNS_DIR", str(tmp_path / "runs"))
-    fp, tag = open_dataset(tiny_dataset).fingerprint, checkpoints.profile_tag("tiny", tiny_dataset)
+    fp, tag = open_dataset(tiny_dataset).fingerprint, profile_tag("tiny", tiny_dataset)
     torch.manual_seed(0)
     net = checkpoints.build_net(load_stage("lidar_only"))  # stands in for the trained network
     checkpoints.save_final(checkpoints.stage_paths(tag, 0).final("lidar_only"), net,

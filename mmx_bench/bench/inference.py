@@ -20,7 +20,6 @@ against ``baseline`` at the same batch and variant; FLOP ratios come from
 from __future__ import annotations
 
 import argparse
-import logging
 import tempfile
 from pathlib import Path
 
@@ -49,11 +48,9 @@ VARIANTS: dict[str, InferenceOptions | None] = {
     "fold_bn+presample": InferenceOptions(group_cameras=False, onednn=False),
     "fold_bn+presample+group": InferenceOptions(onednn=False),
     "optimized+channels_last": InferenceOptions(channels_last=True),
-    "fold_bn+presample+group+compile": InferenceOptions(onednn=False, compile=True),
-    "fold_bn+presample+group+compile+cpp_wrapper": InferenceOptions(onednn=False, compile=True, cpp_wrapper=True),
 }
-# The variants MMEN's batch-1 time is split into parts for: the default, and (--ablation) the fastest.
-PART_VARIANTS = ("optimized", "fold_bn+presample+group+compile+cpp_wrapper")
+# The variant MMEN's batch-1 time is split into parts for (besides ONNX Runtime).
+PART_VARIANTS = ("optimized",)
 ABLATION_ROWS = ("baseline", "mmen_lidar", "mmen_camera")
 CURVE_ROWS = ABLATION_ROWS  # timed at every batch size of the curve (and MMEN's mixed batch)
 CURVE_BATCHES = (1, 2, 4, 8, 16, 32, 64, 128, 256)
@@ -153,7 +150,6 @@ def run_bench(out_dir: Path, *, batches: tuple[int, ...] = CURVE_BATCHES, thread
     if log:
         tracking.check_tracking_uri(uri)
     torch.set_num_threads(threads)
-    torch._logging.set_logs(dynamo=logging.ERROR)  # the compiled variant's expected graph breaks at MMEN's routing
     if mflops is None:
         mflops = {r.network: r.mflops for r in flops.counted_rows()}
     stages = {row.id: spec.stage for row, spec in flop_rows()} | {"mmen": "s3"}

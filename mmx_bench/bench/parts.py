@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import replace
 from functools import cache, partial
 
 import numpy as np
@@ -20,8 +19,7 @@ from mmx_bench.nets.inference import InferenceOptions, optimize_for_inference
 from mmx_bench.sensors import CENTER_CAM, LIDAR_INDEX
 
 
-def mmen_parts(net: torch.nn.Module, wrap: Callable[[Callable[..., object]], Callable[..., object]] = lambda f: f,
-               ) -> dict[str, tuple[Callable[..., object], tuple[torch.Tensor, ...]]]:
+def mmen_parts(net: torch.nn.Module) -> dict[str, tuple[Callable[..., object], tuple[torch.Tensor, ...]]]:
     """MMEN's parts at batch 1, each as (callable, inputs): what each route is made of."""
     from mmx_bench.nets.experts import lidar_branch
     from mmx_bench.sensors import crop_lidar
@@ -29,14 +27,14 @@ def mmen_parts(net: torch.nn.Module, wrap: Callable[[Callable[..., object]], Cal
     cams, lidar = random_batch(1)
     g_l = torch.zeros(1)
     return {
-        "main gate (every sample)": (wrap(net.main_gate), (cams, lidar)),
-        "G^L": (wrap(net.lidar_gate), (lidar,)),
-        "crop at g_L": (wrap(crop_lidar), (lidar, g_l)),
-        "LiDAR expert (on the crop)": (wrap(net.lidar_expert), (crop_lidar(lidar, g_l),)),
-        "G^L + crop + LiDAR expert": (wrap(partial(lidar_branch, net.lidar_gate, net.lidar_expert)), (lidar,)),
-        "camera expert (center)": (wrap(net.cam_experts[CENTER_CAM]),
+        "main gate (every sample)": (net.main_gate, (cams, lidar)),
+        "G^L": (net.lidar_gate, (lidar,)),
+        "crop at g_L": (crop_lidar, (lidar, g_l)),
+        "LiDAR expert (on the crop)": (net.lidar_expert, (crop_lidar(lidar, g_l),)),
+        "G^L + crop + LiDAR expert": (partial(lidar_branch, net.lidar_gate, net.lidar_expert), (lidar,)),
+        "camera expert (center)": (net.cam_experts[CENTER_CAM],
                                    (camera_input(cams, CENTER_CAM),)),
-        "head": (wrap(net.head), (torch.zeros(1, net.head.net[0].in_features),)),
+        "head": (net.head, (torch.zeros(1, net.head.net[0].in_features),)),
     }
 
 
@@ -56,17 +54,14 @@ def mmen_part_timings(variant: str, opts: InferenceOptions | None) -> list[Timin
 
     The main gate runs on every sample whatever the route, so its time is a floor under both
     routes' latency; the LiDAR route adds G^L, the crop and the LiDAR expert, the camera route
-    one camera expert. Under a compiled variant each part is compiled on its own.
+    one camera expert.
     """
-    from mmx_bench.nets.inference import Compiled
-
     if opts is None:
         raise ValueError(f"bench parts: {variant!r} is not a rewrite variant")
-    net = optimize_for_inference(create_network("mmen"), replace(opts, compile=False, cpp_wrapper=False))
-    wrap = (lambda f: Compiled(f, cpp_wrapper=opts.cpp_wrapper)) if opts.compile else (lambda f: f)
+    net = optimize_for_inference(create_network("mmen"), opts)
     mflops = part_mflops()
     return [Timing(name, "-", 1, variant, "s3", partial(fn, *args), mflops.get(name, math.nan))
-            for name, (fn, args) in mmen_parts(net, wrap).items()]
+            for name, (fn, args) in mmen_parts(net).items()]
 
 
 def onnx_part_timings(runners: OnnxRunners) -> list[Timing]:

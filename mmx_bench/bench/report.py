@@ -251,11 +251,11 @@ def parts_markdown(timings: list[Timing], rows: list[dict[str, object]]) -> str:
                   for v in variants]
         out.append((f"80% target: {n} at most", "", *(x for t in budget for x in (cell(t), ""))))
     header = ("part", "MFLOPs", *(x for v in variants for x in (f"{v} ms", "GFLOP/s")))
-    return ("\n## Where MMEN's batch-1 time goes\n\nEach part timed alone (compiled alone under a compiled "
-            "variant), interleaved with the timings above; median ms, and GFLOP/s = MFLOPs (paper convention, "
-            "counted on the eager model) / time. The main gate runs on every sample, so its time is a floor under "
-            "both routes. With the baseline's latency B and a FLOP ratio R, a route reaches 80% of R only if it "
-            "takes at most B / (0.8 R) (the last rows): only if it runs at 80% of the baseline's GFLOP/s.\n\n"
+    return ("\n## Where MMEN's batch-1 time goes\n\nEach part timed alone, interleaved with the timings above; "
+            "median ms, and GFLOP/s = MFLOPs (paper convention, counted on the eager model) / time. The main gate "
+            "runs on every sample, so its time is a floor under both routes. With the baseline's latency B and a "
+            "FLOP ratio R, a route reaches 80% of R only if it takes at most B / (0.8 R) (the last rows): only if "
+            "it runs at 80% of the baseline's GFLOP/s.\n\n"
             + markdown_table(header, out, "lr" + "r" * 2 * len(variants)))
 
 

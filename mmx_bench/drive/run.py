@@ -22,7 +22,7 @@ import numpy as np
 from tqdm import tqdm
 
 from mmx_bench import tracking
-from mmx_bench.config import DataConfig, DriveConfig, from_dict, load_profile
+from mmx_bench.config import DataConfig, DriveConfig, default_data_dir, from_dict, load_profile, profile_tag
 from mmx_bench.data.format import Dataset, DatasetError, open_dataset
 from mmx_bench.drive.animation import write_gif
 from mmx_bench.drive.episodes import DriveMap, EpisodeLog, network_policy, plan_episodes, run_episodes
@@ -100,10 +100,10 @@ def drive_network(network: str, profile: str, seed: int, data: Path | None = Non
         raise ValueError(f"network {network!r} does not drive: expected one of {drive_networks()}")
     prof = load_profile(profile)
     cfg = prof.drive
-    ds = open_dataset(data or checkpoints.default_data_dir(profile))
+    ds = open_dataset(data or default_data_dir(profile))
     sim = simulated_config(ds)
     tracking.check_tracking_uri()
-    tag = checkpoints.profile_tag(profile, data)
+    tag = profile_tag(profile, data)
     spec = network_spec(network)
     net = checkpoints.load_stage_net(spec.stage_file, checkpoints.stage_paths(tag, seed), ds.fingerprint)
     maps = [DriveMap(w, pace) for w, pace in split_maps(sim, "test")]

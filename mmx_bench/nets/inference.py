@@ -16,12 +16,6 @@ returns a copy that computes the same function with fewer, cheaper calls:
 - ``onednn``: each conv + ReLU as one oneDNN call with the weight reordered once into
   oneDNN's layout. At batch 1 PyTorch sends small convs to its im2col path, which is slower
   for most of these layers.
-- ``compile``: ``torch.compile`` of the whole ``forward_aux`` with Inductor's freezing
-  (weights as constants, conv + ReLU fused, weights prepacked); graph breaks at MMEN's
-  routing are expected. It replaces ``onednn`` (Inductor packs the weights itself). FLOPs
-  are still counted on the eager model, never on a compiled one.
-- ``cpp_wrapper`` (with ``compile``): Inductor's C++ wrapper calls the compiled graph's
-  kernels from C++ instead of Python, which removes a few microseconds per kernel.
 
 The original network is left untouched; ``__init__``, parameter names and checkpoints are
 not involved. Every rewrite applies to every network that has the pattern, so benchmark
@@ -31,9 +25,7 @@ ratios compare like with like.
 from __future__ import annotations
 
 import copy
-from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -53,12 +45,6 @@ class InferenceOptions:
     group_cameras: bool = True
     channels_last: bool = False
     onednn: bool = True
-    compile: bool = False
-    cpp_wrapper: bool = False
-
-    def __post_init__(self) -> None:
-        if self.cpp_wrapper and not self.compile:
-            raise ValueError("InferenceOptions: cpp_wrapper needs compile=True")
 
     def label(self) -> str:
         on = [k for k, v in vars(self).items() if v]
@@ -254,42 +240,7 @@ def optimize_for_inference(net: nn.Module, opts: InferenceOptions | None = None)
                 if isinstance(mod, cls) and isinstance(getattr(mod, attr), nn.ModuleList):
                     setattr(mod, attr, GroupedCameras(list(getattr(mod, attr)), opts))
     _replace_extractors(out, opts)
-    if opts.compile:
-        # An instance attribute shadowing the class's method (forward calls self.forward_aux). nn.Module's
-        # __getattr__ / __setattr__ type its attributes as Tensor | Module, which a callable is not: hence Any.
-        compiled: Any = out
-        compiled.forward_aux = Compiled(compiled.forward_aux, cpp_wrapper=opts.cpp_wrapper)
     return out
-
-
-class Compiled:
-    """``torch.compile(fn)`` with Inductor's freezing (and C++ wrapper) set while it compiles.
-
-    Dynamo reads ``torch._inductor.config.freezing`` from the global config when it traces;
-    ``torch.compile(options={"freezing": True})`` does not reach it (pytorch/pytorch#139272)
-    and silently compiles without frozen weights. The flags are set around each call, since a
-    new input shape or a new MMEN route compiles lazily, and restored after, so nothing else in
-    the process compiles differently. Setting two attributes costs ~8 us, ``config.patch`` ~30.
-    Freezing needs inference mode at call time, which is how these copies are used.
-    """
-
-    def __init__(self, fn: Callable[..., Any], cpp_wrapper: bool = False) -> None:
-        import torch._inductor.config as inductor_config
-
-        self.fn = torch.compile(fn, dynamic=False)
-        self.config = inductor_config
-        self.flags = {"freezing": True, "cpp_wrapper": cpp_wrapper}
-
-    def __call__(self, *args: Any, **kwargs: Any) -> Any:
-        cfg = self.config
-        old = {k: getattr(cfg, k) for k in self.flags}
-        for k, v in self.flags.items():
-            setattr(cfg, k, v)
-        try:
-            return self.fn(*args, **kwargs)
-        finally:
-            for k, v in old.items():
-                setattr(cfg, k, v)
 
 
 def _replace_extractors(module: nn.Module, opts: InferenceOptions) -> None:

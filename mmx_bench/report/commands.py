@@ -10,6 +10,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from mmx_bench.config import default_data_dir, profile_tag
+
 if TYPE_CHECKING:  # the writers import their heavy modules only when they run
     from mmx_bench.data.format import Dataset
     from mmx_bench.report.tables import RunIndex
@@ -172,11 +174,10 @@ def write_report(which: str, profile: str, data: Path | None, seeds: list[int] |
     ``out_root / <tag>``; returns the files written."""
     from mmx_bench.data.format import open_dataset
     from mmx_bench.report import tables
-    from mmx_bench.train import checkpoints
 
     report = REPORTS[which]
-    ds = open_dataset(data if data is not None else checkpoints.default_data_dir(profile))
-    tag = checkpoints.profile_tag(profile, data)
+    ds = open_dataset(data if data is not None else default_data_dir(profile))
+    tag = profile_tag(profile, data)
     out = out_root / tag
     check_writable(out)
     idx = tables.load_runs(profile, tag, ds.fingerprint, seeds, kinds=report.kinds)

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from mmx_bench import evaluate, tracking
-from mmx_bench.config import load_profile
+from mmx_bench.config import default_data_dir, load_profile, profile_tag
 from mmx_bench.io import atomic_write_text
 from mmx_bench.robust.corruptions import CORRUPTIONS, SCALES, SEVERITIES, Source, corrupted, digest
 
@@ -81,10 +81,10 @@ def robustness_network(network: str, profile: str, seed: int, data: Path | None 
         raise ValueError(f"network {network!r} is not measured for robustness: expected one of "
                          f"{robustness_networks()}")
     prof = load_profile(profile)
-    path = data or checkpoints.default_data_dir(profile)
+    path = data or default_data_dir(profile)
     ds = open_dataset(path)
     tracking.check_tracking_uri()
-    tag = checkpoints.profile_tag(profile, data)
+    tag = profile_tag(profile, data)
     spec = network_spec(network)
     net = checkpoints.load_stage_net(spec.stage_file, checkpoints.stage_paths(tag, seed), ds.fingerprint)
     rt = runtime.Runtime.of(prof)

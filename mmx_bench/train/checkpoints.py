@@ -16,22 +16,13 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from mmx_bench.config import StageConfig, data_root, load_stage, runs_root
+from mmx_bench.config import StageConfig, load_stage, runs_root
 from mmx_bench.io import atomic_write_bytes
 from mmx_bench.nets import create_network
 
 
 class StageError(RuntimeError):
     """A stage cannot run as asked (missing or mismatched checkpoint, ...)."""
-
-
-def profile_tag(profile: str, data_dir: Path | None) -> str:
-    """``<profile>``, or ``<profile>-<folder>`` when training on a user's dataset (docs/design.md section 7)."""
-    return profile if data_dir is None else f"{profile}-{Path(data_dir).resolve().name}"
-
-
-def default_data_dir(profile: str) -> Path:
-    return data_root() / profile
 
 
 @dataclass(frozen=True)

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from mmx_bench import evaluate, tracking
-from mmx_bench.config import Profile, StageConfig
+from mmx_bench.config import Profile, StageConfig, default_data_dir, profile_tag
 from mmx_bench.io import atomic_write_text
 from mmx_bench.nets import SteeringNet
 from mmx_bench.nets.experts import MMEN, LidarGating, LidarWindowExperts
@@ -144,9 +144,9 @@ def run_diagnosis(stage: str, cfg: StageConfig, profile: Profile, seed: int, dat
     if cfg.diagnosis not in DIAGNOSES:
         raise checkpoints.StageError(f"stage {stage!r}: diagnosis {cfg.diagnosis!r} is not one of {sorted(DIAGNOSES)}")
     uri = tracking.check_tracking_uri()
-    data_path = Path(data_dir) if data_dir is not None else checkpoints.default_data_dir(profile.name)
+    data_path = Path(data_dir) if data_dir is not None else default_data_dir(profile.name)
     fp = open_dataset(data_path).fingerprint
-    tag = checkpoints.profile_tag(profile.name, data_dir)
+    tag = profile_tag(profile.name, data_dir)
     paths = checkpoints.stage_paths(tag, seed)
     final = paths.final(stage)
     if final.is_file():

@@ -18,7 +18,13 @@ from lightning.pytorch.loggers import MLFlowLogger
 from torch import nn
 
 from mmx_bench import tracking
-from mmx_bench.config import Profile, StageConfig, load_profile, load_stage, runs_root, stage_description
+from mmx_bench.config import (
+    Profile,
+    StageConfig,
+    load_stage,
+    profile_tag,
+    stage_description,
+)
 from mmx_bench.data.format import Dataset
 from mmx_bench.io import atomic_write_text
 from mmx_bench.train.caches import frozen_cache, frozen_cache_plan, load_teachers, teacher_cache
@@ -27,15 +33,14 @@ from mmx_bench.train.checkpoints import (
     StagePaths,
     arch_id,
     build_net,
-    default_data_dir,
     init_from,
     load_final,
-    profile_tag,
     save_final,
     stage_paths,
 )
 from mmx_bench.train.evaluation import evaluate_stage, flop_metrics
 from mmx_bench.train.modules import StageModule
+from mmx_bench.train.preflight import open_request
 from mmx_bench.train.runtime import Runtime, quiet_lightning, trainer_kwargs
 
 
@@ -52,19 +57,13 @@ def run_stage(stage: str, profile_name: str, seed: int, data_dir: Path | None = 
     """Open (check everything, before any long work), fit, record; returns the stage's finished file."""
     from lightning.pytorch.utilities import rank_zero_only
 
-    from mmx_bench.data.validate import verified_dataset
-
     quiet_lightning()
-    profile = load_profile(profile_name)
-    cfg = load_stage(stage)
+    req = open_request(stage, profile_name, data_dir)
+    profile, cfg, uri, data_path, ds = req.profile, req.cfg, req.uri, req.data_path, req.ds
     if cfg.objective == "diagnose":  # evaluation only: nothing to train
         from mmx_bench.train.diagnosis import run_diagnosis
 
         return run_diagnosis(stage, cfg, profile, seed, data_dir)
-    uri = tracking.check_tracking_uri()
-    data_path = Path(data_dir) if data_dir is not None else default_data_dir(profile_name)
-    # manifest, files, dtypes, shapes, value ranges and content hashes (a full scan the first time only)
-    ds = verified_dataset(data_path, runs_root() / ".verified")
     fp = ds.fingerprint
     tag = profile_tag(profile_name, data_dir)
     paths = stage_paths(tag, seed)

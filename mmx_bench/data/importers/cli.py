@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from mmx_bench.data.importers.common import DEFAULT_MAX_RANGE_M
+DEFAULT_MAX_RANGE_M = 100.0  # a VLP-16's rated range
 
 
 def _common_args(p: argparse.ArgumentParser) -> None:

@@ -23,7 +23,6 @@ from mmx_bench.data.importers.sync import RATE_HZ, SyncResult, synchronise
 
 CAMS = sensors.CAM_NAMES  # stream names of the three cameras, in dataset order
 STREAMS = (*CAMS, "lidar", "steer")
-DEFAULT_MAX_RANGE_M = 100.0  # a VLP-16's rated range
 
 
 class InputError(DatasetError):
