@@ -65,12 +65,12 @@ $(STAMP): pyproject.toml constraints.txt
 
 setup: $(STAMP) ## create .venv and install the suite (automatic for every target)
 
-# Two pytest workers (pytest-xdist, tests/conftest.py): the end-to-end file on one, every other test on the
-# other, each torch process on one thread, so the unit tests fill the gaps the tiny matrix (make -j2) leaves.
+# One process: the tiny end-to-end run keeps both cores busy (make -j2). Two pytest-xdist workers with
+# --dist loadgroup did not keep the end-to-end file on one worker (both built the tiny matrix): README, Tests.
 PYTEST := $(PY) -m pytest
 
 test: $(STAMP) ## run the whole test suite, the tiny end-to-end run included (CI); lists the slowest tests
-	$(PYTEST) -n 2 --dist loadgroup --durations=15
+	$(PYTEST) --durations=15
 
 test-fast: $(STAMP) ## the quick inner loop: tests not marked slow
 	$(PYTEST) -m "not slow"
