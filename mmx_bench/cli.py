@@ -35,14 +35,14 @@ def _cmd_train(args: argparse.Namespace) -> None:
     from mmx_bench.train.preflight import open_request
 
     data = Path(args.data) if args.data else None
-    open_request(args.stage, args.profile, data)  # a bad request is refused before the imports below
+    req = open_request(args.stage, args.profile, data)  # a bad request is refused before the imports below
     from mmx_bench.train import checkpoints, matrix, runtime, stages
 
     runtime.threads_from_env()
     tag = profile_tag(args.profile, data)
     seeds = [int(s) for s in args.matrix_seeds.split()] if args.matrix_seeds else [args.seed]
     print(matrix.progress({s: checkpoints.stage_paths(tag, s) for s in seeds}, args.stage, args.seed), flush=True)
-    stages.run_stage(args.stage, args.profile, args.seed, data)
+    stages.run_stage(args.stage, args.profile, args.seed, data, req)
 
 
 def _cmd_matrix_rules(args: argparse.Namespace) -> None:

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from mmx_bench import evaluate, tracking
-from mmx_bench.config import Profile, StageConfig, default_data_dir, profile_tag
+from mmx_bench.config import profile_tag
 from mmx_bench.io import atomic_write_text
 from mmx_bench.nets import SteeringNet
 from mmx_bench.nets.experts import MMEN, LidarGating, LidarWindowExperts
@@ -40,6 +40,7 @@ from mmx_bench.sensors import (
     crop_start,
     lidar_off_columns,
 )
+from mmx_bench.train.preflight import StageRequest
 
 
 class TeacherCropped(SteeringNet):
@@ -136,16 +137,14 @@ DIAGNOSES: dict[str, tuple[Callable[..., SteeringNet], tuple[int, ...], Callable
 }
 
 
-def run_diagnosis(stage: str, cfg: StageConfig, profile: Profile, seed: int, data_dir: Path | None) -> Path:
-    from mmx_bench.data.format import open_dataset
+def run_diagnosis(stage: str, req: StageRequest, seed: int, data_dir: Path | None) -> Path:
+    """A diagnosis stage of an opened request (``preflight.open_request``: profile, store and dataset checked)."""
     from mmx_bench.data.module import DriveDataModule
     from mmx_bench.train import checkpoints, evaluation, runtime
 
+    cfg, profile, uri, data_path, fp = req.cfg, req.profile, req.uri, req.data_path, req.ds.fingerprint
     if cfg.diagnosis not in DIAGNOSES:
         raise checkpoints.StageError(f"stage {stage!r}: diagnosis {cfg.diagnosis!r} is not one of {sorted(DIAGNOSES)}")
-    uri = tracking.check_tracking_uri()
-    data_path = Path(data_dir) if data_dir is not None else default_data_dir(profile.name)
-    fp = open_dataset(data_path).fingerprint
     tag = profile_tag(profile.name, data_dir)
     paths = checkpoints.stage_paths(tag, seed)
     final = paths.final(stage)

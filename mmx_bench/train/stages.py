@@ -40,7 +40,7 @@ from mmx_bench.train.checkpoints import (
 )
 from mmx_bench.train.evaluation import evaluate_stage, flop_metrics
 from mmx_bench.train.modules import StageModule
-from mmx_bench.train.preflight import open_request
+from mmx_bench.train.preflight import StageRequest, open_request
 from mmx_bench.train.runtime import Runtime, quiet_lightning, trainer_kwargs
 
 
@@ -53,17 +53,19 @@ class StageLogger(MLFlowLogger):
         pass
 
 
-def run_stage(stage: str, profile_name: str, seed: int, data_dir: Path | None = None) -> Path:
-    """Open (check everything, before any long work), fit, record; returns the stage's finished file."""
+def run_stage(stage: str, profile_name: str, seed: int, data_dir: Path | None = None,
+              req: StageRequest | None = None) -> Path:
+    """Open (check everything, before any long work; ``req`` if the caller has opened the request already),
+    fit, record; returns the stage's finished file."""
     from lightning.pytorch.utilities import rank_zero_only
 
     quiet_lightning()
-    req = open_request(stage, profile_name, data_dir)
+    req = req or open_request(stage, profile_name, data_dir)
     profile, cfg, uri, data_path, ds = req.profile, req.cfg, req.uri, req.data_path, req.ds
     if cfg.objective == "diagnose":  # evaluation only: nothing to train
         from mmx_bench.train.diagnosis import run_diagnosis
 
-        return run_diagnosis(stage, cfg, profile, seed, data_dir)
+        return run_diagnosis(stage, req, seed, data_dir)
     fp = ds.fingerprint
     tag = profile_tag(profile_name, data_dir)
     paths = stage_paths(tag, seed)
