@@ -124,10 +124,15 @@ results: ## the data's fitness, the matrix, every table and figure, drive, robus
 	$(MAKE) table-ablations table-precision register walltime
 	$(MAKE) report
 
-smoke: ## the whole matrix, the ablations and every table and figure on PROFILE=tiny
-	$(MAKE) PROFILE=tiny SEEDS=0 table1 table2 table3 figures table-ablations table-precision \
-		fitness diagnose drive robustness claims register
-	$(MAKE) PROFILE=tiny SEEDS=0 walltime
+# The tiny commands spend most of their time importing torch, Lightning and MLflow: the smoke runs its
+# stage, drive and robustness commands in forks of one warm process (mmx_bench/warm.py), which lives
+# as long as this recipe's shell.
+WARM_SOCKET := $(MMX_RUNS_DIR)/warm-smoke.sock
+smoke: $(STAMP) ## the whole matrix, the ablations and every table and figure on PROFILE=tiny
+	mkdir -p $(MMX_RUNS_DIR) && $(PY) -m mmx_bench.warm start $(WARM_SOCKET) && \
+	$(MAKE) PROFILE=tiny SEEDS=0 LAUNCH="$(PY) -m mmx_bench.warm run $(WARM_SOCKET)" table1 table2 table3 \
+		figures table-ablations table-precision fitness diagnose drive robustness claims register && \
+	$(MAKE) PROFILE=tiny SEEDS=0 walltime && \
 	$(MAKE) PROFILE=tiny SEEDS=0 report
 
 ui: $(STAMP) ## the MLflow UI on 127.0.0.1:PORT over the same store, with links to the runs tables

@@ -1,0 +1,97 @@
+"""The warm launcher: a command run through the server behaves as the same command in a fresh process."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from mmx_bench import warm
+from mmx_bench.config import REPO_ROOT
+
+PY = sys.executable
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    sock = tmp_path_factory.mktemp("warm") / "warm.sock"
+    env = {**os.environ, "PYTHONHASHSEED": "0"}
+    proc = subprocess.Popen([PY, "-m", "mmx_bench.warm", "serve", str(sock)], cwd=REPO_ROOT, env=env,
+                            stdout=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().startswith("warm: serving"), "the server did not come up"
+    yield sock
+    proc.terminate()
+    assert proc.wait(timeout=30) == 0
+    assert not sock.exists(), "the server left its socket behind"
+
+
+def run(args: list[str], sock: Path | None, **env: str) -> subprocess.CompletedProcess:
+    launch = [PY, "-m", "mmx_bench.warm", "run", str(sock)] if sock else []
+    return subprocess.run([*launch, PY, "-m", "mmx_bench", *args], cwd=REPO_ROOT, capture_output=True, text=True,
+                          env={**os.environ, "PYTHONHASHSEED": "0", **env}, timeout=120)
+
+
+@pytest.mark.parametrize("args", [["networks"], ["train", "s99", "--profile", "tiny"]])
+def test_a_command_through_the_server_prints_and_exits_as_in_a_fresh_process(server, args) -> None:
+    warm_run, fresh = run(args, server), run(args, None)
+    assert (warm_run.returncode, warm_run.stdout, warm_run.stderr) == (fresh.returncode, fresh.stdout, fresh.stderr)
+    assert warm_run.stdout or warm_run.stderr  # the streams really came through
+
+
+def test_the_environment_and_working_directory_are_the_commands_own(server, tmp_path) -> None:
+    (tmp_path / "ds").mkdir()  # a dataset folder (without its manifest) only in the command's directory
+
+    def train(uri: str) -> subprocess.CompletedProcess:
+        return subprocess.run([PY, "-m", "mmx_bench.warm", "run", str(server), PY, "-m", "mmx_bench", "train",
+                               "s11", "--profile", "tiny", "--data", "ds"], cwd=tmp_path, capture_output=True,
+                              text=True, env={**os.environ, "PYTHONHASHSEED": "0", "MLFLOW_TRACKING_URI": uri})
+
+    unreachable = train("http://127.0.0.1:9")
+    assert unreachable.returncode == 2 and "127.0.0.1:9" in unreachable.stderr
+    here = train(f"sqlite:///{tmp_path}/mlflow.db")
+    assert here.returncode == 2 and "ds/manifest.json: missing file" in here.stderr, here.stderr
+    assert "warm: running in a fresh process" not in unreachable.stderr + here.stderr
+
+
+def test_a_startup_variable_that_differs_runs_the_command_in_a_fresh_process(server) -> None:
+    proc = run(["networks"], server, PYTHONHASHSEED="1")
+    assert proc.returncode == 0 and "lidar_only" in proc.stdout
+    assert "warm: running in a fresh process: PYTHONHASHSEED differs" in proc.stderr
+
+
+def test_without_a_server_the_command_runs_in_a_fresh_process(tmp_path) -> None:
+    proc = run(["networks"], tmp_path / "none.sock")
+    assert proc.returncode == 0 and "lidar_only" in proc.stdout
+    assert "warm: running in a fresh process: no server" in proc.stderr
+
+
+def test_edited_sources_are_never_served_stale() -> None:
+    request = {"argv": [PY, "-m", "mmx_bench", "networks"], "cwd": str(REPO_ROOT),
+               "env": {**os.environ, "PYTHONHASHSEED": os.environ.get("PYTHONHASHSEED")}}
+    request["env"] = {k: v for k, v in request["env"].items() if v is not None}
+    assert warm.refusal(request, started_mtime=warm.sources_mtime()) is None
+    assert "sources changed" in warm.refusal(request, started_mtime=0.0)
+    other = {**request, "argv": ["/usr/bin/python3", "-m", "mmx_bench", "networks"]}
+    assert "another interpreter" in warm.refusal(other, started_mtime=warm.sources_mtime())
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL])
+def test_an_interrupted_client_stops_its_command(server, tmp_path, sig) -> None:
+    """Ctrl-C is forwarded; a client killed outright closes its socket, and the server stops the command."""
+    out = tmp_path / "sim"
+    client = subprocess.Popen([PY, "-m", "mmx_bench.warm", "run", str(server), PY, "-m", "mmx_bench", "data",
+                               "simulate", "--profile", "tiny", "--out", str(out)], cwd=REPO_ROOT,
+                              env={**os.environ, "PYTHONHASHSEED": "0"}, stdout=subprocess.DEVNULL,
+                              stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 60
+    while not any(tmp_path.iterdir()) and time.time() < deadline:  # the simulator has started writing
+        time.sleep(0.1)
+    client.send_signal(sig)
+    assert client.wait(timeout=30) != 0
+    time.sleep(2)
+    assert not (out / "manifest.json").exists(), "the command ran on after its client was stopped"
