@@ -6,7 +6,7 @@
 
 MATRIX_STAGES := baseline lidar_only netgated s11 s12 s13 s21_case1 s21_case2 s21_case3 s21_case4 s21_case5 s22 s3 s3_top2 sensor_dropout single_camera three_cameras
 ABLATIONS_STAGES := mmen_e2e s11_concat s11_noentropy s11_noreg s11_nosparsity s21_concat_case1 s21_concat_case2 s21_concat_case3 s21_concat_case4 s21_concat_case5 s21_noreg_case1 s21_noreg_case2 s21_noreg_case3 s21_noreg_case4 s21_noreg_case5
-CHECKS_STAGES := baseline_clean baseline_fp32 lidar_only_2x s13_nocache s3_nocache single_camera_2x three_cameras_2x windows_2x
+CHECKS_STAGES := baseline_clean baseline_fp32 lidar_only_2x single_camera_2x three_cameras_2x windows_2x
 DIAGNOSIS_STAGES := mmen_routes s3_lr teacher_crop windows
 
 $(RUNS)/seed%/baseline.pt: $(DATASET) | $(STAMP)
@@ -114,12 +114,6 @@ $(RUNS)/seed%/baseline_fp32.pt: $(DATASET) | $(STAMP)
 $(RUNS)/seed%/lidar_only_2x.pt: $(DATASET) | $(STAMP)
 	$(call STAGE_CMD,lidar_only_2x)
 
-$(RUNS)/seed%/s13_nocache.pt: $(RUNS)/seed%/s12.pt $(DATASET) | $(STAMP)
-	$(call STAGE_CMD,s13_nocache)
-
-$(RUNS)/seed%/s3_nocache.pt: $(RUNS)/seed%/s13.pt $(RUNS)/seed%/s21_case2.pt $(RUNS)/seed%/s22.pt $(DATASET) | $(STAMP)
-	$(call STAGE_CMD,s3_nocache)
-
 $(RUNS)/seed%/single_camera_2x.pt: $(DATASET) | $(STAMP)
 	$(call STAGE_CMD,single_camera_2x)
 
@@ -219,7 +213,7 @@ table-ablations: $(call stages_for,$(ABLATIONS_STAGES) s11 s21_case1 s21_case2 s
 table-precision: $(call stages_for,baseline baseline_fp32) ## bf16 vs fp32 test MSE over SEEDS -> results/PROFILE/precision.*
 	$(call TABLE_CMD,table-precision)
 
-walltime: $(foreach s,$(CHECK_SEEDS),$(RUNS)/seed$(s)/s13_nocache.pt $(RUNS)/seed$(s)/s3_nocache.pt) $(DATASET) | $(STAMP) ## per-stage wall time of every finished stage run, and the cached stages without their cache, from MLflow -> results/PROFILE/walltime.*
+walltime: $(DATASET) | $(STAMP) ## per-stage wall time of every finished stage run, from MLflow -> results/PROFILE/walltime.*
 	$(call TABLE_CMD,walltime)
 
 fitness: $(call stages_for,$(FITNESS_STAGES)) $(foreach s,$(CHECK_SEEDS),$(foreach st,$(CHECK_STAGES),$(RUNS)/seed$(s)/$(st).pt)) ## is the data fit for the comparison? reference networks only -> results/PROFILE/fitness.*

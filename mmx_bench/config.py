@@ -94,9 +94,6 @@ class TrainConfig:
     strategy: str = "auto"
     num_workers: int = 0
     eval_batch_size: int = 128
-    # A stage that freezes a network's cacheable parts (s13: G^L; s3: both gates) computes their outputs once
-    # per dataset instead of in every step (train/caches.py); false: in every step, as written.
-    frozen_cache: bool = True
 
 
 @dataclass
@@ -129,7 +126,6 @@ class StageConfig:
     channels_last: bool | None = None  # None: the profile's
     per_case: bool = False  # one stage per failure case: <stem>_case1 .. <stem>_case5, each with cases [N]
     gate_relaxation: str = "none"  # mmen only: "soft" trains the main gate jointly (see train/modules.py)
-    frozen_cache: bool | None = None  # None: the profile's (a check times the stage without its cache)
 
 
 @dataclass

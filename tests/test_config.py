@@ -61,9 +61,6 @@ def test_ablation_stages_extend_the_regular_ones_and_change_only_their_keys() ->
     s3, s3_lr = config.load_stage("s3"), config.load_stage("s3_lr")
     assert s3_lr.lr == 1e-3 and s3.lr == 1e-4
     assert dataclasses.replace(s3_lr, lr=s3.lr) == s3  # the rate is all that differs
-    for st in ("s13", "s3"):  # the cache checks change nothing but the cache
-        check = config.load_stage(f"{st}_nocache")
-        assert check.frozen_cache is False and dataclasses.replace(check, frozen_cache=None) == config.load_stage(st)
     fp32 = config.load_stage("baseline_fp32")
     assert (fp32.precision, fp32.channels_last, fp32.cases) == ("32-true", False, config.load_stage("baseline").cases)
 

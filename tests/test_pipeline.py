@@ -166,8 +166,6 @@ def test_ablations_and_the_precision_check_are_tabled_from_their_own_runs(smoke)
     n_diagnosis = len(list_stages("diagnosis"))
     assert len(wall) == len(list_stages("matrix")) + len(by) + n_diagnosis
     assert all(float(r["wall_time_s"]) > 0 for r in wall)
-    cache = (out / "walltime.md").read_text().split("## The frozen-part cache")[1]  # with and without it
-    assert "| lidar_gating | s13_nocache | 0 |" in cache and "| mmen | s3_nocache | 0 |" in cache
 
 
 def test_fitness_diagnosis_and_claims_are_tabled_from_mlflow(smoke) -> None:

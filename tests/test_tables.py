@@ -92,23 +92,22 @@ def test_table1_and_table3_missing_cells_name_what_is_missing(tmp_path) -> None:
     assert "missing" in (tmp_path / "table3.md").read_text()
 
 
-def test_walltime_sets_each_cached_stage_beside_its_check_without_the_cache(tmp_path) -> None:
+def test_walltime_lists_every_finished_stage_by_its_recorded_time(tmp_path) -> None:
     from types import SimpleNamespace
 
     from mmx_bench.report.tables import RunIndex, walltime
 
-    def run(net: str, **metrics: float) -> SimpleNamespace:
+    def run(net: str, kind: str = "train", **metrics: float) -> SimpleNamespace:
         return SimpleNamespace(data=SimpleNamespace(metrics=metrics, params={}, tags={
-            "mmx.kind": "train", "mmx.stage": net, "mlflow.source.git.commit": "abc"}))
+            "mmx.kind": kind, "mmx.stage": net, "mlflow.source.git.commit": "abc"}))
 
-    runs = {("mmen", 0): run("mmen", wall_time_s=600.0, test_mse_case1=0.1, test_mse_avg=0.09),
-            ("s3_nocache", 0): run("s3_nocache", wall_time_s=900.0, test_mse_case1=0.1, test_mse_avg=0.0904),
-            ("lidar_gating", 0): run("lidar_gating", wall_time_s=300.0, test_mse_case0=0.06)}  # no check: no row
+    runs = {("mmen", 0): run("mmen", wall_time_s=600.0), ("lidar_gating", 1): run("lidar_gating", wall_time_s=300.0),
+            ("s11_noreg", 0): run("s11_noreg", "ablation", wall_time_s=120.0),
+            ("baseline", 0): run("baseline")}  # no wall time recorded: no row
     walltime(RunIndex(runs), tmp_path, "cpu", "f" * 64)
     md = (tmp_path / "walltime.md").read_text()
-    section = md.split("## The frozen-part cache")[1]
-    assert "| mmen | s3_nocache | 0 | 10.0 | 15.0 | 1.50 | 0.0004 (2 metrics) |" in section
-    assert "lidar_gating |" not in section
-    del runs[("s3_nocache", 0)]
-    walltime(RunIndex(runs), tmp_path, "cpu", "f" * 64)
-    assert "frozen-part cache" not in (tmp_path / "walltime.md").read_text()  # nothing to compare: no section
+    assert "Totals: train 15.0 min, ablation 2.0 min of stage time" in md
+    rows = [line for line in md.splitlines() if line.startswith("| ") and "minutes" not in line][1:]  # no rule
+    assert rows == ["| mmen | mmen | train | 0 | 10.0 | 67% |",
+                    "| lidar_gating | lidar_gating | train | 1 | 5.0 | 33% |",
+                    "| s11_noreg | s11_noreg | ablation | 0 | 2.0 | 100% |"]

@@ -93,13 +93,6 @@ class Head(nn.Module):
 class SteeringNet(nn.Module):
     """Base class: subclasses implement ``forward_aux`` returning at least ``{"steer": [B]}``."""
 
-    # Parts whose outputs ``frozen_parts`` computes and ``forward_aux(..., cached=...)`` then reads instead of
-    # running them: a stage that freezes all of them computes them once per dataset (train/caches.py).
-    FROZEN_PARTS: tuple[str, ...] = ()
-
-    def frozen_parts(self, cams: torch.Tensor, lidar: torch.Tensor) -> dict[str, torch.Tensor]:
-        raise NotImplementedError(f"{type(self).__name__} has no cacheable frozen parts")
-
     def forward(self, cams: torch.Tensor, lidar: torch.Tensor) -> torch.Tensor:
         return self.forward_aux(cams, lidar)["steer"]
 

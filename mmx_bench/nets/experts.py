@@ -72,12 +72,9 @@ class FixedLidarWindows(SteeringNet):
         return {"steer": ws.mean(1), "window_steer": ws, "nonfinite": nonfinite}
 
 
-def lidar_branch(gate: LidarGate, expert: Extractor, lidar: torch.Tensor,
-                 g_l: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """Equations 3-4: g_L = G^L(x4), crop x4 at g_L, v4 = [E4(x4'), g_L] (513 values); ``g_l`` given: G^L's
-    output already computed (a frozen G^L's cache), so G^L does not run."""
-    if g_l is None:
-        _, g_l = gate(lidar)
+def lidar_branch(gate: LidarGate, expert: Extractor, lidar: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Equations 3-4: g_L = G^L(x4), crop x4 at g_L, v4 = [E4(x4'), g_L] (513 values)."""
+    _, g_l = gate(lidar)
     v = expert(crop_lidar(lidar, g_l))
     return torch.cat([v, g_l[:, None]], 1), g_l
 
@@ -92,18 +89,9 @@ class LidarGating(SteeringNet):
         self.lidar_expert = Extractor(LIDAR_EXPERT)
         self.head = Head(LIDAR_EXPERT.out_dim + 1)
 
-    FROZEN_PARTS = ("lidar_gate",)
-
-    def frozen_parts(self, cams: torch.Tensor, lidar: torch.Tensor) -> dict[str, torch.Tensor]:
-        """G^L's g_L on every sample."""
-        _, lidar, _ = read_inputs(cams, lidar)
-        return {"g_l": self.lidar_gate(lidar)[1]}
-
-    def forward_aux(self, cams: torch.Tensor, lidar: torch.Tensor,
-                    cached: dict[str, torch.Tensor] | None = None) -> dict[str, torch.Tensor]:
-        """``cached``: ``frozen_parts``'s outputs for these samples, read instead of running G^L."""
+    def forward_aux(self, cams: torch.Tensor, lidar: torch.Tensor) -> dict[str, torch.Tensor]:
         cams, lidar, nonfinite = read_inputs(cams, lidar)
-        feat, g_l = lidar_branch(self.lidar_gate, self.lidar_expert, lidar, None if cached is None else cached["g_l"])
+        feat, g_l = lidar_branch(self.lidar_gate, self.lidar_expert, lidar)
         return {"steer": self.head(feat), "g_l": g_l, "nonfinite": nonfinite}
 
 
@@ -152,29 +140,12 @@ class MMEN(SteeringNet):
         self.cam_experts = nn.ModuleList(Extractor(CAMERA_EXPERT) for _ in range(N_CAMS))
         self.head = Head(FEAT + 1 + N_SENSORS)
 
-    FROZEN_PARTS = ("main_gate", "lidar_gate")
-
-    def frozen_parts(self, cams: torch.Tensor, lidar: torch.Tensor) -> dict[str, torch.Tensor]:
-        """The main gate's logits and G^L's g_L on every sample (G^L whatever the route)."""
-        cams, lidar, _ = read_inputs(cams, lidar)
-        return {"gate_logits": self.main_gate(cams, lidar), "g_l": self.lidar_gate(lidar)[1]}
-
-    def gate_outputs(self, cams: torch.Tensor, lidar: torch.Tensor, cached: dict[str, torch.Tensor] | None
-                     ) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """The main gate's logits (run on the raw cams: each extractor converts what it reads) and G^L's
-        cached g_L: ``cached``'s, or the main gate run here and None (G^L then runs on the LiDAR route)."""
-        if cached is None:
-            return self.main_gate(cams, lidar), None
-        return cached["gate_logits"], cached["g_l"]
-
     def forward_aux(
         self, cams: torch.Tensor, lidar: torch.Tensor, route: torch.Tensor | None = None,
-        cached: dict[str, torch.Tensor] | None = None,
     ) -> dict[str, torch.Tensor]:
-        """``route`` (``[B]`` sensor indices) overrides the main gate's choice (FLOP counting); ``cached``:
-        ``frozen_parts``'s outputs for these samples, read instead of running the two gates."""
+        """``route`` (``[B]`` sensor indices) overrides the main gate's choice (FLOP counting)."""
         cams, lidar, nonfinite = read_inputs(cams, lidar)
-        gate_logits, cached_g_l = self.gate_outputs(cams, lidar, cached)
+        gate_logits = self.main_gate(cams, lidar)  # on the raw cams: each extractor converts what it reads
         if route is None:
             route = gate_logits.argmax(1)
         b = lidar.shape[0]
@@ -183,7 +154,7 @@ class MMEN(SteeringNet):
         if max(counts) == b:
             # Every sample takes one route (always so at batch 1): no gather, no scatter.
             r = counts.index(b)
-            v, g = self._branch(r, cams, lidar, None, cached_g_l)
+            v, g = self._branch(r, cams, lidar)
             g_l = g if g is not None else lidar.new_full((b,), float("nan"))
         else:
             # Gather by route (a stable sort keeps each sub-batch in input order), run, scatter back.
@@ -192,7 +163,7 @@ class MMEN(SteeringNet):
             for r, idx in enumerate(order.split(counts)):
                 if idx.numel() == 0:
                     continue
-                feat, g = self._branch(r, cams, lidar, idx, cached_g_l)
+                feat, g = self._branch(r, cams, lidar, idx)
                 parts.append(feat)
                 if g is not None:
                     g_l = g_l.index_copy(0, idx, g.to(g_l.dtype))
@@ -221,10 +192,8 @@ class MMEN(SteeringNet):
 
     def _branch(
         self, r: int, cams: torch.Tensor, lidar: torch.Tensor, idx: torch.Tensor | None = None,
-        g_l: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """Sensor ``r``'s 513-value feature v_r on samples ``idx`` (all if None), and g_L for LiDAR
-        (``g_l``: G^L's cached output for every sample of the batch).
+        """Sensor ``r``'s 513-value feature v_r on samples ``idx`` (all if None), and g_L for LiDAR.
 
         Only the input that sensor's expert reads is gathered (one camera, or the LiDAR scan).
         """
@@ -232,12 +201,12 @@ class MMEN(SteeringNet):
             return x if idx is None else x.index_select(0, idx)
 
         if r == LIDAR_INDEX:
-            return self.lidar_feature(pick(lidar), None if g_l is None else pick(g_l))
+            return self.lidar_feature(pick(lidar))
         return self.camera_feature(r, pick(cams[:, r])), None
 
-    def lidar_feature(self, lidar: torch.Tensor, g_l: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """v_4 = [E4(x4 cropped at g_L), g_L] and g_L, from the (finite) scan (``g_l``: G^L's, cached)."""
-        return lidar_branch(self.lidar_gate, self.lidar_expert, lidar, g_l)
+    def lidar_feature(self, lidar: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """v_4 = [E4(x4 cropped at g_L), g_L] and g_L, from the (finite) scan."""
+        return lidar_branch(self.lidar_gate, self.lidar_expert, lidar)
 
     def camera_feature(self, r: int, cam: torch.Tensor) -> torch.Tensor:
         """v_r = [E_r(camera r), 0] from that camera's raw ``uint8 [B, 3, H, W]`` image."""

@@ -36,16 +36,14 @@ class MMENTop2(MMEN):
 
     def forward_aux(
         self, cams: torch.Tensor, lidar: torch.Tensor, route: torch.Tensor | None = None,
-        cached: dict[str, torch.Tensor] | None = None,
     ) -> dict[str, torch.Tensor]:
-        """``route`` (``[B, 2]`` distinct sensor indices) overrides the two choices (FLOP counting); ``cached``
-        as MMEN's.
+        """``route`` (``[B, 2]`` distinct sensor indices) overrides the two choices (FLOP counting).
 
         ``route`` in the output is the first choice (as MMEN's, for Table I's gate accuracy),
         ``route2`` the second; ``gate`` the two weights in place, zero elsewhere.
         """
         cams, lidar, nonfinite = read_inputs(cams, lidar)
-        gate_logits, cached_g_l = self.gate_outputs(cams, lidar, cached)
+        gate_logits = self.main_gate(cams, lidar)  # on the raw cams: each extractor converts what it reads
         if route is None:
             route = gate_logits.topk(TOP_K, 1).indices  # [B, 2], the larger first
         w = gate_logits.gather(1, route).float().softmax(1)  # renormalised over the two
@@ -58,7 +56,7 @@ class MMENTop2(MMEN):
             idx = (route == r).any(1).nonzero().squeeze(1)
             if idx.numel() == 0:
                 continue
-            feat, g = self._branch(r, cams, lidar, None if idx.numel() == b else idx, cached_g_l)
+            feat, g = self._branch(r, cams, lidar, None if idx.numel() == b else idx)
             v = v.index_add(0, idx, feat.float() * gate[idx, r, None])
             if g is not None:
                 g_l = g_l.index_copy(0, idx, g.to(g_l.dtype))

@@ -104,11 +104,6 @@ def _page(idx: RunIndex, out: Path, tag: str, ds: Dataset) -> list[Path]:
 
 _S21 = "s21_case1 s21_case2 s21_case3 s21_case4 s21_case5"
 _CHECKS = "$(foreach s,$(CHECK_SEEDS),$(foreach st,$(CHECK_STAGES),$(RUNS)/seed$(s)/$(st).pt))"
-# The stages whose frozen parts are cached (train/caches.py), by network id, and their checks without the cache:
-# make walltime trains the checks on the check seeds and tables each beside its stage.
-CACHE_CHECKS = {"lidar_gating": "s13_nocache", "mmen": "s3_nocache"}
-_CACHE_CHECKS = ("$(foreach s,$(CHECK_SEEDS),"
-                 + " ".join(f"$(RUNS)/seed$(s)/{c}.pt" for c in CACHE_CHECKS.values()) + ")")
 
 REPORTS: dict[str, Report] = {
     "table1": Report(("train",), _tables("table1"), _stages("s22"),
@@ -124,9 +119,8 @@ REPORTS: dict[str, Report] = {
     "table-precision": Report(("train", "ablation"), _precision, _stages("baseline baseline_fp32"),
                               "bf16 vs fp32 test MSE over SEEDS -> results/PROFILE/precision.*"),
     "walltime": Report(("train", "ablation", "diagnosis"), _tables("walltime"),
-                       f"{_CACHE_CHECKS} $(DATASET) | $(STAMP)",
-                       "per-stage wall time of every finished stage run, and the cached stages without their "
-                       "cache, from MLflow -> results/PROFILE/walltime.*"),
+                       "$(DATASET) | $(STAMP)",
+                       "per-stage wall time of every finished stage run, from MLflow -> results/PROFILE/walltime.*"),
     "fitness": Report(("train", "ablation", "diagnosis"), _fitness, f"{_stages('$(FITNESS_STAGES)')} {_CHECKS}",
                       "is the data fit for the comparison? reference networks only -> results/PROFILE/fitness.*"),
     "diagnose": Report(("train", "diagnosis"), _diagnosis, _stages("$(DIAGNOSIS_STAGES) lidar_only s12 s13"),

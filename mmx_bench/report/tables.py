@@ -16,7 +16,6 @@ import numpy as np
 from mmx_bench import tracking
 from mmx_bench.io import csv_text, markdown_table, write_all
 from mmx_bench.nets import flop_rows
-from mmx_bench.report.commands import CACHE_CHECKS
 from mmx_bench.sensors import FAILURE_CASES
 
 TABLE2_NETWORKS = ("mmen", "baseline", "netgated", "sensor_dropout")
@@ -250,31 +249,9 @@ def walltime(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str) -> li
                         f"logging; not the dataset). Totals: {totals} of stage time; `make -j2` runs two stages at "
                         "a time.\n\n"
                       + markdown_table(("network", "stage", "kind", "seed", "minutes", "share of its kind"), md_rows,
-                                       "lllrrr")
-                      + _cache_section(idx))
+                                       "lllrrr"))
     write_all({paths[k]: t for k, t in texts.items()})  # all or none
     return paths
-
-
-def _cache_section(idx: RunIndex) -> str:
-    """The stages with a frozen-part cache against their checks without it, seed by seed, where both finished:
-    wall time, and the largest difference between their test metrics (0: the cache changed nothing else)."""
-    rows = []
-    for net, check in CACHE_CHECKS.items():
-        for seed in sorted(set(idx.seeds(net)) & set(idx.seeds(check))):
-            a, b = idx.runs[(net, seed)].data.metrics, idx.runs[(check, seed)].data.metrics
-            shared = [k for k in a if k.startswith("test_mse") and k in b]
-            diff = max((abs(a[k] - b[k]) for k in shared), default=float("nan"))
-            rows.append((net, check, seed, f"{a['wall_time_s'] / 60:.1f}", f"{b['wall_time_s'] / 60:.1f}",
-                         f"{b['wall_time_s'] / a['wall_time_s']:.2f}", f"{diff:.2g} ({len(shared)} metrics)"))
-    if not rows:
-        return ""
-    return ("\n## The frozen-part cache\n\nEach stage that reads its frozen parts' outputs from a cache, against the "
-            "same stage computing them in every step (`frozen_cache: false`), on the same seed. Times are as each "
-            "run recorded them, whatever ran beside it: the ratio means something only where both ran under the "
-            "same conditions. A difference of 0 says the cache changed no test metric.\n\n"
-            + markdown_table(("network", "check", "seed", "minutes, cached", "minutes, not cached", "ratio",
-                              "largest test-MSE difference"), rows, "llrrrrl"))
 
 
 TABLES = {"table1": table1, "table2": table2, "table3": table3, "walltime": walltime}

@@ -1,5 +1,5 @@
-"""Teachers and their caches: the output functions of the stages a stage needs, the teacher logits of the
-distillation stages (s12, s22), and the outputs of a stage's frozen parts (s13's G^L, s3's two gates).
+"""Teachers and their caches: the output functions of the stages a stage needs, and the teacher logits of
+the distillation stages (s12, s22).
 
 A cache holds what the stage will read and nothing else: the (sample, input variant) pairs of every
 epoch's training draws, and each validation sample in each of the stage's cases. Those are pure
@@ -23,7 +23,7 @@ from mmx_bench.io import atomic_write_bytes
 from mmx_bench.sensors import FAILURE_CASES, apply_failure, eval_camera_choice, train_draws
 from mmx_bench.train.checkpoints import StagePaths, load_stage_net
 from mmx_bench.train.modules import stage_slot, stage_slots
-from mmx_bench.train.runtime import Runtime, channels_last_inputs, output_fn
+from mmx_bench.train.runtime import Runtime, output_fn
 
 
 def scored_by_s21(cfg: StageConfig) -> bool:
@@ -61,7 +61,7 @@ def read_pairs(cfg: StageConfig, dm, seed: int, epochs: int, split: str) -> torc
 
 def _path(cfg: StageConfig, paths: StagePaths, dm, split: str, name: str, pairs: torch.Tensor) -> Path:
     """A cache's file, keyed by the dataset, the split, the pairs it holds and the bytes of every checkpoint the
-    stage reads or starts from (its teachers, its frozen parts)."""
+    stage reads or starts from."""
     sources = sorted(set(cfg.needs) | {src.split(":", 1)[0] for src in cfg.init.values()})
     key = hashlib.sha256(json.dumps([dm.fingerprint, split, hashlib.sha256(pairs.numpy().tobytes()).hexdigest(), [
         hashlib.sha256(paths.final(n).read_bytes()).hexdigest() for n in sources]]).encode()).hexdigest()[:16]
@@ -116,45 +116,3 @@ def teacher_cache(cfg: StageConfig, paths: StagePaths, dm, split: str, rt: Runti
                    lambda j, cams, lidar: {"t": slot_teacher[j](cams, lidar)["gate_logits"]})
     _save(path, out["t"])
     return out["t"]
-
-
-def frozen_cache_plan(cfg: StageConfig, net: torch.nn.Module, dm, seed: int, epochs: int,
-                      enabled: bool) -> dict[str, torch.Tensor]:
-    """The splits whose frozen-part outputs the stage reads from a cache, with the pairs to compute.
-
-    Only a stage that freezes every part the network can cache, and trains as the network runs (no
-    relaxation) on clean inputs or on cases 1-5, has one; and only for a split that reads each cached
-    pair at least twice on average: validation reads its fixed pairs in every epoch; training draws fresh
-    samples and variants, so the cpu profile's s13 (one variant) caches its training pairs and its s3
-    (eight) does not. Timed on the cpu profile, neither stage gains from its cache (README, the training).
-    """
-    parts = getattr(net, "FROZEN_PARTS", ())
-    if not (enabled and parts and set(parts) <= set(cfg.frozen) and cfg.objective == "regress"
-            and cfg.gate_relaxation == "none" and stage_slots(cfg.cases) is not None):
-        return {}
-    reads = {"train": epochs * len(dm.train_sampler()), "val": epochs * len(dm.dataset.split("val")) * len(cfg.cases)}
-    pairs = {s: read_pairs(cfg, dm, seed, epochs, s) for s in reads}
-    return {s: pairs[s] for s, n in reads.items() if n >= 2 * len(pairs[s])}
-
-
-def frozen_cache(cfg: StageConfig, paths: StagePaths, dm, split: str, rt: Runtime, net: torch.nn.Module,
-                 pairs: torch.Tensor) -> dict[str, torch.Tensor]:
-    """``net.frozen_parts`` on ``pairs`` of ``split`` (``frozen_cache_plan``'s): ``{name: [N, slots, ...]}``.
-    Computed as a step computes them (the stage's memory layout, the frozen parts in eval mode, on the
-    device the stage trains on), in fp32, where a bf16 profile's step would run them in bf16."""
-    path = _path(cfg, paths, dm, split, f"frozen-{cfg.network}", pairs)
-    if path.is_file():
-        return torch.load(path, weights_only=True)
-    slots = stage_slots(cfg.cases)
-    assert slots is not None
-    print(f"[{cfg.network}] caching its frozen parts' outputs on {split}: {len(pairs)} (sample, input variant) "
-          "pairs", flush=True)
-
-    def parts(j: int, cams: torch.Tensor, lidar: torch.Tensor) -> dict[str, torch.Tensor]:
-        return net.frozen_parts(*(channels_last_inputs(cams, lidar) if rt.channels_last else (cams, lidar)))
-
-    net.to(rt.device)
-    out = _compute(dm, split, rt, pairs, slots, parts)
-    net.cpu()
-    _save(path, out)
-    return out

@@ -83,8 +83,6 @@ class StageModule(L.LightningModule):
         self.net, self.cfg, self.seed, self.fingerprint = net, cfg, seed, fingerprint
         self.frozen = freeze(net, cfg.frozen)
         self.teacher_logits = teacher_logits or {}
-        # split -> {name: [N, slots, ...]}: the frozen parts' outputs, when the stage caches them (stages._setup)
-        self.frozen_outputs: dict[str, dict[str, torch.Tensor]] = {}
         self.channels_last = channels_last
         if channels_last:
             self.net.to(memory_format=torch.channels_last)
@@ -100,7 +98,6 @@ class StageModule(L.LightningModule):
 
     def on_fit_start(self) -> None:
         self.teacher_logits = {s: t.to(self.device) for s, t in self.teacher_logits.items()}  # once, not every step
-        self.frozen_outputs = {s: {k: t.to(self.device) for k, t in d.items()} for s, d in self.frozen_outputs.items()}
 
     def on_train_epoch_start(self) -> None:
         for m in self.frozen:
@@ -125,11 +122,7 @@ class StageModule(L.LightningModule):
             cams, lidar = channels_last_inputs(cams, lidar)
         cfg = self.cfg
         if cfg.objective == "regress":
-            if split in self.frozen_outputs:  # the frozen parts' outputs read from their cache
-                slot, tables = stage_slot(cfg.cases, case, cam), self.frozen_outputs[split]
-                parts = {k: cached(t, batch["index"], slot, "frozen parts'") for k, t in tables.items()}
-                out = self.net.forward_aux(cams, lidar, cached=parts)
-            elif train:
+            if train:
                 out = self.net.forward_train(cams, lidar, self._step_generator(), cfg.gate_relaxation)
             else:
                 out = self.net.forward_aux(cams, lidar)

@@ -27,7 +27,7 @@ from mmx_bench.config import (
 )
 from mmx_bench.data.format import Dataset
 from mmx_bench.io import atomic_write_text
-from mmx_bench.train.caches import frozen_cache, frozen_cache_plan, load_teachers, teacher_cache
+from mmx_bench.train.caches import load_teachers, teacher_cache
 from mmx_bench.train.checkpoints import (
     StageError,
     StagePaths,
@@ -139,9 +139,6 @@ def _setup(stage: str, cfg: StageConfig, profile: Profile, seed: int, data_path:
     if cfg.objective != "regress":
         teacher_logits = {s: teacher_cache(cfg, paths, dm, s, rt, teachers, seed, epochs) for s in ("train", "val")}
     module = StageModule(net, cfg, seed, fp, teacher_logits, channels_last=rt.channels_last)  # freezes, lays out
-    use_cache = tp.frozen_cache if cfg.frozen_cache is None else cfg.frozen_cache
-    module.frozen_outputs = {s: frozen_cache(cfg, paths, dm, s, rt, net, pairs)
-                             for s, pairs in frozen_cache_plan(cfg, net, dm, seed, epochs, use_cache).items()}
     params = {"stage": stage, "train_cases": ",".join(map(str, cfg.cases)), "epochs": epochs, "samples_per_bin": k,
               "data_dir": str(data_path), **{f"cfg.{a}": v for a, v in asdict(cfg).items()},
               **{f"train.{a}": v for a, v in asdict(tp).items()}}
