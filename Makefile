@@ -125,7 +125,7 @@ results: ## the data's fitness, the matrix, every table and figure, drive, robus
 	$(MAKE) report
 
 # The tiny commands spend most of their time importing torch, Lightning and MLflow: the smoke runs its
-# stage, drive and robustness commands in forks of one warm process (mmx_bench/warm.py), which lives
+# stage, drive and robustness commands in forks of one warm process (mmx_bench/warm/), which lives
 # as long as this recipe's shell.
 WARM_SOCKET := $(MMX_RUNS_DIR)/warm-smoke.sock
 smoke: $(STAMP) ## the whole matrix, the ablations and every table and figure on PROFILE=tiny
