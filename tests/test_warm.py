@@ -18,13 +18,17 @@ from mmx_bench.config import REPO_ROOT
 PY = sys.executable
 
 
+def serve(sock: Path) -> subprocess.Popen:
+    proc = subprocess.Popen([PY, "-m", "mmx_bench.warm", "serve", str(sock)], cwd=REPO_ROOT,
+                            env={**os.environ, "PYTHONHASHSEED": "0"}, stdout=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().startswith("warm: serving"), "the server did not come up"
+    return proc
+
+
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory) -> SimpleNamespace:
     sock = tmp_path_factory.mktemp("warm") / "warm.sock"
-    env = {**os.environ, "PYTHONHASHSEED": "0"}
-    proc = subprocess.Popen([PY, "-m", "mmx_bench.warm", "serve", str(sock)], cwd=REPO_ROOT, env=env,
-                            stdout=subprocess.PIPE, text=True)
-    assert proc.stdout.readline().startswith("warm: serving"), "the server did not come up"
+    proc = serve(sock)
     yield SimpleNamespace(sock=sock, pid=proc.pid)
     proc.terminate()
     assert proc.wait(timeout=30) == 0
@@ -87,22 +91,43 @@ def test_edited_sources_are_never_served_stale() -> None:
     assert "another interpreter" in warm.refusal(other, started_mtime=warm.sources_mtime())
 
 
+def simulate(sock: Path, out: Path) -> subprocess.Popen:
+    """A command that runs for some seconds, through the server at ``sock``."""
+    return subprocess.Popen([PY, "-m", "mmx_bench.warm", "run", str(sock), PY, "-m", "mmx_bench", "data", "simulate",
+                             "--profile", "tiny", "--out", str(out)], cwd=REPO_ROOT,
+                            env={**os.environ, "PYTHONHASHSEED": "0"}, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
+
+
+def wait_for_a_command(server_pid: int) -> int:
+    deadline = time.time() + 30
+    while not commands_of(server_pid) and time.time() < deadline:
+        time.sleep(0.05)
+    (command,) = commands_of(server_pid)
+    return command
+
+
+def test_a_stopping_server_stops_its_commands_and_reports_how_they_ended(tmp_path) -> None:
+    sock = tmp_path / "own.sock"
+    own = serve(sock)
+    client = simulate(sock, tmp_path / "sim")
+    wait_for_a_command(own.pid)
+    own.terminate()
+    assert client.wait(timeout=30) == -signal.SIGTERM  # the command's end, passed on to the client
+    assert own.wait(timeout=30) == 0 and not sock.exists()
+
+
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL])
 def test_an_interrupted_client_stops_its_command(server, tmp_path, sig) -> None:
     """Ctrl-C is forwarded and the client ends as the command did (by SIGINT, as a fresh Python process
     does); a client killed outright closes its socket, and the server stops the command."""
-    client = subprocess.Popen([PY, "-m", "mmx_bench.warm", "run", str(server.sock), PY, "-m", "mmx_bench", "data",
-                               "simulate", "--profile", "tiny", "--out", str(tmp_path / "sim")], cwd=REPO_ROOT,
-                              env={**os.environ, "PYTHONHASHSEED": "0"}, stdout=subprocess.DEVNULL,
-                              stderr=subprocess.PIPE, text=True)
-    deadline = time.time() + 30
-    while not commands_of(server.pid) and time.time() < deadline:
-        time.sleep(0.05)
-    (command,) = commands_of(server.pid)
+    client = simulate(server.sock, tmp_path / "sim")
+    command = wait_for_a_command(server.pid)
     time.sleep(1.0)  # into the simulation
     client.send_signal(sig)
     client.wait(timeout=30)
-    while command in commands_of(server.pid) and time.time() < deadline + 30:
+    deadline = time.time() + 30
+    while command in commands_of(server.pid) and time.time() < deadline:
         time.sleep(0.05)
     assert command not in commands_of(server.pid), "the command ran on after its client was stopped"
     if sig == signal.SIGINT:

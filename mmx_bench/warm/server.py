@@ -13,6 +13,7 @@ import signal
 import socket
 import struct
 import sys
+import time
 import traceback
 import warnings
 
@@ -85,7 +86,13 @@ class Server:
         waiting = selectors.DefaultSelector()
         for pid, (_, pidfd) in self.children.items():
             waiting.register(pidfd, selectors.EVENT_READ, pid)
-        done = {key.data for key, _ in waiting.select(STOP_WAIT_S)} if self.children else set()
+        done: set[int] = set()
+        deadline = time.monotonic() + STOP_WAIT_S
+        while len(done) < len(self.children) and time.monotonic() < deadline:
+            for key, _ in waiting.select(max(deadline - time.monotonic(), 0.0)):
+                done.add(key.data)
+                waiting.unregister(key.fileobj)
+        waiting.close()
         for pid in list(self.children):
             if pid not in done:
                 _kill(pid, signal.SIGKILL)
