@@ -54,11 +54,13 @@ def run(path: str, argv: list[str]) -> int:
     conn = sock
     for signum in pending:
         forward(signum, None)
-    line = reader.readline()
-    if not line:
-        print(f"warm: the server at {path} stopped before the command finished", file=sys.stderr)
-        return 1
-    code = json.loads(line)["exit"]
+    while "exit" not in answer:  # "started", then the command's end
+        line = reader.readline()
+        if not line:
+            print(f"warm: the server at {path} stopped before the command finished", file=sys.stderr)
+            return 1
+        answer = json.loads(line)
+    code = answer["exit"]
     if code < 0:  # ended by a signal: end this process by the same one, as a shell sees a fresh process end
         signal.signal(-code, signal.SIG_DFL)
         os.kill(os.getpid(), -code)

@@ -134,25 +134,31 @@ class Server:
     def fork_child(self, request: dict, fds: list[int], conn: socket.socket) -> None:
         sys.stdout.flush()
         sys.stderr.flush()
-        with warnings.catch_warnings():
-            # Python 3.12+ warns on fork with threads alive; the ones here (OpenBLAS's pool, jemalloc's
-            # background thread) are the libraries' own and survive fork, as in DataLoader workers.
-            warnings.simplefilter("ignore", DeprecationWarning)
-            pid = os.fork()
-        if pid == 0:
-            try:
-                self.become_child(request, fds, conn)
-            except BaseException:
-                traceback.print_exc()
-            finally:
-                os._exit(1)  # whatever happened, never back into the server's loop
-        for fd in fds:
-            os.close(fd)
-        pidfd = os.pidfd_open(pid)  # the child may have exited already: the pidfd then reads at once
-        self.children[pid] = (conn, pidfd)
-        self.selector.register(pidfd, selectors.EVENT_READ, (self.on_child_exit, pid))
-        self.selector.register(conn, selectors.EVENT_READ, (self.on_client, pid))
-        _send(conn, {"started": pid})
+        # Signals wait until the child has its own handlers (a SIGTERM meant for the child must not run
+        # the server's handler in it) and until the parent has recorded the child.
+        signal.pthread_sigmask(signal.SIG_BLOCK, FORWARDED_SIGNALS)
+        try:
+            with warnings.catch_warnings():
+                # Python 3.12+ warns on fork with threads alive; the ones here (OpenBLAS's pool, jemalloc's
+                # background thread) are the libraries' own and survive fork, as in DataLoader workers.
+                warnings.simplefilter("ignore", DeprecationWarning)
+                pid = os.fork()
+            if pid == 0:
+                try:
+                    self.become_child(request, fds, conn)
+                except BaseException:
+                    traceback.print_exc()
+                finally:
+                    os._exit(1)  # whatever happened, never back into the server's loop
+            for fd in fds:
+                os.close(fd)
+            pidfd = os.pidfd_open(pid)  # the child may have exited already: the pidfd then reads at once
+            self.children[pid] = (conn, pidfd)
+            self.selector.register(pidfd, selectors.EVENT_READ, (self.on_child_exit, pid))
+            self.selector.register(conn, selectors.EVENT_READ, (self.on_client, pid))
+            _send(conn, {"started": pid})
+        finally:
+            signal.pthread_sigmask(signal.SIG_UNBLOCK, FORWARDED_SIGNALS)
 
     def on_client(self, conn: socket.socket, pid: int) -> None:
         """Signals the client forwards, or EOF: the client is gone, so its command is stopped."""
@@ -184,6 +190,7 @@ class Server:
         signal.signal(signal.SIGINT, signal.default_int_handler)  # KeyboardInterrupt, as in a fresh process
         for sig in FORWARDED_SIGNALS[1:]:
             signal.signal(sig, signal.SIG_DFL)
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, FORWARDED_SIGNALS)  # blocked since before the fork
         for key in list(self.selector.get_map().values()):  # the server's sockets and pidfds
             if isinstance(key.fileobj, socket.socket):
                 key.fileobj.close()
