@@ -2,7 +2,8 @@
 #   make table2            the paper's Table II (PROFILE=cpu by default)
 #   make test              the test suite (what CI runs)
 # Variables: PROFILE (tiny | cpu | paper), SEEDS ("0 1 2"), DATA (a dataset folder),
-# LAUNCH (prefix for every stage command, e.g. "srun --gres=gpu:1"), MMX_THREADS
+# LAUNCH (prefix for every stage, drive and robustness command, e.g. "srun --gres=gpu:1"), TABLE_LAUNCH
+# (the same for the table and report commands), MMX_THREADS
 # (torch threads per stage; use 1 with make -j2), MLFLOW_TRACKING_URI (default
 # sqlite:///mlflow.db), TORCH_SPEC (the torch to install).
 
@@ -40,7 +41,7 @@ RUNS := $(MMX_RUNS_DIR)/$(TAG)
 STAGE_CMD = $(LAUNCH) $(PY) -m mmx_bench train $(1) --profile $(PROFILE) --seed $* --matrix-seeds "$(SEEDS)" $(DATA_FLAG)
 DRIVE_CMD = $(LAUNCH) $(PY) -m mmx_bench drive-net $(1) --profile $(PROFILE) --seed $* $(DATA_FLAG)
 ROBUSTNESS_CMD = $(LAUNCH) $(PY) -m mmx_bench robustness-net $(1) --profile $(PROFILE) --seed $* $(DATA_FLAG)
-TABLE_CMD = $(PY) -m mmx_bench $(1) --profile $(PROFILE) --seeds "$(SEEDS)" $(DATA_FLAG)
+TABLE_CMD = $(TABLE_LAUNCH) $(PY) -m mmx_bench $(1) --profile $(PROFILE) --seeds "$(SEEDS)" $(DATA_FLAG)
 
 export PYTHONHASHSEED := 0
 export MMX_THREADS
@@ -115,25 +116,29 @@ register: $(call stages_for,$(MATRIX_STAGES)) ## every trained network as an MLf
 	$(call TABLE_CMD,register)
 
 # Everything results/PROFILE/ holds, one step after the other so that `make -j2` runs each step's stages in
-# parallel but never a report before its runs (hours on the cpu profile; every step resumes).
+# parallel but never a report before its runs (hours on the cpu profile; every step resumes). `register`
+# reopens each training run to log its model, so it runs alone: a report beside it would miss those runs.
 results: ## the data's fitness, the matrix, every table and figure, drive, robustness, the ablations, the report (PROFILE, SEEDS)
 	$(MAKE) flops fitness
 	$(MAKE) matrix
 	$(MAKE) table1 table2 table3 figures diagnose drive robustness claims
 	$(MAKE) ablations
-	$(MAKE) table-ablations table-precision register walltime
+	$(MAKE) table-ablations table-precision walltime
+	$(MAKE) register
 	$(MAKE) report
 
 # The tiny commands spend most of their time importing torch, Lightning and MLflow: the smoke runs its
-# stage, drive and robustness commands in forks of one warm process (mmx_bench/warm/), which lives
-# as long as this recipe's shell.
+# stage, drive, robustness and table commands in forks of one warm process (mmx_bench/warm/), which
+# lives as long as this recipe's shell.
 WARM_SOCKET := $(MMX_RUNS_DIR)/warm-smoke.sock
+WARM := LAUNCH="$(PY) -m mmx_bench.warm run $(WARM_SOCKET)" TABLE_LAUNCH="$(PY) -m mmx_bench.warm run $(WARM_SOCKET)"
 smoke: $(STAMP) ## the whole matrix, the ablations and every table and figure on PROFILE=tiny
 	mkdir -p $(MMX_RUNS_DIR) && $(PY) -m mmx_bench.warm start $(WARM_SOCKET) && \
-	$(MAKE) PROFILE=tiny SEEDS=0 LAUNCH="$(PY) -m mmx_bench.warm run $(WARM_SOCKET)" table1 table2 table3 \
-		figures table-ablations table-precision fitness diagnose drive robustness claims register && \
-	$(MAKE) PROFILE=tiny SEEDS=0 walltime && \
-	$(MAKE) PROFILE=tiny SEEDS=0 report
+	$(MAKE) PROFILE=tiny SEEDS=0 $(WARM) table1 table2 table3 figures table-ablations table-precision \
+		fitness diagnose drive robustness claims && \
+	$(MAKE) PROFILE=tiny SEEDS=0 $(WARM) walltime && \
+	$(MAKE) PROFILE=tiny SEEDS=0 $(WARM) register && \
+	$(MAKE) PROFILE=tiny SEEDS=0 $(WARM) report
 
 ui: $(STAMP) ## the MLflow UI on 127.0.0.1:PORT over the same store, with links to the runs tables
 	$(PY) -m mmx_bench ui --port $(PORT)

@@ -34,7 +34,7 @@ def smoke(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path | str | di
     proc = subprocess.run(["make", "-j2", "smoke"], cwd=REPO_ROOT, env=env, capture_output=True, text=True,
                           timeout=3000)  # a hang guard, not a speed check (a loaded 2-core machine)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    # its stage, drive and robustness commands ran in the warm server's forks (mmx_bench/warm/)
+    # its stage, drive, robustness and table commands ran in the warm server's forks (mmx_bench/warm/)
     assert "warm: serving" in proc.stdout and "warm: running in a fresh process" not in proc.stderr, \
         proc.stderr[-3000:]
     for _ in range(100):  # it stops when the recipe's shell has gone

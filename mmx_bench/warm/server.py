@@ -20,12 +20,13 @@ import warnings
 from mmx_bench.warm import FORWARDED_SIGNALS, LENGTH, refusal, sources_mtime
 
 PRELOADED = ("lightning.pytorch", "mlflow", "mlflow.store.tracking.sqlalchemy_store", "mmx_bench.cli",
-             "mmx_bench.train.stages", "mmx_bench.drive.run", "mmx_bench.robust.run")
+             "mmx_bench.train.stages", "mmx_bench.drive.run", "mmx_bench.robust.run", "mmx_bench.report.commands",
+             "mmx_bench.report.figures", "mmx_bench.report.page", "mmx_bench.models")
 STOP_WAIT_S = 10.0  # how long a stopping server waits for its commands after SIGTERM, before SIGKILL
 
 
 def preload() -> None:
-    """Import what every stage, drive and robustness command imports, and build MLflow's SQL mappers."""
+    """Import what the stage, drive, robustness and table commands import, and build MLflow's SQL mappers."""
     for name in PRELOADED:
         importlib.import_module(name)
     import sqlalchemy.orm
