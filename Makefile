@@ -131,7 +131,8 @@ results: ## the data's fitness, the matrix, every table and figure, drive, robus
 # stage, drive, robustness and table commands in forks of one warm process (mmx_bench/warm/), which
 # lives as long as this recipe's shell.
 WARM_SOCKET := $(MMX_RUNS_DIR)/warm-smoke.sock
-WARM := LAUNCH="$(PY) -m mmx_bench.warm run $(WARM_SOCKET)" TABLE_LAUNCH="$(PY) -m mmx_bench.warm run $(WARM_SOCKET)"
+WARM_RUN := $(PY) -m mmx_bench.warm run $(WARM_SOCKET)
+WARM := LAUNCH="$(WARM_RUN)" TABLE_LAUNCH="$(WARM_RUN)"
 smoke: $(STAMP) ## the whole matrix, the ablations and every table and figure on PROFILE=tiny
 	mkdir -p $(MMX_RUNS_DIR) && $(PY) -m mmx_bench.warm start $(WARM_SOCKET) && \
 	$(MAKE) PROFILE=tiny SEEDS=0 $(WARM) table1 table2 table3 figures table-ablations table-precision \

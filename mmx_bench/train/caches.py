@@ -69,11 +69,11 @@ def _path(cfg: StageConfig, paths: StagePaths, dm, split: str, name: str, pairs:
 
 
 def _compute(dm, split: str, rt: Runtime, pairs: torch.Tensor, slots: list[tuple[int, int]],
-             fn: Callable[[int, torch.Tensor, torch.Tensor], dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
-    """``fn(slot, cams, lidar)`` on each pair's sample under its slot's failure case: ``{name: [N, slots, ...]}``,
+             fn: Callable[[int, torch.Tensor, torch.Tensor], torch.Tensor]) -> torch.Tensor:
+    """``fn(slot, cams, lidar)`` on each pair's sample under its slot's failure case: ``[N, slots, ...]``,
     NaN where no pair is."""
     n = len(dm.dataset.split(split))
-    out: dict[str, torch.Tensor] = {}
+    out: torch.Tensor | None = None
     with torch.inference_mode():
         for j, (case, cam) in enumerate(slots):
             wanted = pairs[pairs[:, 1] == j, 0].tolist()  # an empty sampler: no batch
@@ -81,10 +81,12 @@ def _compute(dm, split: str, rt: Runtime, pairs: torch.Tensor, slots: list[tuple
                 idx = batch["index"]
                 cams, lidar = apply_failure(batch["cams"].to(rt.device), batch["lidar"].to(rt.device),
                                             torch.full_like(idx, case), torch.full_like(idx, cam))
-                for k, v in fn(j, cams, lidar).items():
-                    if k not in out:
-                        out[k] = torch.full((n, len(slots), *v.shape[1:]), float("nan"))
-                    out[k][idx, j] = v.float().cpu()
+                v = fn(j, cams, lidar)
+                if out is None:
+                    out = torch.full((n, len(slots), *v.shape[1:]), float("nan"))
+                out[idx, j] = v.float().cpu()
+    if out is None:
+        raise RuntimeError(f"no (sample, input variant) pair of {split} to cache")
     return out
 
 
@@ -112,7 +114,6 @@ def teacher_cache(cfg: StageConfig, paths: StagePaths, dm, split: str, rt: Runti
                     for c, _ in slots]
     print(f"[{cfg.network}] caching teacher outputs on {split}: {len(pairs)} (sample, input variant) pairs",
           flush=True)
-    out = _compute(dm, split, rt, pairs, slots,
-                   lambda j, cams, lidar: {"t": slot_teacher[j](cams, lidar)["gate_logits"]})
-    _save(path, out["t"])
-    return out["t"]
+    out = _compute(dm, split, rt, pairs, slots, lambda j, cams, lidar: slot_teacher[j](cams, lidar)["gate_logits"])
+    _save(path, out)
+    return out
