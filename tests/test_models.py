@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +20,12 @@ def store(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> str:
     monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
     monkeypatch.setenv("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
     return uri
+
+
+def _fresh(tmp_path: Path) -> str:
+    """A new folder for a downloaded model: without ``dst_path`` MLflow downloads into a temporary folder
+    that it never removes (12 MB a load)."""
+    return tempfile.mkdtemp(dir=tmp_path)
 
 
 def _trained_run(c, tmp_path: Path, network: str) -> tuple[str, torch.nn.Module, Path]:
@@ -49,10 +56,10 @@ def test_a_logged_model_predicts_what_the_network_does(store: str, tmp_path: Pat
     x["cams"][1, :2] = 0  # two cameras disabled: MMEN may route this sample elsewhere
     with torch.no_grad():
         want = net(torch.from_numpy(x["cams"]), torch.from_numpy(x["lidar"])).numpy()
-    got = mlflow.pyfunc.load_model(f"runs:/{rid}/{models.MODEL_NAME}").predict(x)
+    got = mlflow.pyfunc.load_model(f"runs:/{rid}/{models.MODEL_NAME}", dst_path=_fresh(tmp_path)).predict(x)
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
     assert c.get_run(rid).data.tags[models.MODEL_TAG] == model_id and c.get_run(rid).info.status == "FINISHED"
-    model = mlflow.pyfunc.load_model(f"runs:/{rid}/{models.MODEL_NAME}")
+    model = mlflow.pyfunc.load_model(f"runs:/{rid}/{models.MODEL_NAME}", dst_path=_fresh(tmp_path))
     with pytest.raises(Exception, match=r"(?i)type"):  # the signature refuses float cameras
         model.predict({**x, "cams": x["cams"].astype(np.float32)})
 
@@ -71,4 +78,5 @@ def test_registering_twice_adds_one_version_with_the_runs_metrics(store: str, tm
     x = models.input_example(None)
     with torch.no_grad():
         want = net(torch.from_numpy(x["cams"]), torch.from_numpy(x["lidar"])).numpy()
-    np.testing.assert_allclose(mlflow.pyfunc.load_model("models:/mmx-test-baseline/1").predict(x), want, rtol=1e-5)
+    got = mlflow.pyfunc.load_model("models:/mmx-test-baseline/1", dst_path=_fresh(tmp_path)).predict(x)
+    np.testing.assert_allclose(got, want, rtol=1e-5)

@@ -260,7 +260,7 @@ def test_robustness_is_tabled_from_its_runs_for_every_network_corruption_and_sev
     assert (out / "figures" / "robustness.png").stat().st_size > 10_000
 
 
-def test_registered_networks_load_as_mlflow_models(smoke) -> None:
+def test_registered_networks_load_as_mlflow_models(smoke, tmp_path: Path) -> None:
     """make register (in the smoke): every trained steering network has a model; MMEN, BL, NG, SD are
     registered, one version per seed, and load with mlflow.pyfunc as a user would (in three lines)."""
     import mlflow
@@ -279,7 +279,8 @@ def test_registered_networks_load_as_mlflow_models(smoke) -> None:
     for network in models.REGISTERED:
         (v,) = c.search_model_versions(f"name = 'mmx-tiny-{network}'")
         assert v.tags["mmx.seed"] == "0" and float(v.tags["test_mse_case0"]) > 0
-        steer = mlflow.pyfunc.load_model(f"models:/mmx-tiny-{network}/{v.version}").predict(batch)
+        steer = mlflow.pyfunc.load_model(f"models:/mmx-tiny-{network}/{v.version}",
+                                         dst_path=tmp_path / network).predict(batch)
         assert steer.shape == (3,) and np.isfinite(steer).all()
 
 
