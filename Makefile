@@ -5,7 +5,7 @@
 # LAUNCH (prefix for every stage, drive and robustness command, e.g. "srun --gres=gpu:1"), TABLE_LAUNCH
 # (the same for the table and report commands), MMX_THREADS
 # (torch threads per stage; use 1 with make -j2), MLFLOW_TRACKING_URI (default
-# sqlite:///mlflow.db), TORCH_SPEC (the torch to install).
+# sqlite:///mlflow.db), TORCH_SPEC (the torch to install), TEST_WORKERS (pytest processes, 2).
 
 PROFILE ?= cpu
 SEEDS ?= 0
@@ -66,9 +66,10 @@ $(STAMP): pyproject.toml constraints.txt
 
 setup: $(STAMP) ## create .venv and install the suite (automatic for every target)
 
-# One process: the tiny end-to-end run keeps both cores busy (make -j2). Two pytest-xdist workers with
-# --dist loadgroup did not keep the end-to-end file on one worker (both built the tiny matrix): README, Tests.
-PYTEST := $(PY) -m pytest
+# TEST_WORKERS pytest-xdist processes; --dist loadfile keeps each test file on one worker, so the tiny
+# end-to-end run (one module fixture) is built once while the other files run beside it (README, Tests).
+TEST_WORKERS ?= 2
+PYTEST := $(PY) -m pytest -n $(TEST_WORKERS) --dist loadfile
 
 test: $(STAMP) ## run the whole test suite, the tiny end-to-end run included (CI); lists the slowest tests
 	$(PYTEST) --durations=15

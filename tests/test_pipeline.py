@@ -279,8 +279,9 @@ def test_registered_networks_load_as_mlflow_models(smoke, tmp_path: Path) -> Non
     for network in models.REGISTERED:
         (v,) = c.search_model_versions(f"name = 'mmx-tiny-{network}'")
         assert v.tags["mmx.seed"] == "0" and float(v.tags["test_mse_case0"]) > 0
+        (tmp_path / network).mkdir()  # without dst_path MLflow downloads into a folder it never removes
         steer = mlflow.pyfunc.load_model(f"models:/mmx-tiny-{network}/{v.version}",
-                                         dst_path=tmp_path / network).predict(batch)
+                                         dst_path=str(tmp_path / network)).predict(batch)
         assert steer.shape == (3,) and np.isfinite(steer).all()
 
 
