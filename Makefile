@@ -1,6 +1,6 @@
 # mmx-bench: every target bootstraps .venv on first use.
 #   make table2            the paper's Table II (PROFILE=cpu by default)
-#   make test              the test suite (what CI runs)
+#   make test              the test suite (CI runs make check: ruff, then this)
 # Variables: PROFILE (tiny | cpu | paper), SEEDS ("0 1 2"), DATA (a dataset folder),
 # LAUNCH (prefix for every stage, drive and robustness command, e.g. "srun --gres=gpu:1"), TABLE_LAUNCH
 # (the same for the table and report commands), MMX_THREADS
@@ -71,7 +71,7 @@ setup: $(STAMP) ## create .venv and install the suite (automatic for every targe
 TEST_WORKERS ?= 2
 PYTEST := $(PY) -m pytest -n $(TEST_WORKERS) --dist loadfile
 
-test: $(STAMP) ## run the whole test suite, the tiny end-to-end run included (CI); lists the slowest tests
+test: $(STAMP) ## run the whole test suite, the tiny end-to-end run included (CI: make check); lists the slowest tests
 	$(PYTEST) --durations=15
 
 test-fast: $(STAMP) ## the quick inner loop: tests not marked slow
@@ -145,5 +145,5 @@ smoke: $(STAMP) ## the whole matrix, the ablations and every table and figure on
 ui: $(STAMP) ## the MLflow UI on 127.0.0.1:PORT over the same store, with links to the runs tables
 	$(PY) -m mmx_bench ui --port $(PORT)
 
-matrix-rules: $(STAMP) ## regenerate experiments/matrix.mk from experiments/stages/*.yaml
+matrix-rules: $(STAMP) ## regenerate experiments/matrix.mk from the stage files of experiments/
 	$(PY) -m mmx_bench matrix-rules

@@ -197,7 +197,7 @@ def load_profile(name: str) -> Profile:
 
 
 def _stage_files() -> dict[str, Path]:
-    """Stage file stem -> path, over the main matrix and the ablations (stems are unique)."""
+    """Stage file stem -> path, over every folder of ``STAGE_DIRS`` (stems are unique)."""
     files: dict[str, Path] = {}
     for d in STAGE_DIRS.values():
         for p in sorted(d.glob("*.yaml")):
@@ -240,7 +240,8 @@ def stage_description(stage: str) -> str:
 
 
 def load_stage(stage: str) -> StageConfig:
-    """``experiments/{stages,ablations}/<stage>.yaml``; a ``per_case`` file ``X`` gives ``X_case1`` .. ``X_case5``."""
+    """``experiments/{stages,ablations,checks,diagnosis}/<stage>.yaml``; a ``per_case`` file ``X`` gives
+    ``X_case1`` .. ``X_case5``."""
     files = _stage_files()
     base, case = _split_case(stage, files)
     path = files.get(base)
@@ -262,7 +263,8 @@ def load_stage(stage: str) -> StageConfig:
 
 
 def list_stages(which: str = "matrix", strict: bool = True) -> list[str]:
-    """Every stage of the main matrix, the ablations or the checks (``which``), per-case files expanded.
+    """Every stage of one folder of ``STAGE_DIRS`` (``which``: matrix, ablations, checks or diagnosis), per-case
+    files expanded.
 
     ``strict=False`` (what a running stage asks, e.g. for its tags) lists a malformed file under its own
     name instead of refusing, so that it breaks only the stages that read it.

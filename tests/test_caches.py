@@ -32,8 +32,7 @@ def _dm(train: int, val: int, k: int) -> SimpleNamespace:
             return len(self.steer)
 
     splits = {"train": Split(steer=np.linspace(-1, 1, train).round(2)), "val": Split(steer=np.zeros(val))}
-    return SimpleNamespace(dataset=SimpleNamespace(split=splits.__getitem__), samples_per_bin=k, fingerprint="f" * 64,
-                           train_sampler=lambda: BalancedSampler(splits["train"].steer, k, 0))
+    return SimpleNamespace(dataset=SimpleNamespace(split=splits.__getitem__), samples_per_bin=k, fingerprint="f" * 64)
 
 
 def test_the_cache_plans_exactly_the_pairs_the_stage_reads() -> None:
@@ -50,14 +49,12 @@ def test_the_cache_plans_exactly_the_pairs_the_stage_reads() -> None:
     assert read_pairs(load_stage("s12"), dm, seed=3, epochs=2, split="val")[:, 1].tolist() == [0] * 24
 
 
-@pytest.mark.parametrize("shape", [(4, 8, 3), (4, 8)], ids=["logits", "g_l"])
-def test_reading_a_pair_the_cache_did_not_plan_is_an_error(shape: tuple[int, ...]) -> None:
-    table = torch.full(shape, float("nan"))
+def test_reading_a_pair_the_cache_did_not_plan_is_an_error() -> None:
+    table = torch.full((4, 8, 3), float("nan"))  # [samples, slots, teacher logits]
     table[1, 2] = 1.0
-    assert cached(table, torch.tensor([1]), torch.tensor([2]), "teacher").flatten().tolist() == [1.0] * (
-        shape[2] if len(shape) == 3 else 1)
+    assert cached(table, torch.tensor([1]), torch.tensor([2])).tolist() == [[1.0] * 3]
     with pytest.raises(RuntimeError, match=r"teacher cache has no entry for samples \[3\]"):
-        cached(table, torch.tensor([1, 3]), torch.tensor([2, 2]), "teacher")
+        cached(table, torch.tensor([1, 3]), torch.tensor([2, 2]))
 
 
 def test_every_pair_a_rank_of_ddp_reads_is_planned() -> None:

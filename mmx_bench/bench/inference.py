@@ -197,4 +197,4 @@ def main(args: argparse.Namespace) -> list[dict[str, object]]:
     return run_bench(Path(args.out) if args.out else results_root(), batches=batches, threads=args.threads,
                      rounds=rounds, min_run_time=min_run_time, warmup=warmup, ablation=args.ablation,
                      profile=args.profile, log=not args.no_mlflow, training=not args.no_training,
-                     onnx=not getattr(args, "no_onnx", False))
+                     onnx=not args.no_onnx)

@@ -1,4 +1,4 @@
-"""``mmx-bench data simulate | validate | show | import-bag | import-pcap``."""
+"""``mmx-bench data simulate | steering | validate | show | import-bag | import-pcap``."""
 
 from __future__ import annotations
 

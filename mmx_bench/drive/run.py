@@ -4,7 +4,7 @@
 loads the network's final checkpoint, drives the test maps' episodes (every failure schedule),
 logs two runs with ``mmx.kind = drive``, one per schedule family (``whole``: cases 0-5 each for a
 whole episode, metrics ``<measure>_case<c>``; ``mixed``: metrics ``<measure>_mixed`` and, over the
-steps when case c held, ``<measure>_mixed_case<c>``), with the step logs as ``episodes.npz`` and, for
+steps when case c held, ``<measure>_mixed_case<c>``), with the step logs as ``episodes_<family>.npz`` and, for
 the mixed family, an animation of the first mixed episode. The target file is written last.
 """
 
@@ -36,7 +36,7 @@ from mmx_bench.sim.generate import SIM_VERSION, split_maps
 
 def drive_networks() -> list[str]:
     """The networks that drive: every network with a row in Table III (references, BL, NG, SD, LiDAR with
-    gating, MMEN), from the registry."""
+    gating, MMEN and the top-2 extension), from the registry."""
     return [n for n in list_networks() if network_spec(n).rows]
 
 

@@ -117,7 +117,8 @@ REPORTS: dict[str, Report] = {
     "table-ablations": Report(("train", "ablation"), _ablations, _stages(f"$(ABLATIONS_STAGES) s11 {_S21} s22 s3"),
                               "the ablations' table -> results/PROFILE/ablations.* and figures/fig8_*"),
     "table-precision": Report(("train", "ablation"), _precision, _stages("baseline baseline_fp32"),
-                              "bf16 vs fp32 test MSE over SEEDS -> results/PROFILE/precision.*"),
+                              "the profile's precision and layout vs fp32 + contiguous, test MSE over SEEDS "
+                              "-> results/PROFILE/precision.*"),
     "walltime": Report(("train", "ablation", "diagnosis"), _tables("walltime"),
                        "$(DATASET) | $(STAMP)",
                        "per-stage wall time of every finished stage run, from MLflow -> results/PROFILE/walltime.*"),

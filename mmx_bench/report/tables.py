@@ -58,7 +58,8 @@ class RunIndex:
 
 def load_runs(profile: str, profile_tag: str, fingerprint: str, seeds: list[int] | None = None,
               uri: str | None = None, kinds: tuple[str, ...] = ("train",)) -> RunIndex:
-    """The runs of ``kinds`` (``train``: the main matrix; ``ablation``: ablations and checks)."""
+    """The runs of ``kinds`` (``train``: the main matrix; ``ablation``: ablations and checks; ``diagnosis``:
+    the evaluation-only stages; ``drive`` and ``robustness``: their runs per network and seed)."""
     c = tracking.client(uri)
     idx = RunIndex(profile=profile)
     for kind in kinds:  # ablation runs carry their stage as network id, so the kinds never share a key

@@ -29,7 +29,7 @@ SPLIT = "test"
 
 def robustness_networks() -> list[str]:
     """The networks measured: those that drive (every Table III network: the references, BL, NG, SD,
-    LiDAR with gating, MMEN), from the registry."""
+    LiDAR with gating, MMEN and the top-2 extension), from the registry."""
     from mmx_bench.drive.run import drive_networks
 
     return drive_networks()

@@ -129,11 +129,6 @@ def expert_drives(cfg: DataConfig, split: str) -> tuple[np.ndarray, np.ndarray]:
     return np.concatenate([d.steer for d in drives]), np.concatenate([d.demand for d in drives])
 
 
-def render_chunk(cfg: DataConfig, ch: Chunk) -> dict[str, np.ndarray]:
-    """The arrays of one chunk (every field of the format)."""
-    return next(render_chunks(cfg, [ch]))[1]
-
-
 def _render(r: Renderer, rec: Drive, ch: Chunk) -> dict[str, np.ndarray]:
     """Both sensors at the chunk's poses, and the rest of the format's fields."""
     poses = rec.pose[ch.first : ch.first + ch.n]

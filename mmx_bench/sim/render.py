@@ -132,11 +132,6 @@ class Surfaces:
     cols: dict  # per-column attributes of the tall and (if any) low hits
     fc_light: np.ndarray | None  # [R, C] illuminance times falloff of the floor/ceiling hits (cameras)
 
-    @property
-    def seg_hit(self) -> np.ndarray:
-        """[R, C] bool: wall, pillar or box (else floor or ceiling)."""
-        return self.tall if self.low is None else self.tall | self.low
-
     def pick(self, tall: np.ndarray, low: np.ndarray | None, fc: np.ndarray) -> np.ndarray:
         """Per-pixel values from the tall hit's, the box's and the floor/ceiling's (broadcastable)."""
         out = np.array(np.broadcast_to(fc, self.t.shape), dtype=np.result_type(fc, tall))

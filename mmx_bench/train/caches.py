@@ -105,7 +105,7 @@ def teacher_cache(cfg: StageConfig, paths: StagePaths, dm, split: str, rt: Runti
     """
     names = cfg.needs
     pairs = read_pairs(cfg, dm, seed, epochs, split)
-    path = _path(cfg, paths, dm, split, "+".join(names) if len(names) == 1 else "s21", pairs)
+    path = _path(cfg, paths, dm, split, names[0] if len(names) == 1 else "s21", pairs)
     if path.is_file():
         return torch.load(path, weights_only=True)
     slots = stage_slots(cfg.cases)

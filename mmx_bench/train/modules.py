@@ -25,7 +25,7 @@ from mmx_bench.train import losses
 from mmx_bench.train.runtime import channels_last_inputs
 
 
-# Cached outputs of a stage on cases 1-5 (the main-gate distillation's teachers, s3's frozen gates) are held
+# Cached outputs of a stage on cases 1-5 (the main-gate distillation's teachers) are held
 # per sample in 8 slots: case 1 with each of its 4 camera draws (none, left, center, right), then cases 2..5.
 def teacher_slot(case: torch.Tensor, cam_choice: torch.Tensor) -> torch.Tensor:
     return torch.where(case == 1, cam_choice + 1, case + 2)
@@ -49,13 +49,13 @@ def stage_slot(cases: list[int], case: torch.Tensor, cam_choice: torch.Tensor) -
     return torch.zeros_like(case) if cases == [0] else teacher_slot(case, cam_choice)
 
 
-def cached(table: torch.Tensor, index: torch.Tensor, slot: torch.Tensor, what: str) -> torch.Tensor:
-    """The rows of a cache (``[N, slots, ...]``, train/caches.py) for these samples and slots; a pair the
-    cache did not plan for (NaN) is an error, not a silent zero."""
+def cached(table: torch.Tensor, index: torch.Tensor, slot: torch.Tensor) -> torch.Tensor:
+    """The rows of a teacher cache (``[N, slots, k]``, train/caches.py) for these samples and slots; a pair
+    the cache did not plan for (NaN) is an error, not a silent zero."""
     rows = table[index, slot]
     if torch.isnan(rows).any():
-        bad = index[torch.isnan(rows.reshape(rows.shape[0], -1)).any(1)][:4].tolist()
-        raise RuntimeError(f"the {what} cache has no entry for samples {bad}: the stage read a (sample, input "
+        bad = index[torch.isnan(rows).any(1)][:4].tolist()
+        raise RuntimeError(f"the teacher cache has no entry for samples {bad}: the stage read a (sample, input "
                            "variant) pair its cache was not computed for; delete the stage's cache/ folder")
     return rows
 
@@ -141,7 +141,7 @@ class StageModule(L.LightningModule):
         """Steps 1.2 (G^L learns the s11 gate: KD + MSE on g_L) and 2.2 (G^M learns the five s21 gates: KD + CE
         on their argmax), against the teachers' cached logits."""
         cfg = self.cfg
-        t_logits = cached(self.teacher_logits[split], batch["index"], stage_slot(cfg.cases, case, cam), "teacher")
+        t_logits = cached(self.teacher_logits[split], batch["index"], stage_slot(cfg.cases, case, cam))
         if cfg.objective == "distill_lidar_gate":
             student = F.mse_loss(out["g_l"], window_gate_value(t_logits))
         else:

@@ -23,12 +23,8 @@ def _common_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--tolerance", type=float, default=0.06,
                    help="seconds a message may be from its 5 Hz tick, else the frame is dropped (default 0.06; "
                         "must be under half the tick period)")
-    p.add_argument("--val-bag", action="append", default=[], metavar="NAME",
-                   help="a recording (file name) for the val split; repeatable. With --val-bag/--test-bag the "
-                        "split is by recording, the others train")
-    p.add_argument("--test-bag", action="append", default=[], metavar="NAME", help="a recording for the test split")
     p.add_argument("--time-split", nargs=2, type=float, default=(0.7, 0.15), metavar=("TRAIN", "VAL"),
-                   help="without --val-bag/--test-bag: fractions of each recording's time for train and val, "
+                   help="(import-bag: without --val-bag/--test-bag) fractions of each recording's time for train and val, "
                         "in that order; the rest is test (default 0.7 0.15)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
     p.add_argument("--no-figures", action="store_true", help="skip the montage and the steering histogram")
@@ -104,6 +100,10 @@ def add_import_commands(data_subparsers: argparse._SubParsersAction, wrap=lambda
     bag.add_argument("--intensity-field", help="cloud field for reflectivity (default intensity, else reflectivity)")
     bag.add_argument("--stamps", choices=("header", "bag"), default="header",
                      help="message times: header stamps where present (default), or the bag's record time")
+    bag.add_argument("--val-bag", action="append", default=[], metavar="NAME",
+                     help="a recording (file name) for the val split; repeatable. With --val-bag/--test-bag the "
+                          "split is by recording, the others train")
+    bag.add_argument("--test-bag", action="append", default=[], metavar="NAME", help="a recording for the test split")
     _common_args(bag)
     bag.set_defaults(func=wrap(_import_bag))
 
@@ -116,4 +116,5 @@ def add_import_commands(data_subparsers: argparse._SubParsersAction, wrap=lambda
     pc.add_argument("--steer-csv", required=True, help="CSV with columns time (unix seconds) and steer (raw)")
     pc.add_argument("--model", default="VLP16", help="velodyne-decoder model name (default VLP16)")
     _common_args(pc)
-    pc.set_defaults(func=wrap(_import_pcap))
+    # one capture per call, so its split is by time: no --val-bag / --test-bag
+    pc.set_defaults(func=wrap(_import_pcap), val_bag=[], test_bag=[])

@@ -22,7 +22,6 @@ from mmx_bench.data.format import DatasetError, DatasetWriter, open_dataset
 from mmx_bench.data.importers.sync import RATE_HZ, SyncResult, synchronise
 
 CAMS = sensors.CAM_NAMES  # stream names of the three cameras, in dataset order
-STREAMS = (*CAMS, "lidar", "steer")
 
 
 class InputError(DatasetError):
