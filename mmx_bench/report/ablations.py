@@ -29,6 +29,7 @@ import pandas as pd
 
 from mmx_bench import evaluate
 from mmx_bench.io import markdown_table, write_all
+from mmx_bench.report import verdicts
 from mmx_bench.report.figures import N_FRAMES, SENSOR_COLORS, predictions, save_figure
 from mmx_bench.report.tables import IncompleteTable, RunIndex, Stat, _banner, csv_text, provenance, stat
 from mmx_bench.sensors import FAILURE_CASES, SENSOR_NAMES, WINDOW_NAMES
@@ -197,19 +198,16 @@ def claims(idx: RunIndex, s11: dict[str, Cell], s21: dict[str, Cell]) -> str:
     one seed only the direction of the difference is reported.
     """
     def judge(label: str, a: dict[int, float], b: dict[int, float], claimed_sign: int, unit: str = "") -> str:
-        seeds = sorted(set(a) & set(b))
-        if not seeds:
+        p = verdicts.paired(a, b)
+        if p.seeds == 0:
             return f"- {label}: n/a (missing runs)"
-        d = stat([a[s] - b[s] for s in seeds])
-        nums = f"{stat([a[s] for s in seeds]).cell()} vs {stat([b[s] for s in seeds]).cell()}{unit}"
+        d, nums = p.diff, f"{p.a.cell()} vs {p.b.cell()}{unit}"
         if d.n < 2:
             agrees = np.sign(d.mean) == claimed_sign
             return (f"- {label}: {nums}; one seed, difference {d.mean:+.3f}: the direction "
                     f"{'agrees' if agrees else 'does not agree'} with the claim (no interval with one seed)")
-        if d.lo > 0 or d.hi < 0:
-            word = "**holds**" if np.sign(d.mean) == claimed_sign else "**contradicted**"
-        else:
-            word = "**not resolved** (the interval contains 0)"
+        word = {verdicts.HOLDS: "**holds**", verdicts.CONTRADICTED: "**contradicted**"}.get(
+            verdicts.directional(p, claimed_sign), "**not resolved** (the interval contains 0)")
         return f"- {label}: {nums}; paired difference {d.mean:+.3f}, 95% interval [{d.lo:+.3f}, {d.hi:+.3f}]: {word}"
 
     def metric(c: Cell | None, m: str) -> dict[int, float]:

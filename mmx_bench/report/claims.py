@@ -161,10 +161,8 @@ def _flops_claim(idx: RunIndex) -> Claim:
 def claims_table(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str) -> list[Path]:
     claims = build_claims(idx)
     paths = [out / "claims.csv", out / "claims.md"]
-    texts: dict[int, str] = {}
-    texts[0] = (csv_text(["claim", "paper", "measured", "interval_low", "interval_high", "verdict"],
-                                         [[c.id, c.paper, c.measured, c.low, c.high, c.verdict]
-                                          for c in claims]))
+    csv_doc = csv_text(["claim", "paper", "measured", "interval_low", "interval_high", "verdict"],
+                       [[c.id, c.paper, c.measured, c.low, c.high, c.verdict] for c in claims])
     n_seeds = max((len(idx.seeds(n)) for n in PAPER_AVG), default=0)
     md = ("# The paper's claims, judged (`make claims`)\n\n" + provenance(idx, profile_tag, fingerprint)
           + f"\n{n_seeds} seed(s). A comparison is paired by seed; *holds* / *contradicted* when the 95% interval "
@@ -175,8 +173,7 @@ def claims_table(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str) -
                            [(c.text, c.paper, _fmt(c.measured), f"[{_fmt(c.low)}, {_fmt(c.high)}]", f"**{c.verdict}**")
                             for c in claims], "llrrl")
           + "\n## The numbers behind each verdict\n\n" + "".join(f"- {c.text}: {c.detail}\n" for c in claims))
-    texts[1] = md
-    write_all({paths[k]: t for k, t in texts.items()})  # all or none
+    write_all(dict(zip(paths, (csv_doc, md), strict=True)))  # all or none
     missing = [n for n in (*PAPER_AVG, "main_gate") if not idx.seeds(n)]
     if missing:
         raise IncompleteTable(f"claims: no finished run for {', '.join(missing)} (written to {paths[1]})")

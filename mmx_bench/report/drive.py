@@ -144,8 +144,7 @@ def drive_table(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str, wo
                 c = dict.fromkeys(COLUMNS[2:], math.nan)
             rows.append([n, sch, *(c[k] for k in COLUMNS[2:])])
     paths = [out / "drive.csv", out / "drive.md"]
-    texts: dict[int, str] = {}
-    texts[0] = csv_text(COLUMNS, rows)
+    csv_doc = csv_text(COLUMNS, rows)
     table = pd.DataFrame(rows, columns=COLUMNS)
     wide = []
     for n in networks:
@@ -180,8 +179,7 @@ def drive_table(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str, wo
           + "\n## Two questions\n\n"
           + markdown_table(("question", "verdict", "numbers"), [(q.text, f"**{q.verdict}**", q.detail)
                                                                for q in questions], "lll"))
-    texts[1] = md
-    write_all({paths[k]: t for k, t in texts.items()})  # all or none
+    write_all(dict(zip(paths, (csv_doc, md), strict=True)))  # all or none
     paths += figures(idx, out, world_of)
     if missing:
         raise IncompleteTable(f"drive: no finished drive run for {', '.join(missing)} (written to {paths[1]})")

@@ -114,10 +114,8 @@ def fitness_table(idx: RunIndex, ds: Dataset, out: Path, profile_tag: str) -> li
     """``<out>/fitness.{csv,md}``; raises :class:`IncompleteTable` (after writing) if a cell has no run."""
     rows = fitness_rows(idx, ds)
     paths = [out / "fitness.csv", out / "fitness.md"]
-    texts: dict[int, str] = {}
-    texts[0] = (csv_text(
-        ["property", "paper", "band_low", "band_high", "measured", "ok", "n_seeds"],
-        [[r.id, r.paper, float(r.low), float(r.high), r.measured, r.ok, r.n_seeds] for r in rows]))
+    csv_doc = csv_text(["property", "paper", "band_low", "band_high", "measured", "ok", "n_seeds"],
+                       [[r.id, r.paper, float(r.low), float(r.high), r.measured, r.ok, r.n_seeds] for r in rows])
     missing = [r.property for r in rows if r.ok == "missing"]
     failing = [r.property for r in rows if r.ok == "no"]
     unjudged = [r.property for r in rows if r.ok == "n/a"]
@@ -133,8 +131,7 @@ def fitness_table(idx: RunIndex, ds: Dataset, out: Path, profile_tag: str) -> li
           + markdown_table(("property", "paper", "band", "measured", "ok", "seeds", "note"),
                            [(r.property, _fmt(r.paper), f"{_fmt(r.low)} - {_fmt(r.high)}", _fmt(r.measured), r.ok,
                              r.n_seeds or "-", r.note) for r in rows], "lrcrccl"))
-    texts[1] = md
-    write_all({paths[k]: t for k, t in texts.items()})  # all or none
+    write_all(dict(zip(paths, (csv_doc, md), strict=True)))  # all or none
     if missing:
         raise IncompleteTable(f"fitness: no finished run for {'; '.join(missing)} (written to {paths[1]})")
     return paths

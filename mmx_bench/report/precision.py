@@ -11,8 +11,9 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-from mmx_bench.io import markdown_table, write_all
-from mmx_bench.report.tables import IncompleteTable, RunIndex, csv_text, provenance, stat
+from mmx_bench.io import csv_text, markdown_table, write_all
+from mmx_bench.report import verdicts
+from mmx_bench.report.tables import IncompleteTable, RunIndex, provenance
 from mmx_bench.sensors import FAILURE_CASES
 
 FAST, REFERENCE = "baseline", "baseline_fp32"
@@ -26,10 +27,9 @@ def precision_table(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str
     keys = [*(f"test_mse_case{c}" for c in FAILURE_CASES), "test_mse_avg", "wall_time_s"]
     rows, md_rows = [], []
     for key in keys:
-        a = [idx.runs[(FAST, s)].data.metrics[key] for s in seeds]
-        b = [idx.runs[(REFERENCE, s)].data.metrics[key] for s in seeds]
-        sa, sb, d = stat(a), stat(b), stat([x - y for x, y in zip(a, b, strict=True)])
-        rows.append([key, sa.mean, sa.std, sb.mean, sb.std, d.mean, d.lo, d.hi, len(seeds)])
+        p = verdicts.paired(idx.by_seed(FAST, key), idx.by_seed(REFERENCE, key))
+        sa, sb, d = p.a, p.b, p.diff
+        rows.append([key, sa.mean, sa.std, sb.mean, sb.std, d.mean, d.lo, d.hi, p.seeds])
         interval = "" if math.isnan(d.lo) else f"[{d.lo:+.4f}, {d.hi:+.4f}]"
         md_rows.append((key, sa.cell(4), sb.cell(4), f"{d.mean:+.4f}", interval))
     avg = next(r for r in rows if r[0] == "test_mse_avg")
@@ -51,9 +51,7 @@ def precision_table(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str
           + f"\nAverage test MSE: {verdict}. Stage wall time (training + evaluation) {wall[1]:.0f} s vs "
             f"{wall[3]:.0f} s: {wall[3] / wall[1]:.2f}x faster.\n")
     paths = [out / "precision.csv", out / "precision.md"]
-    texts: dict[int, str] = {}
-    texts[0] = (csv_text(["metric", "fast_mean", "fast_std", "fp32_mean", "fp32_std", "diff_mean",
-                                      "diff_ci95_low", "diff_ci95_high", "n_seeds"], rows))
-    texts[1] = md
-    write_all({paths[k]: t for k, t in texts.items()})  # all or none
+    csv_doc = csv_text(["metric", "fast_mean", "fast_std", "fp32_mean", "fp32_std", "diff_mean",
+                        "diff_ci95_low", "diff_ci95_high", "n_seeds"], rows)
+    write_all(dict(zip(paths, (csv_doc, md), strict=True)))  # all or none
     return paths

@@ -134,12 +134,11 @@ def table1(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str) -> list
         rows.append([c, s.mean, s.std, s.n])
         md_rows.append((f"({c})", s.cell(2)))
     paths = [out / "table1.csv", out / "table1.md"]
-    texts: dict[int, str] = {}
-    texts[0] = csv_text(["case", "gate_acc_mean", "gate_acc_std", "n_seeds"], rows)
-    texts[1] = ("# Table I: accuracy of the Main Gating Network (`make table1`)\n\n"
-                      + provenance(idx, profile_tag, fingerprint) + _banner(missing) + "\n"
-                      + markdown_table(("Case", "Accuracy (%)"), md_rows, "cr"))
-    write_all({paths[k]: t for k, t in texts.items()})  # all or none
+    csv_doc = csv_text(["case", "gate_acc_mean", "gate_acc_std", "n_seeds"], rows)
+    md = ("# Table I: accuracy of the Main Gating Network (`make table1`)\n\n"
+          + provenance(idx, profile_tag, fingerprint) + _banner(missing) + "\n"
+          + markdown_table(("Case", "Accuracy (%)"), md_rows, "cr"))
+    write_all(dict(zip(paths, (csv_doc, md), strict=True)))  # all or none
     return _finish(missing, paths)
 
 
@@ -156,9 +155,7 @@ def table2(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str) -> list
                 missing.append(f"{net}/case{k}")
             rows.append([k, net, s.mean, s.std, s.lo, s.hi, s.n])
     paths = [out / "table2.csv", out / "table2.md", out / "table2.tex"]
-    texts: dict[int, str] = {}
-    texts[0] = (csv_text(["case", "network", "mse_mean", "mse_std", "ci95_low", "ci95_high", "n_seeds"],
-                                     rows))
+    csv_doc = csv_text(["case", "network", "mse_mean", "mse_std", "ci95_low", "ci95_high", "n_seeds"], rows)
     label = {k: f"({k})" if k != "avg" else "Avg." for k in keys}
     md_rows = [(label[k], " / ".join(cells[(k, n)].cell() for n in TABLE2_NETWORKS)) for k in keys]
     n_seeds = max((s.n for s in cells.values()), default=0)
@@ -172,28 +169,24 @@ def table2(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str) -> list
                             [(label[k], cells[(k, "mmen")].cell(), cells[(k, "mmen_top2")].cell()) for k in keys],
                             "crr"))
     md += paired_comparison(idx, metric)
-    texts[1] = md
     tex_rows = " \\\\ \\hline\n".join(f"{label[k]} & " + "/ ".join(cells[(k, n)].cell() for n in TABLE2_NETWORKS)
                                       for k in keys)
     tex = ("\\begin{tabular}{|c|c|}\n\\hline\nCase & Test MSE loss (" + "/".join(TABLE2_LABELS) + ") \\\\\n"
            "\\hline\\hline\n" + tex_rows.replace("±", "$\\pm$") + " \\\\ \\hline\n\\end{tabular}\n")
-    texts[2] = tex
-    write_all({paths[k]: t for k, t in texts.items()})  # all or none
+    write_all(dict(zip(paths, (csv_doc, md, tex), strict=True)))  # all or none
     return _finish(missing, paths)
 
 
 def paired_comparison(idx: RunIndex, metric: dict[str, str]) -> str:
     """MMEN minus each other network, paired by seed: mean difference and its 95% interval."""
-    seeds = idx.seeds("mmen")
-    if len(seeds) < 2:
+    from mmx_bench.report.verdicts import paired  # verdicts builds on this module
+
+    if len(idx.seeds("mmen")) < 2:
         return ""
     rows = []
     for net, lab in zip(TABLE2_NETWORKS[1:], TABLE2_LABELS[1:], strict=True):
         for k, m in metric.items():
-            both = [s for s in seeds if (net, s) in idx.runs]
-            d = [idx.runs[("mmen", s)].data.metrics[m] - idx.runs[(net, s)].data.metrics[m] for s in both
-                 if m in idx.runs[("mmen", s)].data.metrics and m in idx.runs[(net, s)].data.metrics]
-            st = stat(d)
+            st = paired(idx.by_seed("mmen", m), idx.by_seed(net, m)).diff
             if st.n >= 2:
                 rows.append((f"Ours - {lab}", k, f"{st.mean:+.4f}", f"[{st.lo:+.4f}, {st.hi:+.4f}]", st.n))
     return ("\n## Paired comparison across seeds\n\nDifference of test MSE, MMEN minus the other network, "
@@ -215,14 +208,13 @@ def table3(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str) -> list
         md_rows.append((row.paper_row, row.id, s.cell(), "missing" if math.isnan(mflops) else f"{mflops:.2f}M",
                         "-" if row.paper_mflops is None else f"{row.paper_mflops:.2f}M"))
     paths = [out / "table3.csv", out / "table3.md"]
-    texts: dict[int, str] = {}
-    texts[0] = csv_text(["network", "mse_mean", "mse_std", "mflops", "paper_mflops"], rows)
-    texts[1] = ("# Table III: test MSE and FLOPs (`make table3`)\n\n"
-                      + provenance(idx, profile_tag, fingerprint) + _banner(missing)
-                      + "\nReferences and LiDAR with gating: clean inputs (case 0); multi-modal networks: the mean "
-                        "over cases 1-5. FLOPs in the paper's convention (2 x MACs), batch 1.\n\n"
-                      + markdown_table(("Network", "id", "Test MSE", "FLOPs", "paper FLOPs"), md_rows, "llrrr"))
-    write_all({paths[k]: t for k, t in texts.items()})  # all or none
+    csv_doc = csv_text(["network", "mse_mean", "mse_std", "mflops", "paper_mflops"], rows)
+    md = ("# Table III: test MSE and FLOPs (`make table3`)\n\n"
+          + provenance(idx, profile_tag, fingerprint) + _banner(missing)
+          + "\nReferences and LiDAR with gating: clean inputs (case 0); multi-modal networks: the mean "
+            "over cases 1-5. FLOPs in the paper's convention (2 x MACs), batch 1.\n\n"
+          + markdown_table(("Network", "id", "Test MSE", "FLOPs", "paper FLOPs"), md_rows, "llrrr"))
+    write_all(dict(zip(paths, (csv_doc, md), strict=True)))  # all or none
     return _finish(missing, paths)
 
 
@@ -241,17 +233,16 @@ def walltime(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str) -> li
     md_rows = [(net, stage, kind, seed, f"{t / 60:.1f}", f"{100 * t / total[kind]:.0f}%")
                for kind, stage, net, seed, t in rows]
     paths = [out / "walltime.csv", out / "walltime.md"]
-    texts: dict[int, str] = {}
-    texts[0] = csv_text(["kind", "stage", "network", "seed", "wall_time_s"], rows)
+    csv_doc = csv_text(["kind", "stage", "network", "seed", "wall_time_s"], rows)
     totals = ", ".join(f"{k} {v / 60:.1f} min" for k, v in total.items())
-    texts[1] = ("# Wall time per stage (`make walltime`)\n\n"
-                      + provenance(idx, profile_tag, fingerprint)
-                      + "\nAs recorded by each stage run (`wall_time_s`: training, evaluation, FLOP counting and "
-                        f"logging; not the dataset). Totals: {totals} of stage time; `make -j2` runs two stages at "
-                        "a time.\n\n"
-                      + markdown_table(("network", "stage", "kind", "seed", "minutes", "share of its kind"), md_rows,
-                                       "lllrrr"))
-    write_all({paths[k]: t for k, t in texts.items()})  # all or none
+    md = ("# Wall time per stage (`make walltime`)\n\n"
+          + provenance(idx, profile_tag, fingerprint)
+          + "\nAs recorded by each stage run (`wall_time_s`: training, evaluation, FLOP counting and "
+            f"logging; not the dataset). Totals: {totals} of stage time; `make -j2` runs two stages at "
+            "a time.\n\n"
+          + markdown_table(("network", "stage", "kind", "seed", "minutes", "share of its kind"), md_rows,
+                           "lllrrr"))
+    write_all(dict(zip(paths, (csv_doc, md), strict=True)))  # all or none
     return paths
 
 
