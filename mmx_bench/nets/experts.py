@@ -14,7 +14,7 @@ from torch import nn
 
 from mmx_bench.nets.base import FlopRow, Head, SteeringNet, pixels, read_inputs, register_network
 from mmx_bench.nets.extractors import CAMERA_EXPERT, LIDAR_EXPERT, Extractor
-from mmx_bench.nets.fusion import FEAT, N_SENSORS, NetGated, fused_dim, gated_fusion
+from mmx_bench.nets.fusion import FEAT, N_SENSORS, NetGated, fused_dim, soft_gated_head
 from mmx_bench.nets.gates import GateMLP, LidarGate, MainGate
 from mmx_bench.sensors import CENTER_CAM, LIDAR_INDEX, N_CAMS, WINDOW, WINDOW_STARTS, crop_lidar
 
@@ -38,10 +38,7 @@ class LidarWindowExperts(SteeringNet):
     def forward_aux(self, cams: torch.Tensor, lidar: torch.Tensor) -> dict[str, torch.Tensor]:
         cams, lidar, nonfinite = read_inputs(cams, lidar)
         f = torch.stack([ex(lidar[..., s : s + WINDOW]) for ex, s in zip(self.experts, WINDOW_STARTS, strict=True)], 1)
-        logits = self.gate(f.flatten(1))
-        g = logits.softmax(-1)
-        steer = self.head(gated_fusion(f, g, self.FUSION))
-        return {"steer": steer, "gate": g, "gate_logits": logits, "nonfinite": nonfinite}
+        return soft_gated_head(self.gate, self.head, f, self.FUSION) | {"nonfinite": nonfinite}
 
 
 @register_network("s11_concat", stage="s11")

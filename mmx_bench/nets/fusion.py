@@ -29,6 +29,14 @@ def gated_fusion(f: torch.Tensor, g: torch.Tensor, how: str) -> torch.Tensor:
     raise ValueError(f"fusion {how!r}: expected 'sum' or 'concat'")
 
 
+def soft_gated_head(gate: GateMLP, head: Head, f: torch.Tensor, how: str) -> dict[str, torch.Tensor]:
+    """A soft gate over ``k`` features ``f [B, k, D]`` (softmax of ``gate`` on their concatenation), the
+    features fused by it as ``how``, and ``head`` on the result: NetGated's forward and the soft stages'."""
+    logits = gate(f.flatten(1))
+    g = logits.softmax(-1)
+    return {"steer": head(gated_fusion(f, g, how)), "gate": g, "gate_logits": logits}
+
+
 def fused_dim(k: int, how: str) -> int:
     """Width of :func:`gated_fusion`'s output for ``k`` features of ``FEAT`` values."""
     return k * FEAT if how == "concat" else FEAT
@@ -78,11 +86,7 @@ class NetGated(SteeringNet):
 
     def forward_aux(self, cams: torch.Tensor, lidar: torch.Tensor) -> dict[str, torch.Tensor]:
         cams, lidar, nonfinite = read_inputs(cams, lidar)
-        f = self.features(cams, lidar)
-        logits = self.gate(f.flatten(1))
-        g = logits.softmax(-1)
-        steer = self.head(gated_fusion(f, g, self.FUSION))
-        return {"steer": steer, "gate": g, "gate_logits": logits, "nonfinite": nonfinite}
+        return soft_gated_head(self.gate, self.head, self.features(cams, lidar), self.FUSION) | {"nonfinite": nonfinite}
 
 
 @register_network("sensor_dropout", multimodal=True, paper_row="Sensor Dropout (SD)", paper_mflops=204.69)
