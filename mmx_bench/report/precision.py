@@ -1,9 +1,9 @@
 """Is the profile's fast precision safe? ``baseline`` (profile precision) against ``baseline_fp32``.
 
 The same network, data and seeds, trained and evaluated once in the profile's precision and
-layout (the cpu profile: fp32 + channels_last; the paper profile: bf16 autocast + channels_last) and
-once in fp32 with the contiguous layout. The fast setting is kept when the paired difference of test MSE lies within the
-seed-to-seed spread of fp32 itself. ``make table-precision`` writes ``precision.{csv,md}``.
+layout (the cpu profile: fp32 + channels_last; the paper profile: bf16 autocast + channels_last)
+and once in fp32 with the contiguous layout. The fast setting is kept when the paired difference
+of test MSE lies within the seed-to-seed spread of fp32 itself. ``make table-precision`` writes ``precision.{csv,md}``.
 """
 
 from __future__ import annotations
