@@ -22,13 +22,12 @@ import numpy as np
 from tqdm import tqdm
 
 from mmx_bench import tracking
-from mmx_bench.config import DataConfig, DriveConfig, default_data_dir, from_dict, load_profile, profile_tag
-from mmx_bench.data.format import Dataset, DatasetError, open_dataset
+from mmx_bench.config import DataConfig, DriveConfig, from_dict
+from mmx_bench.data.format import Dataset, DatasetError
 from mmx_bench.drive.animation import write_gif
 from mmx_bench.drive.episodes import DriveMap, EpisodeLog, network_policy, plan_episodes, run_episodes
 from mmx_bench.drive.metrics import summarise
 from mmx_bench.drive.schedules import WHOLE
-from mmx_bench.io import atomic_write_text
 from mmx_bench.nets import list_networks, network_spec
 from mmx_bench.sim.driver import HZ
 from mmx_bench.sim.generate import SIM_VERSION, split_maps
@@ -57,12 +56,6 @@ def simulated_config(ds: Dataset) -> DataConfig:
 
 def drive_digest(cfg: DriveConfig) -> str:
     return hashlib.sha256(json.dumps(dataclasses.asdict(cfg), sort_keys=True).encode()).hexdigest()[:16]
-
-
-def target(tag: str, seed: int, network: str) -> Path:
-    from mmx_bench.train.checkpoints import stage_paths
-
-    return stage_paths(tag, seed).root / "drive" / f"{network}.json"
 
 
 def family_metrics(logs: list[EpisodeLog], family: str, takeover_s: float) -> dict[str, float]:
@@ -98,14 +91,10 @@ def drive_network(network: str, profile: str, seed: int, data: Path | None = Non
 
     if network not in drive_networks():
         raise ValueError(f"network {network!r} does not drive: expected one of {drive_networks()}")
-    prof = load_profile(profile)
+    trained = checkpoints.load_trained(network, profile, seed, data)
+    ds, prof, net = trained.dataset, trained.profile, trained.net
     cfg = prof.drive
-    ds = open_dataset(data or default_data_dir(profile))
     sim = simulated_config(ds)
-    tracking.check_tracking_uri()
-    tag = profile_tag(profile, data)
-    spec = network_spec(network)
-    net = checkpoints.load_stage_net(spec.stage_file, checkpoints.stage_paths(tag, seed), ds.fingerprint)
     maps = [DriveMap(w, pace) for w, pace in split_maps(sim, "test")]
     episodes = plan_episodes(maps, cfg)
     first_mixed = next(i for i, e in enumerate(episodes) if e.schedule.name == "mixed")
@@ -120,8 +109,7 @@ def drive_network(network: str, profile: str, seed: int, data: Path | None = Non
     wall = time.perf_counter() - t0
     bar.close()
     frames_driven = sum(len(g.speed) for g in logs)
-    tags = tracking.run_tags("drive", spec.stage, network, tag, seed, ds.fingerprint) | {
-        "mmx.drive": drive_digest(cfg)}
+    tags = trained.run_tags("drive") | {"mmx.drive": drive_digest(cfg)}
     params = {f"drive.{k}": v for k, v in dataclasses.asdict(cfg).items()}
     run_ids = {}
     with tempfile.TemporaryDirectory() as tmp:
@@ -139,7 +127,4 @@ def drive_network(network: str, profile: str, seed: int, data: Path | None = Non
     summary = family_metrics([g for g in logs if g.episode.schedule.name == "mixed"], "mixed", cfg.takeover_s)
     print(f"[drive] {network} seed {seed}: autonomy (mixed) {summary['autonomy_mean_mixed']:.3f}, "
           f"{frames_driven} frames in {wall:.0f} s ({frames_driven / wall:.0f} steps/s)", flush=True)
-    out = target(tag, seed, network)
-    atomic_write_text(out, json.dumps({"runs": run_ids, "drive": drive_digest(cfg), "dataset": ds.fingerprint},
-                                      indent=1) + "\n")
-    return out
+    return trained.finish("drive", {"runs": run_ids, "drive": drive_digest(cfg)})

@@ -13,15 +13,12 @@ spread evenly over the split (all if unset; ``test_samples`` overrides it), the 
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
 import numpy as np
 
 from mmx_bench import evaluate, tracking
-from mmx_bench.config import default_data_dir, load_profile, profile_tag
-from mmx_bench.io import atomic_write_text
 from mmx_bench.robust.corruptions import CORRUPTIONS, SCALES, SEVERITIES, Source, corrupted, digest
 
 SPLIT = "test"
@@ -33,12 +30,6 @@ def robustness_networks() -> list[str]:
     from mmx_bench.drive.run import drive_networks
 
     return drive_networks()
-
-
-def target(tag: str, seed: int, network: str) -> Path:
-    from mmx_bench.train.checkpoints import stage_paths
-
-    return stage_paths(tag, seed).root / "robustness" / f"{network}.json"
 
 
 def _metrics(pred: dict[str, np.ndarray], key: str) -> dict[str, float]:
@@ -73,20 +64,13 @@ def sample_rows(n: int, test_samples: int | None) -> np.ndarray:
 def robustness_network(network: str, profile: str, seed: int, data: Path | None = None,
                        test_samples: int | None = None) -> Path:
     from mmx_bench.data.batches import DriveDataset, batch_loader
-    from mmx_bench.data.format import open_dataset
-    from mmx_bench.nets import network_spec
     from mmx_bench.train import checkpoints, runtime
 
     if network not in robustness_networks():
         raise ValueError(f"network {network!r} is not measured for robustness: expected one of "
                          f"{robustness_networks()}")
-    prof = load_profile(profile)
-    path = data or default_data_dir(profile)
-    ds = open_dataset(path)
-    tracking.check_tracking_uri()
-    tag = profile_tag(profile, data)
-    spec = network_spec(network)
-    net = checkpoints.load_stage_net(spec.stage_file, checkpoints.stage_paths(tag, seed), ds.fingerprint)
+    trained = checkpoints.load_trained(network, profile, seed, data)
+    prof, ds, path = trained.profile, trained.dataset, trained.dataset.path
     rt = runtime.Runtime.of(prof)
     test = DriveDataset(path, SPLIT)
     rows = sample_rows(len(test), test_samples if test_samples is not None else prof.robustness.test_samples)
@@ -95,10 +79,9 @@ def robustness_network(network: str, profile: str, seed: int, data: Path | None 
     print(f"[robustness] {network} seed {seed}: clean and {len(CORRUPTIONS)} corruptions x {len(SEVERITIES)} "
           f"severities on {len(rows)} of {len(test)} test samples", flush=True)
     t0 = time.perf_counter()
-    metrics = robustness_metrics(runtime.output_fn(net, rt), loader, Source.of(path, SPLIT), rt.device)
+    metrics = robustness_metrics(runtime.output_fn(trained.net, rt), loader, Source.of(path, SPLIT), rt.device)
     wall = time.perf_counter() - t0
-    tags = tracking.run_tags("robustness", spec.stage, network, tag, seed, ds.fingerprint) | {
-        "mmx.robustness": digest()}
+    tags = trained.run_tags("robustness") | {"mmx.robustness": digest()}
     params = {f"robustness.{k}": " ".join(map(str, levels)) for k, (_, _, levels) in SCALES.items()}
     run_id = tracking.log_finished_run(tracking.experiment_name(profile), f"robustness {network} seed{seed}", tags,
                                        params, metrics | {"wall_time_s": wall, "test_samples": float(len(rows))},
@@ -106,7 +89,4 @@ def robustness_network(network: str, profile: str, seed: int, data: Path | None 
     worst = max((k for k in metrics if k.startswith("mse_") and k != "mse_clean"), key=metrics.get)
     print(f"[robustness] {network} seed {seed}: clean MSE {metrics['mse_clean']:.4f}, worst "
           f"{worst.removeprefix('mse_')} {metrics[worst]:.4f}; {n + 1} evaluations in {wall:.0f} s", flush=True)
-    out = target(tag, seed, network)
-    atomic_write_text(out, json.dumps({"run": run_id, "robustness": digest(), "dataset": ds.fingerprint},
-                                      indent=1) + "\n")
-    return out
+    return trained.finish("robustness", {"run": run_id, "robustness": digest()})

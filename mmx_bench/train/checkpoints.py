@@ -16,9 +16,11 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from mmx_bench.config import StageConfig, load_stage, runs_root
-from mmx_bench.io import atomic_write_bytes
-from mmx_bench.nets import create_network
+from mmx_bench import tracking
+from mmx_bench.config import Profile, StageConfig, default_data_dir, load_profile, load_stage, profile_tag, runs_root
+from mmx_bench.data.format import Dataset, open_dataset
+from mmx_bench.io import atomic_write_bytes, atomic_write_text
+from mmx_bench.nets import create_network, network_spec
 
 
 class StageError(RuntimeError):
@@ -37,6 +39,10 @@ class StagePaths:
 
     def cache(self, name: str) -> Path:
         return self.root / "cache" / f"{name}.pt"
+
+    def evaluation(self, kind: str, network: str) -> Path:
+        """The file a finished evaluation of ``network`` (kind ``drive`` or ``robustness``) writes last."""
+        return self.root / kind / f"{network}.json"
 
 
 def stage_paths(tag: str, seed: int) -> StagePaths:
@@ -91,3 +97,39 @@ def init_from(net: nn.Module, cfg: StageConfig, paths: StagePaths, fingerprint: 
               if not sub or k.startswith(f"{sub}.")}
         target = net.get_submodule(prefix) if prefix else net
         target.load_state_dict(sd, strict=True)
+
+
+@dataclass(frozen=True)
+class Trained:
+    """One seed's trained network with what an evaluation of it (``make drive``, ``make robustness``) records."""
+
+    network: str
+    seed: int
+    net: nn.Module
+    profile: Profile
+    dataset: Dataset
+    tag: str  # profile_tag: the profile, or the profile on another data folder
+    paths: StagePaths
+
+    def run_tags(self, kind: str) -> dict[str, str]:
+        """The MLflow tags of the evaluation's runs (``mmx.kind`` = ``kind``)."""
+        return tracking.run_tags(kind, network_spec(self.network).stage, self.network, self.tag, self.seed,
+                                 self.dataset.fingerprint)
+
+    def finish(self, kind: str, record: dict) -> Path:
+        """Write the evaluation's target file, last (make's mark that it finished), and return its path."""
+        out = self.paths.evaluation(kind, self.network)
+        atomic_write_text(out, json.dumps(record | {"dataset": self.dataset.fingerprint}, indent=1) + "\n")
+        return out
+
+
+def load_trained(network: str, profile: str, seed: int, data: Path | None) -> Trained:
+    """The final network of ``network``'s stage for ``seed``; the tracking store is checked first, and a
+    missing or stale checkpoint refused, before any long work."""
+    prof = load_profile(profile)
+    ds = open_dataset(data or default_data_dir(profile))
+    tracking.check_tracking_uri()
+    tag = profile_tag(profile, data)
+    paths = stage_paths(tag, seed)
+    net = load_stage_net(network_spec(network).stage_file, paths, ds.fingerprint)
+    return Trained(network, seed, net, prof, ds, tag, paths)
