@@ -122,9 +122,9 @@ register: $(call stages_for,$(MATRIX_STAGES)) ## every trained network as an MLf
 results: ## the data's fitness, the matrix, every table and figure, drive, robustness, the ablations, the report (PROFILE, SEEDS)
 	$(MAKE) flops fitness
 	$(MAKE) matrix
-	$(MAKE) table1 table2 table3 figures diagnose drive robustness claims
+	$(MAKE) table1 table2 table3 figures diagnose drive robustness
 	$(MAKE) ablations
-	$(MAKE) table-ablations table-precision walltime
+	$(MAKE) table-ablations table-precision claims walltime
 	$(MAKE) register
 	$(MAKE) report
 

@@ -1,6 +1,7 @@
 """Profiles as dataclasses, loaded from ``experiments/profiles/<name>.yaml``.
 
-A profile changes data volume, epochs, seeds and precision, never the architectures.
+A profile changes data volume, epochs and precision, never the architectures (seeds come from the
+command line: the Makefile's SEEDS).
 Loading is strict: an unknown key or a value of the wrong type is refused with a
 one-line error naming the file and the key, before any work starts.
 """
@@ -152,7 +153,6 @@ class RobustnessConfig:
 @dataclass
 class Profile:
     name: str = "tiny"
-    seeds: list[int] = field(default_factory=lambda: [0])
     data: DataConfig = field(default_factory=DataConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     drive: DriveConfig = field(default_factory=DriveConfig)

@@ -11,7 +11,7 @@ from mmx_bench.config import ConfigError, load_profile
 @pytest.mark.parametrize("name", ["tiny", "cpu", "paper"])
 def test_shipped_profiles_load(name: str) -> None:
     p = load_profile(name)
-    assert p.name == name and p.data.train > 0 and p.seeds
+    assert p.name == name and p.data.train > 0
 
 
 def test_paper_profile_has_the_papers_sizes() -> None:
@@ -34,7 +34,7 @@ def test_unknown_profile(monkeypatch, tmp_path) -> None:
 @pytest.mark.parametrize(("text", "msg"), [
     ("train: {epochz: 3}", r"bad.yaml.train: unknown key 'epochz'"),
     ("train: {epochs: three}", r"bad.yaml.train.epochs: 'three' is not of type int"),
-    ("seeds: [0, x]", r"bad.yaml.seeds: \[0, 'x'\] is not of type"),
+    ("seeds: [0, 1]", r"bad.yaml: unknown key 'seeds'"),  # seeds come from SEEDS, not the profile
     ("data: [1, 2]", r"bad.yaml.data: expected a mapping"),
     ("train: {epochs: [", r"bad.yaml: malformed YAML"),
     ("train: {epochs: true}", r"epochs: True is not of type int"),

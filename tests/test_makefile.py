@@ -19,12 +19,14 @@ def _make(tmp_path: Path, *args: str) -> subprocess.CompletedProcess:
 
 def test_make_results_runs_its_steps_in_order_and_every_report(tmp_path: Path) -> None:
     # MAKE=echo shows the steps the recipe runs, one sub-make each, without running them; register (it reopens
-    # the training runs) and the report page come alone, so that make -j2 never runs a report beside them
+    # the training runs) and the report page come alone, so that make -j2 never runs a report beside them; the
+    # claims judge the ablations too, so they come after them (before, they trained the ablations a step early)
     steps = [line.split()[1:] for line in _make(tmp_path, "-n", "results", "MAKE=echo make").stdout.splitlines()
              if line.startswith("make ")]
     assert steps == [["flops", "fitness"], ["matrix"],
-                     ["table1", "table2", "table3", "figures", "diagnose", "drive", "robustness", "claims"],
-                     ["ablations"], ["table-ablations", "table-precision", "walltime"], ["register"], ["report"]]
+                     ["table1", "table2", "table3", "figures", "diagnose", "drive", "robustness"],
+                     ["ablations"], ["table-ablations", "table-precision", "claims", "walltime"], ["register"],
+                     ["report"]]
     assert {t for s in steps for t in s} >= set(REPORTS)  # every report of the suite is made
     dry = _make(tmp_path, "-n", "results")  # and each step's targets exist and plan their stages
     assert dry.returncode == 0 and "mmx_bench train s3 " in dry.stdout and "mmx_bench report " in dry.stdout
