@@ -16,7 +16,7 @@ from conftest_data import TINY
 
 from mmx_bench import sensors
 from mmx_bench.data.batches import BalancedSampler, DriveDataset, balanced_indices
-from mmx_bench.data.bins import STEER_BINS, steer_bin
+from mmx_bench.data.bins import PAPER_BIN_PERCENT, STEER_BINS, distance_from_paper, steer_bin
 from mmx_bench.data.cli import main as cli_main
 from mmx_bench.data.format import FIELDS, FORMAT_VERSION, DatasetError, open_dataset, write_dataset
 from mmx_bench.data.module import DriveDataModule
@@ -317,3 +317,14 @@ def test_a_shape_in_the_manifest_that_differs_from_its_file_is_noticed(small: Pa
     (ds / "manifest.json").write_text(json.dumps(m))
     with pytest.raises(DatasetError, match=r"splits\.train\.files\.steer\.shape' is \[7\]"):
         open_dataset(ds)
+
+
+def test_distance_from_the_papers_histogram() -> None:
+    # one value inside each bin, repeated in the paper's proportions (per mille): total variation 0
+    inside = [-0.8, -0.5, -0.1, 0.0, 0.1, 0.5, 0.8]
+    assert steer_bin(np.array(inside)).tolist() == list(range(7))
+    steer = np.repeat(inside, [round(10 * p) for p in PAPER_BIN_PERCENT])
+    assert distance_from_paper(steer) == pytest.approx(0.0, abs=1e-3)
+    # everything straight: the distance is the share the paper has elsewhere
+    paper_zero = PAPER_BIN_PERCENT[3] / sum(PAPER_BIN_PERCENT)
+    assert distance_from_paper(np.zeros(100)) == pytest.approx(1 - paper_zero)

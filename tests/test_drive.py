@@ -16,6 +16,7 @@ from mmx_bench.drive.episodes import (
     EpisodeLog,
     constant_policy,
     expert_policy,
+    heading_error,
     network_policy,
     plan_episodes,
     run_episodes,
@@ -213,3 +214,24 @@ def test_drive_cells_pool_seeds_and_rank_networks_within_a_case() -> None:
     q = report.offline_vs_closed_loop(RunIndex(idx), ["lidar_only", "baseline", "mmen"])
     assert q.measured == pytest.approx(0.0) and q.verdict == "not resolved"  # (1 + -1) / 2, one seed
     assert report.spearman([(1, 2), (2, 4), (3, 9)]) == pytest.approx(1.0) and report.spearman([(1, 1)] * 3) is None
+
+
+class _Path:
+    """A Route's path and nothing else (what heading_error reads): points every PATH_DS along ``xy``."""
+
+    def __init__(self, xy: list[tuple[float, float]]) -> None:
+        self.ref_xy, self.n = xy, len(xy)
+        self.head = [math.atan2(y1 - y0, x1 - x0) for (x0, y0), (x1, y1) in zip(xy, xy[1:] + xy[-1:], strict=True)]
+
+
+def test_heading_error_wraps_angles_and_forgives_turning_in_early() -> None:
+    straight = _Path([(i * PATH_DS, 0.0) for i in range(400)])
+    for yaw, want in [(0.0, 0.0), (0.3, 0.3), (-0.3, 0.3), (2 * math.pi + 0.1, 0.1), (-2 * math.pi - 0.1, 0.1),
+                      (math.pi, math.pi)]:
+        assert heading_error(straight, 200, yaw) == pytest.approx(want, abs=1e-9), yaw
+    # an L: along +x, then +y from the corner at index 200; just before the corner a truck already
+    # turned onto the new leg is not off course (the path within 2 m ahead goes that way), far before it is
+    ell = _Path([(i * PATH_DS, 0.0) for i in range(200)] + [(200 * PATH_DS, i * PATH_DS) for i in range(200)])
+    before = 200 - int(0.5 / PATH_DS)
+    assert heading_error(ell, before, math.pi / 2) < 0.1
+    assert heading_error(ell, 200 - int(4.0 / PATH_DS), math.pi / 2) == pytest.approx(math.pi / 2, abs=1e-9)

@@ -10,6 +10,7 @@ from mmx_bench.sensors import (
     crop_start,
     eval_camera_choice,
     failure_masks,
+    keyed_uniform_int,
     train_draws,
 )
 
@@ -83,3 +84,16 @@ def test_a_gate_value_that_is_not_a_number_crops_inside_the_scan() -> None:
     g = torch.tensor([float("nan"), float("inf"), -float("inf"), 3e38, 0.0])
     assert crop_start(g).tolist() == [WINDOW_STARTS[2], WINDOW_STARTS[4], WINDOW_STARTS[0], WINDOW_STARTS[4],
                                       WINDOW_STARTS[2]]
+
+
+def test_keyed_draws_are_pure_in_range_and_about_uniform() -> None:
+    import numpy as np
+
+    idx = np.arange(50_000)
+    a = keyed_uniform_int(("case", 3, "train"), idx, 5)
+    assert a.dtype == np.int64 and a.min() == 0 and a.max() == 4
+    np.testing.assert_array_equal(a, keyed_uniform_int(("case", 3, "train"), torch.arange(50_000), 5))
+    np.testing.assert_array_equal(a[::-7], keyed_uniform_int(("case", 3, "train"), idx[::-7], 5))  # per index
+    assert (a != keyed_uniform_int(("case", 4, "train"), idx, 5)).mean() > 0.7  # another key: other draws
+    counts = np.bincount(a, minlength=5)
+    assert np.abs(counts / len(a) - 0.2).max() < 0.01, counts
