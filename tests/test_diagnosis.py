@@ -111,3 +111,10 @@ def test_verdicts_follow_the_paired_interval() -> None:
     assert verdicts.directional(one, +1) == verdicts.NOT_RESOLVED == verdicts.equivalent(one, 1.0)
     assert verdicts.at_least(stat([1.0, 1.0, 0.99]), 0.95) == verdicts.HOLDS
     assert verdicts.at_least(stat([0.5, 0.6, 0.55]), 0.95) == verdicts.CONTRADICTED
+    # "above" is strict: a rank correlation of exactly 0 on every seed does not say the order predicts
+    assert verdicts.at_least(stat([0.0, 0.0, 0.0]), 0.0) == verdicts.HOLDS
+    assert verdicts.above(stat([0.0, 0.0, 0.0]), 0.0) == verdicts.CONTRADICTED
+    assert verdicts.above(stat([0.5, 0.6, 0.55]), 0.0) == verdicts.HOLDS
+    assert verdicts.above(stat([-0.5, 0.6, 0.55]), 0.0) == verdicts.NOT_RESOLVED
+    h, c, n = verdicts.HOLDS, verdicts.CONTRADICTED, verdicts.NOT_RESOLVED
+    assert [verdicts.all_of(v) for v in ([h, h], [h, n], [h, c, n], [])] == [h, n, c, n]

@@ -216,6 +216,28 @@ def test_drive_cells_pool_seeds_and_rank_networks_within_a_case() -> None:
     assert report.spearman([(1, 2), (2, 4), (3, 9)]) == pytest.approx(1.0) and report.spearman([(1, 1)] * 3) is None
 
 
+def test_mmen_is_most_autonomous_only_against_every_rival() -> None:
+    from types import SimpleNamespace
+
+    from mmx_bench.report import drive as report
+    from mmx_bench.report.tables import RunIndex
+
+    def index(autonomy: dict[str, list[float]]) -> RunIndex:
+        return RunIndex({(f"{n}@mixed", s): SimpleNamespace(data=SimpleNamespace(
+            metrics={"autonomy_mean_mixed": a}, tags={}), info=None)
+            for n, per in autonomy.items() for s, a in enumerate(per)})
+
+    mmen, steady, noisy = [0.90, 0.91, 0.92], [0.80, 0.81, 0.82], [0.60, 0.95, 0.70]
+    q = report.most_autonomous(index({"mmen": mmen, "baseline": steady}), ["mmen", "baseline"])
+    assert q.verdict == "holds" and q.measured == pytest.approx(0.10)
+    # a rival with a lower mean but seeds that overlap MMEN's: not resolved, and it is the one reported
+    q = report.most_autonomous(index({"mmen": mmen, "baseline": steady, "netgated": noisy}),
+                               ["mmen", "baseline", "netgated"])
+    assert q.verdict == "not resolved" and "netgated (the closest rival)" in q.detail
+    q = report.most_autonomous(index({"mmen": mmen, "baseline": [0.95, 0.96, 0.97]}), ["mmen", "baseline"])
+    assert q.verdict == "contradicted"
+
+
 class _Path:
     """A Route's path and nothing else (what heading_error reads): points every PATH_DS along ``xy``."""
 

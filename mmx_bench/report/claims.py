@@ -58,9 +58,7 @@ def _signed(x: float) -> str:
 def _all_of(cid: str, text: str, paper: str, parts: list[Claim], sign: int) -> Claim:
     """A claim made of several pairwise ones: holds if all hold, contradicted if any is. Its numbers
     are those of the weakest part: the interval reaching furthest against the claimed ``sign``."""
-    vs = [c.verdict for c in parts]
-    v = verdicts.CONTRADICTED if verdicts.CONTRADICTED in vs else (
-        verdicts.HOLDS if vs and all(x == verdicts.HOLDS for x in vs) else verdicts.NOT_RESOLVED)
+    v = verdicts.all_of([c.verdict for c in parts])
 
     def against(c: Claim) -> float:
         edge = c.high if sign < 0 else -c.low
@@ -83,7 +81,9 @@ def build_claims(idx: RunIndex) -> list[Claim]:
     p = verdicts.paired(mm, bl)
     margin = EQUIVALENCE_MARGIN * p.b.mean if p.seeds else math.nan
     v = verdicts.equivalent(p, margin) if p.seeds else verdicts.NOT_RESOLVED
-    way = "" if v != verdicts.CONTRADICTED else (" (MMEN worse)" if p.diff.mean > 0 else " (MMEN better)")
+    # which way it differs, wherever the interval says so (also when equivalence is not resolved)
+    way = {verdicts.HOLDS: " (MMEN worse)", verdicts.CONTRADICTED: " (MMEN better)"}.get(
+        verdicts.directional(p, +1), "")
     out.append(Claim("mmen_equals_baseline_avg", "MMEN's average test MSE equals the baseline's (within +-10%)",
                      "0.026 vs 0.026", p.diff.mean, p.diff.lo, p.diff.hi, v,
                      f"MMEN {p.a.cell(4)} vs BL {p.b.cell(4)}, paired difference {_signed(p.diff.mean)}, margin "

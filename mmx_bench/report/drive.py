@@ -74,17 +74,22 @@ class Question:
 
 
 def most_autonomous(idx: RunIndex, networks: list[str]) -> Question:
-    """MMEN's mixed-episode autonomy minus the best other network's, paired by seed."""
+    """MMEN's mixed-episode autonomy against every other network's, paired by seed: holds if MMEN is
+    higher than each, contradicted if any is higher than MMEN. Its numbers are those of the closest rival
+    (the paired difference whose interval reaches lowest)."""
     qid, text = "mmen_most_autonomous_mixed", "MMEN drives with the highest autonomy in mixed episodes"
     means = {n: float(np.mean(list(v.values()))) for n in networks if (v := per_seed(idx, n, "mixed"))}
     if "mmen" not in means or len(means) < 2:
         return Question(qid, text, math.nan, math.nan, math.nan, verdicts.NOT_RESOLVED,
                         "no drive runs of MMEN and another network (make drive)")
-    best = max((n for n in means if n != "mmen"), key=means.get)
-    p = verdicts.paired(per_seed(idx, "mmen", "mixed"), per_seed(idx, best, "mixed"))
+    mmen = per_seed(idx, "mmen", "mixed")
+    pairs = {n: verdicts.paired(mmen, per_seed(idx, n, "mixed")) for n in means if n != "mmen"}
+    rival = min(pairs, key=lambda n: pairs[n].diff.mean if math.isnan(pairs[n].diff.lo) else pairs[n].diff.lo)
+    p = pairs[rival]
     order = ", ".join(f"{n} {means[n]:.3f}" for n in sorted(means, key=means.get, reverse=True))
-    return Question(qid, text, p.diff.mean, p.diff.lo, p.diff.hi, verdicts.directional(p, +1),
-                    f"highest: {max(means, key=means.get)}; MMEN - {best} (the best other) = {p.diff.mean:+.3f} "
+    return Question(qid, text, p.diff.mean, p.diff.lo, p.diff.hi,
+                    verdicts.all_of([verdicts.directional(q, +1) for q in pairs.values()]),
+                    f"highest: {max(means, key=means.get)}; MMEN - {rival} (the closest rival) = {p.diff.mean:+.3f} "
                     f"paired over {p.seeds} seed(s); autonomy of all: {order}")
 
 
@@ -115,7 +120,7 @@ def offline_vs_closed_loop(idx: RunIndex, networks: list[str]) -> Question:
         return Question(qid, text, math.nan, math.nan, math.nan, verdicts.NOT_RESOLVED,
                         "no seed has training and drive runs of three networks in one case (make drive)")
     st = stat(list(rhos.values()))
-    return Question(qid, text, st.mean, st.lo, st.hi, verdicts.at_least(st, 0.0),
+    return Question(qid, text, st.mean, st.lo, st.hi, verdicts.above(st, 0.0),
                     f"Spearman's rho between -(offline test MSE) and whole-episode autonomy, within each case and "
                     f"averaged over cases: {st.cell(3)} over {st.n} seed(s); per seed "
                     + ", ".join(f"{s}: {r:.3f}" for s, r in rhos.items()))

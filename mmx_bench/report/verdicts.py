@@ -58,7 +58,7 @@ def equivalent(p: Paired, margin: float) -> str:
 
 
 def at_least(s: Stat, threshold: float) -> str:
-    """A mean over seeds is at least ``threshold``: its interval above it, or below it."""
+    """A mean over seeds is at least ``threshold``: its interval at or above it, or below it."""
     if s.n < 2 or math.isnan(s.lo):
         return NOT_RESOLVED
     if s.lo >= threshold:
@@ -66,3 +66,21 @@ def at_least(s: Stat, threshold: float) -> str:
     if s.hi < threshold:
         return CONTRADICTED
     return NOT_RESOLVED
+
+
+def above(s: Stat, threshold: float) -> str:
+    """A mean over seeds is above ``threshold``: its interval wholly above it, or nowhere above it."""
+    if s.n < 2 or math.isnan(s.lo):
+        return NOT_RESOLVED
+    if s.lo > threshold:
+        return HOLDS
+    if s.hi <= threshold:
+        return CONTRADICTED
+    return NOT_RESOLVED
+
+
+def all_of(parts: list[str]) -> str:
+    """A claim made of several: holds if every part holds, contradicted if any part is."""
+    if CONTRADICTED in parts:
+        return CONTRADICTED
+    return HOLDS if parts and all(v == HOLDS for v in parts) else NOT_RESOLVED
