@@ -111,3 +111,28 @@ def test_walltime_lists_every_finished_stage_by_its_recorded_time(tmp_path) -> N
     assert rows == ["| mmen | mmen | train | 0 | 10.0 | 67% |",
                     "| lidar_gating | lidar_gating | train | 1 | 5.0 | 33% |",
                     "| s11_noreg | s11_noreg | ablation | 0 | 2.0 | 100% |"]
+
+
+def test_precision_check_judges_the_difference_against_fp32s_seed_spread(tmp_path) -> None:
+    from types import SimpleNamespace
+
+    from mmx_bench.report.precision import precision_table
+    from mmx_bench.report.tables import RunIndex
+
+    def run(avg: float | None, precision: str = "32-true") -> SimpleNamespace:
+        metrics = {f"test_mse_case{c}": 0.05 for c in range(1, 6)} | {"wall_time_s": 100.0}
+        metrics |= {} if avg is None else {"test_mse_avg": avg}
+        return SimpleNamespace(data=SimpleNamespace(metrics=metrics, params={"train.precision": precision},
+                                                    tags={"mlflow.source.git.commit": "abc"}))
+
+    def verdict(fast: list[float | None], fp32: list[float | None]) -> str:
+        idx = RunIndex({**{("baseline", s): run(v, "bf16-mixed") for s, v in enumerate(fast)},
+                        **{("baseline_fp32", s): run(v) for s, v in enumerate(fp32)}})
+        precision_table(idx, tmp_path, "cpu", "f" * 16)
+        return (tmp_path / "precision.md").read_text().rsplit("Average test MSE: ", 1)[1].split(". Stage")[0]
+
+    # a steady offset of 0.001 (its interval excludes 0) is far inside fp32's seed std of 0.01: kept
+    assert "**within seed noise**" in verdict([0.051, 0.061, 0.071], [0.05, 0.06, 0.07])
+    assert "**outside seed noise**" in verdict([0.08, 0.09, 0.10], [0.05, 0.06, 0.07])
+    # seeds whose runs lack the metric do not count: one seed left, nothing to judge (not "outside")
+    assert "not resolved" in verdict([0.05, None, None], [0.05, 0.06, 0.07])

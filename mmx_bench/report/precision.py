@@ -34,11 +34,12 @@ def precision_table(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str
         md_rows.append((key, sa.cell(4), sb.cell(4), f"{d.mean:+.4f}", interval))
     avg = next(r for r in rows if r[0] == "test_mse_avg")
     wall = next(r for r in rows if r[0] == "wall_time_s")
-    diff, ref_std, lo, hi = avg[5], avg[4], avg[6], avg[7]
-    if len(seeds) < 2:
-        verdict = "one seed: no seed noise to compare with; run with SEEDS=\"0 1 2\""
-    else:
-        within = abs(diff) <= ref_std and lo <= 0 <= hi
+    diff, ref_std, lo, hi, n = avg[5], avg[4], avg[6], avg[7], avg[8]
+    if n < 2 or math.isnan(diff) or math.isnan(ref_std):  # the seeds that have the metric on both sides
+        verdict = (f"{n} seed(s) with `test_mse_avg` on both sides: no seed noise to compare with, not resolved; "
+                   "run with SEEDS=\"0 1 2\"")
+    else:  # the rule of the module docstring: the difference against fp32's own seed spread
+        within = abs(diff) <= ref_std
         verdict = (f"paired difference {diff:+.4f} (95% interval [{lo:+.4f}, {hi:+.4f}]) against fp32's seed "
                    f"std {ref_std:.4f}: **{'within' if within else 'outside'} seed noise**")
     md = ("# Precision check: the profile's precision against fp32 (`make table-precision`)\n\n"
