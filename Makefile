@@ -142,6 +142,14 @@ smoke: $(STAMP) ## the whole matrix, the ablations and every table and figure on
 	$(MAKE) PROFILE=tiny SEEDS=0 $(WARM) register && \
 	$(MAKE) PROFILE=tiny SEEDS=0 $(WARM) report
 
+# make status: what `make STATUS_OF` (default results) has finished and has left, from make's own dry run.
+STATUS_OF ?= results
+JOBS ?= 2
+status: $(STAMP) ## what make STATUS_OF (default results) has finished and has left, and about how long the rest takes (PROFILE, SEEDS, JOBS)
+	@plan=$$(mktemp) && trap 'rm -f "$$plan"' EXIT && \
+	$(MAKE) --no-print-directory -n $(STATUS_OF) LAUNCH= TABLE_LAUNCH= > "$$plan" && \
+	$(PY) -m mmx_bench status --plan "$$plan" --profile $(PROFILE) --seeds "$(SEEDS)" --jobs $(JOBS) $(DATA_FLAG)
+
 ui: $(STAMP) ## the MLflow UI on 127.0.0.1:PORT over the same store, with links to the runs tables
 	$(PY) -m mmx_bench ui --port $(PORT)
 

@@ -101,6 +101,19 @@ def tracking_check() -> None:
     check_tracking_uri()
 
 
+def _cmd_status(args: argparse.Namespace) -> None:
+    from mmx_bench.train import status
+
+    try:
+        with sys.stdin if args.plan == "-" else open(args.plan) as f:
+            plan = status.read_plan(f)
+    except OSError as e:
+        raise ValueError(f"--plan {args.plan}: cannot read it ({e.strerror}); expected the output of make -n") from None
+    seeds = [int(x) for x in args.seeds.split()] or [0]
+    print(status.status(plan, profile_tag(args.profile, Path(args.data) if args.data else None), seeds, args.jobs),
+          end="")
+
+
 def _cmd_ui(args: argparse.Namespace) -> None:
     from mmx_bench import ui
 
@@ -136,6 +149,20 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--no-training", action="store_true", help="skip the training half (samples/s, data path)")
     s.add_argument("--no-mlflow", action="store_true", help="do not record runs in MLflow")
     s.set_defaults(func=_cmd_bench)
+
+
+def _add_matrix_commands(sub: argparse._SubParsersAction) -> None:
+    """The make file's side of the matrix: ``matrix-rules`` writes its rules, ``status`` reads its dry run."""
+    s = sub.add_parser("matrix-rules", help="regenerate experiments/matrix.mk from the stage files")
+    s.set_defaults(func=_cmd_matrix_rules)
+
+    s = sub.add_parser("status", help="what a make target has finished and has left, from its dry run (make status)")
+    s.add_argument("--plan", default="-", help="the output of make -n TARGET (default: standard input)")
+    s.add_argument("--profile", default="cpu")
+    s.add_argument("--data")
+    s.add_argument("--seeds", default="0", help="the seeds of the plan (SEEDS)")
+    s.add_argument("--jobs", type=int, default=2, help="make -j for the wall-time estimate")
+    s.set_defaults(func=_cmd_status)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -186,8 +213,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seeds", default="", help="these seeds (default: every seed with a run)")
     s.set_defaults(func=_cmd_register)
 
-    s = sub.add_parser("matrix-rules", help="regenerate experiments/matrix.mk from the stage files")
-    s.set_defaults(func=_cmd_matrix_rules)
+    _add_matrix_commands(sub)
 
     s = sub.add_parser("ui", help="serve the MLflow UI on loopback over the same store")
     s.add_argument("--port", type=int, default=5000)

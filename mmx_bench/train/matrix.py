@@ -1,4 +1,4 @@
-"""The matrix of stages: make rules generated from the stage files, and progress with an ETA.
+"""The matrix of stages: make rules generated from the stage files, and progress with the time left.
 
 ``experiments/matrix.mk`` is generated from the stage files of ``experiments/{stages,ablations,checks,diagnosis}``
 (their ``needs``)
@@ -8,11 +8,13 @@ files stay the one place that says which stage needs which.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import torch
 
 from mmx_bench.config import EXPERIMENTS, STAGE_DIRS, list_stages, load_stage
+from mmx_bench.io import fmt_s
 from mmx_bench.train.checkpoints import StagePaths
-from mmx_bench.train.progress import fmt_s
 
 MATRIX_MK = EXPERIMENTS / "matrix.mk"
 
@@ -54,26 +56,36 @@ def rules() -> str:
     return "\n".join(lines)
 
 
+def stage_cost(stage: str) -> float:
+    """``_COST`` of the stage's network, times its schedule factor (the ``*_2x`` checks train twice as long)."""
+    cfg = load_stage(stage)
+    return _COST.get(cfg.network, 1.0) * cfg.schedule_factor
+
+
+def finished_seconds(final: Path) -> float:
+    """The wall time a finished stage recorded in its file (no weights read)."""
+    meta = torch.load(final, map_location="cpu", weights_only=True, mmap=True)["meta"]
+    return float(meta.get("metrics", {}).get("wall_time_s", 0.0))
+
+
 def progress(paths_for_seed: dict[int, StagePaths], current: str, seed: int) -> str:
-    """``matrix k/N done; ETA ...`` over every stage and seed of the group ``current`` belongs to
-    (one folder of ``STAGE_DIRS``)."""
+    """``matrix k/N done; about ... of stage time left`` over every stage and seed of the group ``current``
+    belongs to (one folder of ``STAGE_DIRS``). Stage time: ``make -jN`` runs N stages at once."""
     stages = next((g for g in (list_stages(w, strict=False) for w in STAGE_DIRS) if current in g), [current])
     done_s, done_cost, todo_cost = 0.0, 0.0, 0.0
     n_done, n_all = 0, 0
     for paths in paths_for_seed.values():
         for s in stages:
             n_all += 1
-            cost = _COST.get(load_stage(s).network, 1.0)
             f = paths.final(s)
             if f.is_file():
                 n_done += 1
-                meta = torch.load(f, map_location="cpu", weights_only=True, mmap=True)["meta"]  # no weights read
-                done_s += float(meta.get("metrics", {}).get("wall_time_s", 0.0))
-                done_cost += cost
+                done_s += finished_seconds(f)
+                done_cost += stage_cost(s)
             else:
-                todo_cost += cost
-    eta = f", ETA {fmt_s(done_s / done_cost * todo_cost)} (estimate)" if done_cost > 0 else ""
-    return f"[matrix] starting {current} seed {seed}: {n_done}/{n_all} stages done{eta}"
+                todo_cost += stage_cost(s)
+    eta = f", about {fmt_s(done_s / done_cost * todo_cost)} of stage time left" if done_cost > 0 else ""
+    return f"[matrix] starting {current} seed {seed}: {n_done}/{n_all} stages done{eta} (make status: the whole plan)"
 
 
 def _network_rules(folder: str, var: str, nets: list[str], deps: str) -> list[str]:

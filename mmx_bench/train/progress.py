@@ -6,10 +6,7 @@ import time
 
 import lightning as L
 
-
-def fmt_s(s: float) -> str:
-    s = round(s)
-    return f"{s // 3600}h{s % 3600 // 60:02d}m" if s >= 3600 else f"{s // 60}m{s % 60:02d}s"
+from mmx_bench.io import fmt_s
 
 
 class EpochPrinter(L.Callback):

@@ -1,0 +1,81 @@
+"""make status: the plan read from make's dry run, each stage's state, the time left from the finished stages."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+from pathlib import Path
+
+import pytest
+import torch
+
+from mmx_bench.config import REPO_ROOT
+from mmx_bench.train import matrix, status
+from mmx_bench.train.checkpoints import stage_paths
+from mmx_bench.train.stages import hold_stage_lock
+
+DRY_RUN = """\
+.venv/bin/python -m mmx_bench train s11 --profile cpu --seed 0 --matrix-seeds "0 1"
+.venv/bin/python -m mmx_bench train s11 --profile cpu --seed 1 --matrix-seeds "0 1"
+make[1]: Entering directory '/repo'
+.venv/bin/python -m mmx_bench train s11 --profile cpu --seed 0 --matrix-seeds "0 1"
+.venv/bin/python -m mmx_bench train s11_noreg --profile cpu --seed 0 --matrix-seeds "0 1"
+.venv/bin/python -m mmx_bench drive-net mmen --profile cpu --seed 0
+.venv/bin/python -m mmx_bench drive-net mmen --profile cpu --seed 0
+.venv/bin/python -m mmx_bench robustness-net baseline --profile cpu --seed 1
+.venv/bin/python -m mmx_bench table2 --profile cpu --seeds "0 1"
+.venv/bin/python -m mmx_bench report --profile cpu --seeds "0 1"
+.venv/bin/python -m mmx_bench table2 --profile cpu --seeds "0 1"
+"""
+
+
+def test_the_plan_lists_each_command_once_in_makes_order() -> None:
+    plan = status.read_plan(DRY_RUN.splitlines())
+    assert plan.stages == [("s11", 0), ("s11", 1), ("s11_noreg", 0)]  # a dry run repeats what later steps need
+    assert plan.evaluations == {"drive-net": {("mmen", 0)}, "robustness-net": {("baseline", 1)}}
+    assert plan.commands == ["table2", "report"]
+
+
+def _finish(tag: str, seed: int, stage: str, wall_time_s: float) -> None:
+    f = stage_paths(tag, seed).final(stage)
+    f.parent.mkdir(parents=True, exist_ok=True)
+    torch.save({"state_dict": {}, "meta": {"metrics": {"wall_time_s": wall_time_s}}}, f)
+
+
+def test_stage_states_and_the_time_left(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("MMX_RUNS_DIR", str(tmp_path))
+    _finish("cpu", 0, "lidar_only", 100.0 * matrix.stage_cost("lidar_only"))  # 100 s per cost unit
+    _finish("cpu", 1, "lidar_only", 100.0 * matrix.stage_cost("lidar_only"))
+    assert status.stage_state("cpu", 0, "lidar_only") == "finished"
+    assert status.stage_state("cpu", 0, "s11") == "not started"
+    work = stage_paths("cpu", 0).workdir("s11")
+    work.mkdir(parents=True)
+    assert status.stage_state("cpu", 0, "s11") == "stopped"  # a work folder, no trainer: make resumes it
+    lock = hold_stage_lock(work, "s11", 0)
+    assert status.stage_state("cpu", 0, "s11") == f"running (PID {os.getpid()})"
+    lock.close()
+    assert status.stage_state("cpu", 0, "s11") == "stopped"
+
+    plan = status.read_plan(DRY_RUN.splitlines())
+    text = status.status(plan, "cpu", [0, 1], jobs=2)
+    left = 100.0 * (2 * matrix.stage_cost("s11") + matrix.stage_cost("s11_noreg"))
+    from mmx_bench.io import fmt_s
+
+    assert text.startswith(f"[status] cpu, seeds 0 1: 2 stages finished, 3 left, about {fmt_s(left)} of stage time "
+                           f"(about {fmt_s(left / 2)} with make -j2)")
+    assert f"| matrix | 2 | 2 | {fmt_s(200.0 * matrix.stage_cost('s11'))} |" in text
+    assert f"| ablations | 0 | 1 | {fmt_s(100.0 * matrix.stage_cost('s11_noreg'))} |" in text
+    assert "In flight: s11 seed 0: stopped" in text
+    assert "Then: 1 drive-net (network and seed); 1 robustness-net (network and seed); table2, report" in text
+
+
+def test_make_status_reads_makes_own_plan(tmp_path: Path) -> None:
+    env = {**os.environ, "MMX_RUNS_DIR": str(tmp_path / "runs"), "MMX_DATA_DIR": str(tmp_path / "data"),
+           "MMX_RESULTS_DIR": str(tmp_path / "results")}
+    out = subprocess.run(["make", "--no-print-directory", "status", "PROFILE=tiny", "SEEDS=0 1"], cwd=REPO_ROOT,
+                         env=env, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    n_matrix = 2 * len(matrix.list_stages("matrix"))
+    assert out.stdout.startswith("[status] tiny, seeds 0 1: 0 stages finished, ")
+    assert f"| matrix | 0 | {n_matrix} | ? |" in out.stdout  # nothing finished: no time to spread yet
+    assert "drive-net (network and seed)" in out.stdout and "report" in out.stdout.splitlines()[-1]
