@@ -7,7 +7,7 @@
 MATRIX_STAGES := baseline lidar_only netgated s11 s12 s13 s21_case1 s21_case2 s21_case3 s21_case4 s21_case5 s22 s3 s3_top2 sensor_dropout single_camera three_cameras
 ABLATIONS_STAGES := mmen_e2e s11_concat s11_noentropy s11_noreg s11_nosparsity s21_concat_case1 s21_concat_case2 s21_concat_case3 s21_concat_case4 s21_concat_case5 s21_noreg_case1 s21_noreg_case2 s21_noreg_case3 s21_noreg_case4 s21_noreg_case5
 CHECKS_STAGES := baseline_clean baseline_fp32 lidar_only_2x single_camera_2x three_cameras_2x windows_2x
-DIAGNOSIS_STAGES := mmen_routes s3_lr teacher_crop windows
+DIAGNOSIS_STAGES := mmen_routes s3_bn s3_lr teacher_crop windows
 
 $(RUNS)/seed%/baseline.pt: $(DATASET) | $(STAMP)
 	$(call STAGE_CMD,baseline)
@@ -125,6 +125,9 @@ $(RUNS)/seed%/windows_2x.pt: $(DATASET) | $(STAMP)
 
 $(RUNS)/seed%/mmen_routes.pt: $(RUNS)/seed%/s3.pt $(DATASET) | $(STAMP)
 	$(call STAGE_CMD,mmen_routes)
+
+$(RUNS)/seed%/s3_bn.pt: $(RUNS)/seed%/s13.pt $(RUNS)/seed%/s21_case2.pt $(RUNS)/seed%/s22.pt $(DATASET) | $(STAMP)
+	$(call STAGE_CMD,s3_bn)
 
 $(RUNS)/seed%/s3_lr.pt: $(RUNS)/seed%/s13.pt $(RUNS)/seed%/s21_case2.pt $(RUNS)/seed%/s22.pt $(DATASET) | $(STAMP)
 	$(call STAGE_CMD,s3_lr)

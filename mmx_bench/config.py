@@ -103,7 +103,8 @@ class StageConfig:
 
     ``init`` maps a module prefix of this stage's network to ``"stage:prefix"`` of an
     earlier stage's checkpoint (an empty prefix means the whole module); ``frozen`` lists
-    module prefixes that stay frozen (no gradient, BatchNorm in eval mode).
+    module prefixes that stay frozen (no gradient, BatchNorm in eval mode); ``frozen_bn`` lists prefixes whose
+    BatchNorm layers stay in eval mode (the running statistics of the stage they came from) while everything trains.
     """
 
     network: str = ""  # a registry id, or "lidar_gate" / "main_gate" for the distillation stages
@@ -113,6 +114,7 @@ class StageConfig:
     needs: list[str] = field(default_factory=list)  # stages whose checkpoints it needs (distillation: the teachers)
     init: dict[str, str] = field(default_factory=dict)
     frozen: list[str] = field(default_factory=list)
+    frozen_bn: list[str] = field(default_factory=list)  # prefixes whose BatchNorm keeps its statistics; weights train
     lr: float = 1e-3
     lr_schedule: str = "constant"  # constant (the paper names no schedule) | cosine (decays to 0 over the stage)
     alpha: float = 0.0  # weight of the sparsity loss (gated stages)

@@ -61,6 +61,8 @@ def test_ablation_stages_extend_the_regular_ones_and_change_only_their_keys() ->
     s3, s3_lr = config.load_stage("s3"), config.load_stage("s3_lr")
     assert s3_lr.lr == 1e-3 and s3.lr == 1e-4
     assert dataclasses.replace(s3_lr, lr=s3.lr) == s3  # the rate is all that differs
+    s3_bn = config.load_stage("s3_bn")
+    assert s3_bn.frozen_bn == ["lidar_expert", "cam_experts"] and dataclasses.replace(s3_bn, frozen_bn=[]) == s3
     fp32 = config.load_stage("baseline_fp32")
     assert (fp32.precision, fp32.channels_last, fp32.cases) == ("32-true", False, config.load_stage("baseline").cases)
 
@@ -71,7 +73,7 @@ def test_stage_groups_are_disjoint_and_per_case_files_expand() -> None:
     assert {f"s21_{v}_case{c}" for c in range(1, 6) for v in ("noreg", "concat")} | {
         "mmen_e2e", "s11_noreg", "s11_nosparsity", "s11_noentropy", "s11_concat"} == set(groups["ablations"])
     assert set(groups["checks"]) >= {"baseline_fp32", "baseline_clean"}
-    assert {"windows", "mmen_routes", "teacher_crop", "s3_lr"} <= set(groups["diagnosis"])
+    assert {"windows", "mmen_routes", "teacher_crop", "s3_lr", "s3_bn"} <= set(groups["diagnosis"])
     with pytest.raises(ConfigError, match="unknown stage 's21_noreg'"):
         config.load_stage("s21_noreg")  # a per-case file names no stage by itself
 

@@ -185,7 +185,7 @@ def test_fitness_diagnosis_and_claims_are_tabled_from_mlflow(smoke) -> None:
     metrics = {(r["network"], r["metric"]) for r in diag if r["n_seeds"] == "1"}
     assert {("windows", "test_mse_window_best"), ("teacher_crop", "test_mse_teacher_crop"),
             ("mmen_routes", "test_regret_case2"), ("mmen_routes", "test_lidar_routed_case4"),
-            ("s3_lr", "test_mse_case1"), ("mmen", "test_mse_avg")} <= metrics
+            ("s3_lr", "test_mse_case1"), ("s3_bn", "test_mse_case1"), ("mmen", "test_mse_avg")} <= metrics
     claims = read_csv(out / "claims.csv")
     assert list(claims[0]) == ["claim", "paper", "measured", "interval_low", "interval_high", "verdict"]
     assert len(claims) == 11 and {r["verdict"] for r in claims} <= {"holds", "contradicted", "not resolved"}

@@ -96,6 +96,30 @@ def test_frozen_parts_stay_frozen_through_fit(tiny_dataset) -> None:
     assert not torch.equal(expert_before, net.lidar_expert.state_dict()["body.1.running_mean"])  # the expert trains
 
 
+def test_frozen_bn_keeps_the_batchnorm_statistics_while_the_weights_train(tiny_dataset) -> None:
+    """frozen_bn (diagnosis s3_bn): the BatchNorm layers under it normalise with the statistics they came with."""
+    import dataclasses
+
+    import lightning as L
+
+    from mmx_bench.data.format import open_dataset
+    from mmx_bench.data.module import DriveDataModule
+    from mmx_bench.train.modules import StageModule
+
+    cfg = dataclasses.replace(load_stage("s13"), frozen_bn=["lidar_expert"])
+    net = checkpoints.build_net(cfg)
+    before = {k: v.clone() for k, v in net.lidar_expert.state_dict().items()}
+    module = StageModule(net, cfg, seed=0, fingerprint=open_dataset(tiny_dataset).fingerprint)
+    dm = DriveDataModule(tiny_dataset, batch_size=8, samples_per_bin=4, seed=0, eval_batch_size=32)
+    L.Trainer(max_epochs=1, logger=False, enable_checkpointing=False, enable_progress_bar=False,
+              enable_model_summary=False, num_sanity_val_steps=0).fit(module, datamodule=dm)
+    after = net.lidar_expert.state_dict()
+    stats = [k for k in before if k.endswith(("running_mean", "running_var", "num_batches_tracked"))]
+    assert stats and all(torch.equal(before[k], after[k]) for k in stats)
+    assert not torch.equal(before["body.0.weight"], after["body.0.weight"])  # the conv weights still train
+    assert not torch.equal(before["body.1.weight"], after["body.1.weight"])  # and BatchNorm's scale
+
+
 def test_written_files_get_the_users_usual_mode(tmp_path, monkeypatch) -> None:
     from mmx_bench import io as mio
 

@@ -7,7 +7,9 @@
 (d) the trained MMEN with the route forced to each sensor, per case, and the gate's regret;
 (e) in cases 3-5, how much of the LiDAR crop falls on the disabled columns;
 (f) step 3 at the learning rate of steps 1 and 2 (``s3_lr``, 1e-3) against the paper's 1e-4 (``mmen``):
-    step 3's head is new and must learn anew to read the experts' features and g_L.
+    step 3's head is new and must learn anew to read the experts' features and g_L; and step 3 with the
+    experts' BatchNorm statistics kept from their stages (``s3_bn``): MMEN trains each expert on the
+    sub-batch routed to it.
 """
 
 from __future__ import annotations
@@ -20,7 +22,8 @@ from mmx_bench.io import markdown_table, write_all
 from mmx_bench.report.tables import IncompleteTable, RunIndex, _banner, csv_text, provenance, stat
 from mmx_bench.sensors import FAILURE_CASES, SENSOR_NAMES, WINDOW_NAMES, WINDOW_R
 
-NEEDED = ("windows", "lidar_only", "lidar_gating", "lidar_gate", "teacher_crop", "mmen_routes", "s3_lr", "mmen")
+NEEDED = ("windows", "lidar_only", "lidar_gating", "lidar_gate", "teacher_crop", "mmen_routes", "s3_lr", "s3_bn",
+          "mmen")
 
 
 @dataclass
@@ -118,14 +121,18 @@ def _crop_on_disabled(cell: _Cells) -> str:
 
 
 def _step3_rate(cell: _Cells) -> str:
-    """(f) Step 3 at 1e-3 against the paper's 1e-4, per case, next to the LiDAR route's starting point (s13)."""
-    t = [(f"({c})", cell("mmen", f"test_mse_case{c}", "f", c), cell("s3_lr", f"test_mse_case{c}", "f", c))
-         for c in FAILURE_CASES]
-    t += [("Avg.", cell("mmen", "test_mse_avg", "f", "avg"), cell("s3_lr", "test_mse_avg", "f", "avg"))]
-    return ("\n## (f) Step 3's learning rate\n\n"
+    """(f) Step 3 at 1e-3, and with the experts' BatchNorm statistics kept, against the paper's step 3, per
+    case, next to the LiDAR route's starting point (s13)."""
+    variants = ("mmen", "s3_lr", "s3_bn")
+    t = [(f"({c})", *(cell(n, f"test_mse_case{c}", "f", c) for n in variants)) for c in FAILURE_CASES]
+    t += [("Avg.", *(cell(n, "test_mse_avg", "f", "avg") for n in variants))]
+    return ("\n## (f) Step 3's training\n\n"
             "Step 3 starts its LiDAR route from s13's expert but with a new head, which must learn anew to read "
             "the expert's features and g_L (the crop's position). Is what MMEN loses against s13 the rate that "
             "head learns at? MMEN as the paper trains it (1e-4) against the same stage at the rate of steps 1 "
-            f"and 2 (1e-3, `s3_lr`); s13 alone, clean: "
-            f"{cell('lidar_gating', 'test_mse_case0', 'f', 0)}.\n\n"
-            + markdown_table(("case", "MMEN, step 3 at 1e-4 (the paper)", "step 3 at 1e-3"), t, "lrr"))
+            "and 2 (1e-3, `s3_lr`). Step 3 also trains each expert on the sub-batch the main gate routes to it "
+            "(a handful of samples for a camera), and BatchNorm re-estimates its statistics from those: `s3_bn` "
+            "keeps the experts' BatchNorm statistics from s13 and s21_case2 (eval mode; every weight still "
+            f"trains). s13 alone, clean: {cell('lidar_gating', 'test_mse_case0', 'f', 0)}.\n\n"
+            + markdown_table(("case", "MMEN, step 3 at 1e-4 (the paper)", "step 3 at 1e-3",
+                              "step 3, experts' BatchNorm kept"), t, "lrrr"))

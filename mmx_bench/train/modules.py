@@ -69,6 +69,13 @@ def freeze(net: nn.Module, prefixes: list[str]) -> list[nn.Module]:
     return mods
 
 
+def batchnorms(net: nn.Module, prefixes: list[str]) -> list[nn.Module]:
+    """The BatchNorm layers under ``prefixes``: kept in eval mode, so they normalise with the running statistics
+    their earlier stage left (``frozen_bn``) while their scale and shift, and the layers around them, train."""
+    return [m for p in prefixes for m in (net.get_submodule(p) if p else net).modules()
+            if isinstance(m, nn.modules.batchnorm._BatchNorm)]
+
+
 class StageModule(L.LightningModule):
     def __init__(
         self,
@@ -81,14 +88,14 @@ class StageModule(L.LightningModule):
     ) -> None:
         super().__init__()
         self.net, self.cfg, self.seed, self.fingerprint = net, cfg, seed, fingerprint
-        self.frozen = freeze(net, cfg.frozen)
+        self.frozen = freeze(net, cfg.frozen) + batchnorms(net, cfg.frozen_bn)  # all kept in eval mode
         self.teacher_logits = teacher_logits or {}
         self.channels_last = channels_last
         if channels_last:
             self.net.to(memory_format=torch.channels_last)
         self._val: list[tuple[float, int]] = []
 
-    # Frozen parts keep BatchNorm in eval mode whatever Lightning does to the module's mode:
+    # Frozen parts (and frozen_bn's BatchNorm layers) stay in eval mode whatever Lightning does to the module's mode:
     # a whole-module train() and the start of every training epoch both put them back.
     def train(self, mode: bool = True) -> StageModule:
         super().train(mode)
