@@ -205,7 +205,14 @@ def test_drive_cells_pool_seeds_and_rank_networks_within_a_case() -> None:
     assert c["autonomy_std"] == pytest.approx(np.sqrt((4 * (0.1**2 + 0.8**2) + 4 * (0.2**2 + 0.6**2)) / 8 - 0.7**2))
     assert c["interventions_per_100m"] == pytest.approx(5.0) and c["collisions"] == 1
     assert report.cell(RunIndex(runs), "baseline", "mixed") is None
-    assert set(report.keep_current(RunIndex(runs), "abc").runs) == {("baseline@whole", 0)}
+    # only drive runs of the profile's present drive settings count, and a newer stale one hides no current one
+    from mmx_bench.drive.run import drive_digest
+    from mmx_bench.report.commands import is_current
+
+    keep = is_current("tiny", ("train", "drive"))
+    now = drive_digest(load_profile("tiny").drive)
+    assert keep(run({}, {"mmx.kind": "drive", "mmx.drive": now})) and keep(run({}, {"mmx.kind": "train"}))
+    assert not keep(run({}, {"mmx.kind": "drive", "mmx.drive": "old"}))
     # three networks whose offline order is their driving order in case 0, reversed in case 2
     idx = {}
     for i, n in enumerate(("lidar_only", "baseline", "mmen")):

@@ -229,7 +229,14 @@ def test_ra_and_rra_follow_multicorrupt_with_one_over_mse_as_the_score() -> None
     assert report.ra_mean(idx, "mmen", "lidar_rings") == pytest.approx(np.mean([1 / (1 + 0.3 * s) for s in SEVERITIES]))
     want = sum(1 / (0.05 * (1 + 0.3 * s)) for s in SEVERITIES) / sum(1 / (0.1 * (1 + 0.1 * s)) for s in SEVERITIES) - 1
     assert report.rra(idx, "mmen", "lidar_rings") == pytest.approx(want)
-    assert report.keep_current(idx, "current").runs == idx.runs and not report.keep_current(idx, "older").runs
+    from types import SimpleNamespace
+
+    from mmx_bench.report.commands import is_current
+    from mmx_bench.robust.corruptions import digest
+
+    keep = is_current("tiny", ("robustness",))
+    tagged = lambda d: SimpleNamespace(data=SimpleNamespace(tags={"mmx.kind": "robustness", "mmx.robustness": d}))  # noqa: E731
+    assert keep(tagged(digest())) and not keep(tagged("older"))
 
 
 def test_the_table_has_every_row_and_names_a_missing_network(tmp_path, monkeypatch) -> None:

@@ -8,7 +8,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from mmx_bench.config import default_data_dir, profile_tag
 
@@ -146,21 +146,26 @@ def make_rules() -> list[str]:
     return lines
 
 
-def current_runs(idx: RunIndex, kinds: tuple[str, ...], profile: str) -> RunIndex:
-    """Only the drive runs made with the profile's present drive settings and the robustness runs of the
-    present corruptions: older ones stay in MLflow, but no report mixes them in."""
+def is_current(profile: str, kinds: tuple[str, ...]) -> Callable[[Any], bool]:
+    """Accepts a drive run made with the profile's present drive settings, a robustness run of the present
+    corruptions, and every other run. Older ones stay in MLflow, but no report mixes them in, and, since
+    ``load_runs`` filters before it picks the newest run per network and seed, none hides a current one."""
+    want: dict[str, tuple[str, str]] = {}
     if "drive" in kinds:
         from mmx_bench.config import load_profile
         from mmx_bench.drive.run import drive_digest
-        from mmx_bench.report.drive import keep_current
 
-        idx = keep_current(idx, drive_digest(load_profile(profile).drive))
+        want["drive"] = ("mmx.drive", drive_digest(load_profile(profile).drive))
     if "robustness" in kinds:
-        from mmx_bench.report import robustness
         from mmx_bench.robust.corruptions import digest
 
-        idx = robustness.keep_current(idx, digest())
-    return idx
+        want["robustness"] = ("mmx.robustness", digest())
+
+    def keep(run: Any) -> bool:
+        tag, value = want.get(run.data.tags.get("mmx.kind", ""), ("", ""))
+        return not tag or run.data.tags.get(tag) == value
+
+    return keep
 
 
 def write_report(which: str, profile: str, data: Path | None, seeds: list[int] | None,
@@ -175,8 +180,9 @@ def write_report(which: str, profile: str, data: Path | None, seeds: list[int] |
     tag = profile_tag(profile, data)
     out = out_root / tag
     check_writable(out)
-    idx = tables.load_runs(profile, tag, ds.fingerprint, seeds, kinds=report.kinds)
-    return report.write(current_runs(idx, report.kinds, profile), out, tag, ds)
+    idx = tables.load_runs(profile, tag, ds.fingerprint, seeds, kinds=report.kinds,
+                           keep=is_current(profile, report.kinds))
+    return report.write(idx, out, tag, ds)
 
 
 def check_writable(folder: Path) -> None:

@@ -210,12 +210,6 @@ def _load_npz(idx: RunIndex, network: str, seed: int) -> dict[str, np.ndarray]:
             return {k: z[k] for k in z.files}
 
 
-def keep_current(idx: RunIndex, digest: str) -> RunIndex:
-    """``idx`` without the drive runs made with other drive settings than ``digest`` (a changed profile)."""
-    return RunIndex({k: r for k, r in idx.runs.items() if "@" not in k[0] or r.data.tags.get("mmx.drive") == digest},
-                    idx.profile)
-
-
 def figures(idx: RunIndex, out: Path, world_of) -> list[Path]:
     """figures/drive_trajectories.png (the first mixed episode, every network) and figures/drive_mmen_gate.png."""
     import matplotlib

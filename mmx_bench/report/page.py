@@ -53,13 +53,13 @@ def _figure(png: Path) -> str:
 def report_runs(idx: RunIndex, tag: str, fingerprint: str) -> list:
     """The runs each report reads (per kind, the latest per network and seed, of the present drive settings
     and corruptions) on the seeds of ``idx``: the page's provenance."""
-    from mmx_bench.report.commands import current_runs
+    from mmx_bench.report.commands import is_current
 
     seeds = sorted({s for _, s in idx.runs})
     runs = []
     for kind in KINDS:  # one kind at a time: a robustness run shares its (network, seed) with a training run
-        runs += current_runs(load_runs(idx.profile, tag, fingerprint, seeds, kinds=(kind,)), (kind,),
-                             idx.profile).runs.values()
+        runs += load_runs(idx.profile, tag, fingerprint, seeds, kinds=(kind,),
+                          keep=is_current(idx.profile, (kind,))).runs.values()
     return runs
 
 

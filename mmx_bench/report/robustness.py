@@ -180,11 +180,6 @@ def _samples(idx: RunIndex) -> str:
     return f"{n[0]} samples" if len(n) == 1 else f"{n[0]}-{n[-1]} samples (the runs differ: rerun them alike)"
 
 
-def keep_current(idx: RunIndex, digest: str) -> RunIndex:
-    """``idx`` without the runs made with other corruptions than ``digest`` (a changed scale or function)."""
-    return RunIndex({k: r for k, r in idx.runs.items() if r.data.tags.get("mmx.robustness") == digest}, idx.profile)
-
-
 def _div(a: float, b: float) -> float:
     """a / b, with a zero MSE giving inf (or NaN for 0 / 0) rather than an exception."""
     return a / b if b else (math.nan if a == 0 or math.isnan(a) else math.inf)

@@ -8,8 +8,10 @@ the table is still written, marked incomplete, and the command fails.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -57,9 +59,11 @@ class RunIndex:
 
 
 def load_runs(profile: str, profile_tag: str, fingerprint: str, seeds: list[int] | None = None,
-              uri: str | None = None, kinds: tuple[str, ...] = ("train",)) -> RunIndex:
+              uri: str | None = None, kinds: tuple[str, ...] = ("train",),
+              keep: Callable[[Any], bool] | None = None) -> RunIndex:
     """The runs of ``kinds`` (``train``: the main matrix; ``ablation``: ablations and checks; ``diagnosis``:
-    the evaluation-only stages; ``drive`` and ``robustness``: their runs per network and seed)."""
+    the evaluation-only stages; ``drive`` and ``robustness``: their runs per network and seed), the newest
+    per network and seed among those ``keep`` accepts (``commands.is_current``)."""
     c = tracking.client(uri)
     idx = RunIndex(profile=profile)
     for kind in kinds:  # ablation runs carry their stage as network id, so the kinds never share a key
@@ -70,7 +74,7 @@ def load_runs(profile: str, profile_tag: str, fingerprint: str, seeds: list[int]
             if "mmx.schedule" in r.data.tags:  # a drive run: one per schedule family
                 network = f"{network}@{r.data.tags['mmx.schedule']}"
             key = (network, int(r.data.tags["mmx.seed"]))
-            if (seeds is None or key[1] in seeds) and key not in idx.runs:
+            if (seeds is None or key[1] in seeds) and key not in idx.runs and (keep is None or keep(r)):
                 idx.runs[key] = r
     return idx
 
