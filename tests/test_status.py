@@ -56,6 +56,9 @@ def test_stage_states_and_the_time_left(tmp_path: Path, monkeypatch: pytest.Monk
     lock.close()
     assert status.stage_state("cpu", 0, "s11") == "stopped"
 
+    done = stage_paths("cpu", 1).evaluation("drive", "baseline")  # a finished drive of one network and seed
+    done.parent.mkdir(parents=True)
+    done.write_text("{}")
     plan = status.read_plan(DRY_RUN.splitlines())
     text = status.status(plan, "cpu", [0, 1], jobs=2)
     left = 100.0 * (2 * matrix.stage_cost("s11") + matrix.stage_cost("s11_noreg"))
@@ -66,7 +69,7 @@ def test_stage_states_and_the_time_left(tmp_path: Path, monkeypatch: pytest.Monk
     assert f"| matrix | 2 | 2 | {fmt_s(200.0 * matrix.stage_cost('s11'))} |" in text
     assert f"| ablations | 0 | 1 | {fmt_s(100.0 * matrix.stage_cost('s11_noreg'))} |" in text
     assert "In flight: s11 seed 0: stopped" in text
-    assert "Then: 1 drive-net (network and seed); 1 robustness-net (network and seed); table2, report" in text
+    assert "Then: drive-net 1 left (1 done); robustness-net 1 left (0 done); table2, report" in text
 
 
 def test_make_status_reads_makes_own_plan(tmp_path: Path) -> None:
@@ -78,4 +81,7 @@ def test_make_status_reads_makes_own_plan(tmp_path: Path) -> None:
     n_matrix = 2 * len(matrix.list_stages("matrix"))
     assert out.stdout.startswith("[status] tiny, seeds 0 1: 0 stages finished, ")
     assert f"| matrix | 0 | {n_matrix} | ? |" in out.stdout  # nothing finished: no time to spread yet
-    assert "drive-net (network and seed)" in out.stdout and "report" in out.stdout.splitlines()[-1]
+    from mmx_bench.drive.run import drive_networks
+
+    assert f"drive-net {2 * len(drive_networks())} left (0 done)" in out.stdout
+    assert out.stdout.splitlines()[-1].endswith(", register, report")

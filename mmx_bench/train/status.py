@@ -100,7 +100,15 @@ def status(plan: Plan, tag: str, seeds: list[int], jobs: int = 2) -> str:
     flight = [f"{s} seed {seed}: {st}" for s, seed in plan.stages
               if (st := stage_state(tag, seed, s)) == "stopped" or st.startswith("running")]
     lines += ["", "In flight: " + ("; ".join(flight) if flight else "none")]
-    then = [f"{len(v)} {k} (network and seed)" for k, v in sorted(plan.evaluations.items())]
+    then = [f"{k} {len(v)} left ({_done(k, tag, seeds)} done)" for k, v in sorted(plan.evaluations.items())]
     then += [", ".join(plan.commands)] if plan.commands else []
     lines.append("Then: " + ("; ".join(then) if then else "nothing"))
     return "\n".join(lines) + "\n"
+
+
+def _done(command: str, tag: str, seeds: list[int]) -> int:
+    """How many (network, seed) of ``seeds`` the evaluation ``command`` (drive-net, robustness-net) has finished."""
+    from mmx_bench.drive.run import drive_networks
+
+    kind = command.removesuffix("-net")
+    return sum(stage_paths(tag, s).evaluation(kind, n).is_file() for s in seeds for n in drive_networks())
