@@ -62,7 +62,7 @@ def test_ablation_stages_extend_the_regular_ones_and_change_only_their_keys() ->
     assert s3_lr.lr == 1e-3 and s3.lr == 1e-4
     assert dataclasses.replace(s3_lr, lr=s3.lr) == s3  # the rate is all that differs
     s3_bn = config.load_stage("s3_bn")
-    assert s3_bn.frozen_bn == ["lidar_expert", "cam_experts"] and dataclasses.replace(s3_bn, frozen_bn=[]) == s3
+    assert s3_bn.frozen_bn == ["cam_experts"] and dataclasses.replace(s3_bn, frozen_bn=[]) == s3
     fp32 = config.load_stage("baseline_fp32")
     assert (fp32.precision, fp32.channels_last, fp32.cases) == ("32-true", False, config.load_stage("baseline").cases)
 

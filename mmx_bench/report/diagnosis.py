@@ -8,7 +8,7 @@
 (e) in cases 3-5, how much of the LiDAR crop falls on the disabled columns;
 (f) step 3 at the learning rate of steps 1 and 2 (``s3_lr``, 1e-3) against the paper's 1e-4 (``mmen``):
     step 3's head is new and must learn anew to read the experts' features and g_L; and step 3 with the
-    experts' BatchNorm statistics kept from their stages (``s3_bn``): MMEN trains each expert on the
+    camera experts' BatchNorm statistics kept from s21_case2 (``s3_bn``): MMEN trains each expert on the
     sub-batch routed to it.
 """
 
@@ -121,7 +121,7 @@ def _crop_on_disabled(cell: _Cells) -> str:
 
 
 def _step3_rate(cell: _Cells) -> str:
-    """(f) Step 3 at 1e-3, and with the experts' BatchNorm statistics kept, against the paper's step 3, per
+    """(f) Step 3 at 1e-3, and with the camera experts' BatchNorm statistics kept, against the paper's step 3, per
     case, next to the LiDAR route's starting point (s13)."""
     variants = ("mmen", "s3_lr", "s3_bn")
     t = [(f"({c})", *(cell(n, f"test_mse_case{c}", "f", c) for n in variants)) for c in FAILURE_CASES]
@@ -132,7 +132,7 @@ def _step3_rate(cell: _Cells) -> str:
             "head learns at? MMEN as the paper trains it (1e-4) against the same stage at the rate of steps 1 "
             "and 2 (1e-3, `s3_lr`). Step 3 also trains each expert on the sub-batch the main gate routes to it "
             "(a handful of samples for a camera), and BatchNorm re-estimates its statistics from those: `s3_bn` "
-            "keeps the experts' BatchNorm statistics from s13 and s21_case2 (eval mode; every weight still "
+            "keeps the camera experts' BatchNorm statistics from s21_case2 (eval mode; every weight still "
             f"trains). s13 alone, clean: {cell('lidar_gating', 'test_mse_case0', 'f', 0)}.\n\n"
             + markdown_table(("case", "MMEN, step 3 at 1e-4 (the paper)", "step 3 at 1e-3",
-                              "step 3, experts' BatchNorm kept"), t, "lrrr"))
+                              "step 3, camera experts' BatchNorm kept"), t, "lrrr"))

@@ -11,7 +11,7 @@ the one evaluation loop, and records an MLflow run of kind ``diagnosis``:
   per failure case; the gate's regret against the best fixed route and against the best
   route per frame; in cases 3-5, how much of the LiDAR crop falls on the disabled columns.
 
-The fixed windows (diagnosis a, b), step 3 at 1e-3 and step 3 with the experts' BatchNorm statistics kept
+The fixed windows (diagnosis a, b), step 3 at 1e-3 and step 3 with the camera experts' BatchNorm statistics kept
 (diagnosis f, ``s3_lr``, ``s3_bn``) are trained stages.
 """
 
