@@ -48,7 +48,8 @@ export MMX_THREADS
 
 .DEFAULT_GOAL := help
 .PHONY: help setup test test-fast check lint flops bench data matrix table1 table2 table3 figures smoke ui matrix-rules \
-	ablations table-ablations table-precision walltime fitness diagnose claims drive robustness register report results
+	ablations table-ablations table-precision walltime fitness diagnose claims drive robustness register report results \
+	status
 .DELETE_ON_ERROR:
 # Finished stages and the dataset are never remade as intermediates.
 .SECONDARY:
@@ -143,10 +144,15 @@ smoke: $(STAMP) ## the whole matrix, the ablations and every table and figure on
 	$(MAKE) PROFILE=tiny SEEDS=0 $(WARM) report
 
 # make status: what `make STATUS_OF` (default results) has finished and has left, from make's own dry run.
+# A dry run still runs the recipe lines that call $(MAKE), so the targets whose recipes do more than call
+# make (smoke starts a server; status would call itself) are refused.
 STATUS_OF ?= results
 JOBS ?= 2
 status: $(STAMP) ## what make STATUS_OF (default results) has finished and has left, and about how long the rest takes (PROFILE, SEEDS, JOBS)
-	@plan=$$(mktemp) && trap 'rm -f "$$plan"' EXIT && \
+	@case " $(STATUS_OF) " in *" smoke "*|*" status "*|*" check "*|*" test "*) \
+		echo "make status: STATUS_OF=$(STATUS_OF): expected targets that train or report (results, matrix, table2 ...)" >&2; \
+		exit 2;; esac
+	@plan=$$(mktemp) && trap 'rm -f "$$plan"' EXIT && trap 'rm -f "$$plan"; exit 130' INT TERM HUP && \
 	$(MAKE) --no-print-directory -n $(STATUS_OF) LAUNCH= TABLE_LAUNCH= > "$$plan" && \
 	$(PY) -m mmx_bench status --plan "$$plan" --profile $(PROFILE) --seeds "$(SEEDS)" --jobs $(JOBS) $(DATA_FLAG)
 

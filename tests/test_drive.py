@@ -243,6 +243,10 @@ def test_mmen_is_most_autonomous_only_against_every_rival() -> None:
     assert q.verdict == "not resolved" and "netgated (the closest rival)" in q.detail
     q = report.most_autonomous(index({"mmen": mmen, "baseline": [0.95, 0.96, 0.97]}), ["mmen", "baseline"])
     assert q.verdict == "contradicted"
+    # the rival shown is the one that contradicts, not a noisy one whose interval reaches lower
+    q = report.most_autonomous(index({"mmen": mmen, "baseline": [0.95, 0.96, 0.97], "netgated": noisy}),
+                               ["mmen", "baseline", "netgated"])
+    assert q.verdict == "contradicted" and "baseline (higher than MMEN)" in q.detail and q.high < 0
 
 
 class _Path:

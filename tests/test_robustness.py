@@ -235,7 +235,9 @@ def test_ra_and_rra_follow_multicorrupt_with_one_over_mse_as_the_score() -> None
     from mmx_bench.robust.corruptions import digest
 
     keep = is_current("tiny", ("robustness",))
-    tagged = lambda d: SimpleNamespace(data=SimpleNamespace(tags={"mmx.kind": "robustness", "mmx.robustness": d}))  # noqa: E731
+    def tagged(d: str) -> SimpleNamespace:
+        return SimpleNamespace(data=SimpleNamespace(tags={"mmx.kind": "robustness", "mmx.robustness": d}))
+
     assert keep(tagged(digest())) and not keep(tagged("older"))
 
 

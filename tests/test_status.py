@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -51,16 +52,28 @@ def test_stage_states_and_the_time_left(tmp_path: Path, monkeypatch: pytest.Monk
     work = stage_paths("cpu", 0).workdir("s11")
     work.mkdir(parents=True)
     assert status.stage_state("cpu", 0, "s11") == "stopped"  # a work folder, no trainer: make resumes it
-    lock = hold_stage_lock(work, "s11", 0)
-    assert status.stage_state("cpu", 0, "s11") == f"running (PID {os.getpid()})"
-    lock.close()
+    # a trainer's lock holds its PID; the status reads it and never takes the lock (a trainer starting just
+    # then would refuse), so the stand-in trainer is a live process with mmx_bench on its command line
+    trainer = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)", "mmx_bench"])
+    try:
+        (work / ".lock").write_text(str(trainer.pid))
+        assert status.stage_state("cpu", 0, "s11") == f"running (PID {trainer.pid})"
+    finally:
+        trainer.kill()
+        trainer.wait()
+    assert status.stage_state("cpu", 0, "s11") == "stopped"  # its trainer is gone
+    (work / ".lock").write_text(str(os.getpid()))  # a live PID that is not a trainer (pytest)
     assert status.stage_state("cpu", 0, "s11") == "stopped"
+    lock = hold_stage_lock(work, "s11", 0)  # the lock as a trainer takes it: the status leaves it alone
+    lock.close()
 
     done = stage_paths("cpu", 1).evaluation("drive", "baseline")  # a finished drive of one network and seed
     done.parent.mkdir(parents=True)
     done.write_text("{}")
     plan = status.read_plan(DRY_RUN.splitlines())
     text = status.status(plan, "cpu", [0, 1], jobs=2)
+    with pytest.raises(ValueError, match="jobs 0: expected 1 or more"):
+        status.status(plan, "cpu", [0, 1], jobs=0)
     left = 100.0 * (2 * matrix.stage_cost("s11") + matrix.stage_cost("s11_noreg"))
     from mmx_bench.io import fmt_s
 
@@ -85,3 +98,15 @@ def test_make_status_reads_makes_own_plan(tmp_path: Path) -> None:
 
     assert f"drive-net {2 * len(drive_networks())} left (0 done)" in out.stdout
     assert out.stdout.splitlines()[-1].endswith(", register, report")
+
+
+def test_a_file_make_will_redo_counts_as_left_and_check_seeds_count_too(tmp_path, monkeypatch) -> None:
+    monkeypatch.setenv("MMX_RUNS_DIR", str(tmp_path))
+    _finish("cpu", 0, "s11", 100.0)
+    _finish("cpu", 2, "lidar_only", 100.0)  # a check seed beyond SEEDS
+    plan = status.read_plan(DRY_RUN.splitlines())  # plans s11 of seed 0 again (a newer prerequisite)
+    text = status.status(plan, "cpu", [0, 1])
+    assert text.startswith("[status] cpu, seeds 0 1: 0 stages finished, 3 left, their time is estimated")
+    assert "| matrix | 0 | 2 | ? |" in text
+    text = status.status(status.read_plan(DRY_RUN.replace("--seed 1 ", "--seed 2 ").splitlines()), "cpu", [0])
+    assert text.startswith("[status] cpu, seeds 0 2: 1 stages finished, 3 left, about ")

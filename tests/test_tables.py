@@ -136,3 +136,23 @@ def test_precision_check_judges_the_difference_against_fp32s_seed_spread(tmp_pat
     assert "**outside seed noise**" in verdict([0.08, 0.09, 0.10], [0.05, 0.06, 0.07])
     # seeds whose runs lack the metric do not count: one seed left, nothing to judge (not "outside")
     assert "not resolved" in verdict([0.05, None, None], [0.05, 0.06, 0.07])
+
+
+def test_load_runs_filters_before_it_picks_the_newest_run(monkeypatch) -> None:
+    # a newer run of other drive settings must not hide the older run of the present ones
+    from types import SimpleNamespace
+
+    from mmx_bench import tracking
+    from mmx_bench.report.tables import load_runs
+
+    def run(digest: str) -> SimpleNamespace:
+        return SimpleNamespace(data=SimpleNamespace(tags={"mmx.kind": "drive", "mmx.network": "mmen", "mmx.seed": "0",
+                                                          "mmx.schedule": "mixed", "mmx.drive": digest}))
+
+    newest_first = [run("stale"), run("current")]
+    monkeypatch.setattr(tracking, "client", lambda uri=None: None)
+    monkeypatch.setattr(tracking, "find_runs", lambda c, experiment, flt: newest_first)
+    idx = load_runs("tiny", "tiny", "f" * 64, kinds=("drive",),
+                    keep=lambda r: r.data.tags["mmx.drive"] == "current")
+    assert idx.runs[("mmen@mixed", 0)].data.tags["mmx.drive"] == "current"
+    assert load_runs("tiny", "tiny", "f" * 64, kinds=("drive",)).runs[("mmen@mixed", 0)] is newest_first[0]

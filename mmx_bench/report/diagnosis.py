@@ -47,7 +47,7 @@ def diagnosis_table(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str
     md = ["# Diagnosis (`make diagnose`)\n\n", provenance(idx, profile_tag, fingerprint), _banner(missing),
           "\nTest MSE, mean ± std over seeds (95% intervals in diagnosis.csv).\n",
           _fixed_windows(cell), _choosing_the_window(cell), _distillation(cell), _forced_routes(cell),
-          _crop_on_disabled(cell), _step3_rate(cell)]
+          _crop_on_disabled(cell), _step3_training(cell)]
     paths = [out / "diagnosis.csv", out / "diagnosis.md"]
     write_all({paths[0]: csv_text(["part", "network", "case", "metric", "mean", "std", "ci95_low", "ci95_high",
                                    "n_seeds"], cell.rows),
@@ -120,7 +120,7 @@ def _crop_on_disabled(cell: _Cells) -> str:
                               "disabled columns", "LiDAR MSE on those frames", "LiDAR MSE, all frames"), t, "lrrrrr"))
 
 
-def _step3_rate(cell: _Cells) -> str:
+def _step3_training(cell: _Cells) -> str:
     """(f) Step 3 at 1e-3, and with the camera experts' BatchNorm statistics kept, against the paper's step 3, per
     case, next to the LiDAR route's starting point (s13)."""
     variants = ("mmen", "s3_lr", "s3_bn")

@@ -75,8 +75,8 @@ class Question:
 
 def most_autonomous(idx: RunIndex, networks: list[str]) -> Question:
     """MMEN's mixed-episode autonomy against every other network's, paired by seed: holds if MMEN is
-    higher than each, contradicted if any is higher than MMEN. Its numbers are those of the closest rival
-    (the paired difference whose interval reaches lowest)."""
+    higher than each, contradicted if any is higher than MMEN. Its numbers are those of the rival that
+    contradicts it, if one does, else of the closest (the paired difference whose interval reaches lowest)."""
     qid, text = "mmen_most_autonomous_mixed", "MMEN drives with the highest autonomy in mixed episodes"
     means = {n: float(np.mean(list(v.values()))) for n in networks if (v := per_seed(idx, n, "mixed"))}
     if "mmen" not in means or len(means) < 2:
@@ -84,12 +84,17 @@ def most_autonomous(idx: RunIndex, networks: list[str]) -> Question:
                         "no drive runs of MMEN and another network (make drive)")
     mmen = per_seed(idx, "mmen", "mixed")
     pairs = {n: verdicts.paired(mmen, per_seed(idx, n, "mixed")) for n in means if n != "mmen"}
-    rival = min(pairs, key=lambda n: pairs[n].diff.mean if math.isnan(pairs[n].diff.lo) else pairs[n].diff.lo)
+    said = {n: verdicts.directional(q, +1) for n, q in pairs.items()}
+    # the rival shown: one that contradicts the claim if any does, else the one whose interval reaches lowest
+    rank = {n: (said[n] != verdicts.CONTRADICTED, q.diff.lo if not math.isnan(q.diff.lo) else math.inf)
+            for n, q in pairs.items()}
+    rival = min(pairs, key=rank.get)
     p = pairs[rival]
     order = ", ".join(f"{n} {means[n]:.3f}" for n in sorted(means, key=means.get, reverse=True))
-    return Question(qid, text, p.diff.mean, p.diff.lo, p.diff.hi,
-                    verdicts.all_of([verdicts.directional(q, +1) for q in pairs.values()]),
-                    f"highest: {max(means, key=means.get)}; MMEN - {rival} (the closest rival) = {p.diff.mean:+.3f} "
+    return Question(qid, text, p.diff.mean, p.diff.lo, p.diff.hi, verdicts.all_of(list(said.values())),
+                    f"highest: {max(means, key=means.get)}; MMEN - {rival} "
+                    f"({'higher than MMEN' if said[rival] == verdicts.CONTRADICTED else 'the closest rival'}) = "
+                    f"{p.diff.mean:+.3f} "
                     f"paired over {p.seeds} seed(s); autonomy of all: {order}")
 
 

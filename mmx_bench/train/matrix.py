@@ -19,7 +19,7 @@ from mmx_bench.train.checkpoints import StagePaths
 MATRIX_MK = EXPERIMENTS / "matrix.mk"
 
 # Rough training cost per stage, in units of one camera expert's forward+backward per
-# sample; only used to spread the measured seconds over the remaining stages (the ETA).
+# sample; only used to spread the measured seconds over the remaining stages (the time left).
 _COST = {"s11": 1.3, "lidar_gate": 0.4, "lidar_gating": 0.3, "s21": 3.5, "main_gate": 2.5, "mmen": 0.9,
          "mmen_top2": 1.6, "lidar_only": 0.5, "single_camera": 1.0, "three_cameras": 3.0, "baseline": 3.5,
          "netgated": 3.5, "sensor_dropout": 3.5}

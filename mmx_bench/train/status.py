@@ -3,18 +3,20 @@ about how long the rest takes.
 
 The plan is make's own: ``make -n TARGET`` prints every command make would run, and this module reads the
 stage, drive and robustness commands out of it, so the status cannot disagree with the Makefile. A stage is
-finished when its file ``runs/<tag>/seed<S>/<stage>.pt`` exists; one whose work folder exists without it is
-in flight: *running* while a trainer holds the folder's lock, else *stopped* (make resumes it from its last
-epoch). The time left spreads the finished stages' recorded wall times, per unit of ``matrix.stage_cost``,
-over the stages left: stage time, which ``make -jN`` divides by about N.
+finished when its file ``runs/<tag>/seed<S>/<stage>.pt`` exists and make does not plan it again; one whose
+work folder exists without it is in flight: *running* while the trainer whose PID its lock file holds is
+alive, else *stopped* (make resumes it from its last epoch). The time left spreads the finished stages'
+recorded wall times, per unit of ``matrix.stage_cost``, over the stages left: stage time, which ``make -jN``
+divides by about N.
 """
 
 from __future__ import annotations
 
-import fcntl
+import os
 import re
 from collections.abc import Iterable
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from mmx_bench.config import STAGE_DIRS, list_stages
 from mmx_bench.io import fmt_s
@@ -58,57 +60,73 @@ def stage_state(tag: str, seed: int, stage: str) -> str:
     work = paths.workdir(stage)
     if not work.is_dir():
         return "not started"
-    lock = work / ".lock"
-    if lock.is_file():
-        with open(lock) as f:
-            try:
-                fcntl.flock(f, fcntl.LOCK_SH | fcntl.LOCK_NB)  # free: nobody trains it now
-            except BlockingIOError:
-                return f"running (PID {f.read().strip() or '?'})"
-    return "stopped"
+    pid = _trainer(work / ".lock")
+    return f"running (PID {pid})" if pid else "stopped"
+
+
+def _trainer(lock: Path) -> int | None:
+    """The live process whose PID the stage's lock file holds, if any. Read, never locked: taking even a
+    shared lock for a moment could make a trainer that starts just then refuse (its lock is non-blocking)."""
+    try:
+        pid = int(lock.read_text().strip())
+        os.kill(pid, 0)
+    except (OSError, ValueError):
+        return None  # no lock file, an empty one, or its trainer has exited
+    cmdline = Path(f"/proc/{pid}/cmdline")
+    if cmdline.is_file() and b"mmx_bench" not in cmdline.read_bytes():
+        return None  # the PID went to another program since
+    return pid
 
 
 def status(plan: Plan, tag: str, seeds: list[int], jobs: int = 2) -> str:
     """The status text of profile tag ``tag``: per folder of stages, how many of ``seeds`` are finished and
     left with their time; what is in flight; then the evaluations and reports still to run."""
-    paths_for_seed = {seed: stage_paths(tag, seed) for seed in seeds}
+    if jobs < 1:
+        raise ValueError(f"jobs {jobs}: expected 1 or more (the make -j the time is divided by)")
+    seeds = sorted(set(seeds) | {seed for _, seed in plan.stages})  # CHECK_SEEDS may reach beyond SEEDS
     groups = {g: list_stages(g) for g in STAGE_DIRS}
-    group_of = {s: g for g, stages in groups.items() for s in stages}
-    costs = {s: stage_cost(s) for s in group_of}
-    cost = lambda s: costs.get(s, 1.0)  # noqa: E731 (a stage this checkout does not know: 1 unit)
-    done_s = done_cost = 0.0
-    rows = []  # (folder, finished count, the (stage, seed) left)
-    for g in STAGE_DIRS:
-        finished = [(s, p.final(s)) for p in paths_for_seed.values() for s in groups[g] if p.final(s).is_file()]
-        done_s += sum(finished_seconds(f) for _, f in finished)
-        done_cost += sum(cost(s) for s, _ in finished)
-        rows.append((g, len(finished), [(s, seed) for s, seed in plan.stages if group_of.get(s) == g]))
-    rate = done_s / done_cost if done_cost > 0 else None  # seconds per cost unit
+    costs = {s: stage_cost(s) for stages in groups.values() for s in stages}
 
-    def time(left: list[tuple[str, int]], parallel: int = 1) -> str:
-        return fmt_s(rate * sum(cost(s) for s, _ in left) / parallel) if rate is not None else "?"
+    def cost(stage: str) -> float:
+        return costs.get(stage, 1.0)  # a stage this checkout does not know: one unit
 
-    head = (f"[status] {tag}, seeds {' '.join(map(str, seeds))}: {sum(r[1] for r in rows)} stages finished, "
+    planned = set(plan.stages)  # a file make will redo (a newer prerequisite) counts as left, not finished
+    finished = {g: [(s, seed) for seed in seeds for s in stages
+                    if (s, seed) not in planned and stage_paths(tag, seed).final(s).is_file()]
+                for g, stages in groups.items()}
+    left = {g: [x for x in plan.stages if x[0] in stages] for g, stages in groups.items()}
+    if other := [x for x in plan.stages if x[0] not in costs]:
+        finished["other"], left["other"] = [], other
+    done = [x for f in finished.values() for x in f]
+    done_cost = sum(cost(s) for s, _ in done)
+    rate = (sum(finished_seconds(stage_paths(tag, seed).final(s)) for s, seed in done) / done_cost
+            if done_cost > 0 else None)  # seconds per cost unit
+
+    def time(stages: list[tuple[str, int]], parallel: int = 1) -> str:
+        return fmt_s(rate * sum(cost(s) for s, _ in stages) / parallel) if rate is not None else "?"
+
+    head = (f"[status] {tag}, seeds {' '.join(map(str, seeds))}: {len(done)} stages finished, "
             f"{len(plan.stages)} left, ")
     head += (f"about {time(plan.stages)} of stage time (about {time(plan.stages, jobs)} with make -j{jobs})"
              if rate is not None else "their time is estimated once a stage has finished")
-    lines = [head, "",
-             "| stages | finished | left | stage time left |", "| --- | ---: | ---: | ---: |"]
-    other = [(s, seed) for s, seed in plan.stages if s not in group_of]
-    rows += [("other", 0, other)] if other else []
-    lines += [f"| {g} | {n} | {len(left)} | {time(left)} |" for g, n, left in rows]
+    lines = [head, "", "| stages | finished | left | stage time left |", "| --- | ---: | ---: | ---: |"]
+    lines += [f"| {g} | {len(finished[g])} | {len(left[g])} | {time(left[g])} |" for g in finished]
     flight = [f"{s} seed {seed}: {st}" for s, seed in plan.stages
               if (st := stage_state(tag, seed, s)) == "stopped" or st.startswith("running")]
     lines += ["", "In flight: " + ("; ".join(flight) if flight else "none")]
-    then = [f"{k} {len(v)} left ({_done(k, tag, seeds)} done)" for k, v in sorted(plan.evaluations.items())]
+    then = [f"{k} {len(v)} left ({_done(k, tag, seeds, v)} done)" for k, v in sorted(plan.evaluations.items())]
     then += [", ".join(plan.commands)] if plan.commands else []
     lines.append("Then: " + ("; ".join(then) if then else "nothing"))
     return "\n".join(lines) + "\n"
 
 
-def _done(command: str, tag: str, seeds: list[int]) -> int:
-    """How many (network, seed) of ``seeds`` the evaluation ``command`` (drive-net, robustness-net) has finished."""
+def _done(command: str, tag: str, seeds: list[int], planned: set[tuple[str, int]]) -> int:
+    """How many (network, seed) of ``seeds`` the evaluation ``command`` (drive-net, robustness-net) has finished
+    and make does not plan again."""
     from mmx_bench.drive.run import drive_networks
+    from mmx_bench.robust.run import robustness_networks
 
     kind = command.removesuffix("-net")
-    return sum(stage_paths(tag, s).evaluation(kind, n).is_file() for s in seeds for n in drive_networks())
+    networks = drive_networks() if kind == "drive" else robustness_networks()
+    return sum(stage_paths(tag, s).evaluation(kind, n).is_file() and (n, s) not in planned
+               for s in seeds for n in networks)
