@@ -54,13 +54,18 @@ def test_stage_states_and_the_time_left(tmp_path: Path, monkeypatch: pytest.Monk
     assert status.stage_state("cpu", 0, "s11") == "stopped"  # a work folder, no trainer: make resumes it
     # a trainer's lock holds its PID; the status reads it and never takes the lock (a trainer starting just
     # then would refuse), so the stand-in trainer is a live process with mmx_bench on its command line
-    trainer = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)", "mmx_bench"])
+    trainer = subprocess.Popen([sys.executable, "-c", "import time; print(flush=True); time.sleep(60)", "mmx_bench"],
+                               stdout=subprocess.PIPE)
     try:
+        # Popen can return while the kernel is still inside exec, when /proc/PID/cmdline reads empty (CI saw it):
+        # wait for the stand-in to be up, as a real trainer is long before it writes its lock
+        trainer.stdout.readline()
         (work / ".lock").write_text(str(trainer.pid))
         assert status.stage_state("cpu", 0, "s11") == f"running (PID {trainer.pid})"
     finally:
         trainer.kill()
         trainer.wait()
+        trainer.stdout.close()
     assert status.stage_state("cpu", 0, "s11") == "stopped"  # its trainer is gone
     (work / ".lock").write_text(str(os.getpid()))  # a live PID that is not a trainer (pytest)
     assert status.stage_state("cpu", 0, "s11") == "stopped"
