@@ -158,6 +158,21 @@ def test_only_a_simulated_dataset_can_be_driven(tmp_path) -> None:
         simulated_config(Dataset(tmp_path, {"source": {"generator": "mmx_bench.sim", "sim_version": 1}}))
 
 
+def test_an_imported_recording_is_refused_before_any_checkpoint_is_looked_for(tmp_path, monkeypatch) -> None:
+    from mmx_bench.drive.run import drive_network
+    from mmx_bench.train import checkpoints
+
+    imported = Dataset(tmp_path, {"source": {"generator": "mmx_bench.data.importers.rosbag"}})
+    monkeypatch.setattr(checkpoints, "open_dataset", lambda path: imported)
+
+    def no_checkpoint(*args: object) -> None:
+        raise AssertionError("the checkpoint was looked for before the dataset was refused")
+
+    monkeypatch.setattr(checkpoints, "load_stage_net", no_checkpoint)
+    with pytest.raises(DatasetError, match="no world to drive in"):
+        drive_network("baseline", "tiny", 0, tmp_path)
+
+
 def test_every_table3_network_drives() -> None:
     assert drive_networks() == ["lidar_only", "single_camera", "three_cameras", "baseline", "netgated",
                                 "sensor_dropout", "lidar_gating", "mmen", "mmen_top2"]

@@ -91,7 +91,7 @@ def drive_network(network: str, profile: str, seed: int, data: Path | None = Non
 
     if network not in drive_networks():
         raise ValueError(f"network {network!r} does not drive: expected one of {drive_networks()}")
-    trained = checkpoints.load_trained(network, profile, seed, data)
+    trained = checkpoints.load_trained(network, profile, seed, data, check_data=simulated_config)
     ds, prof, net = trained.dataset, trained.profile, trained.net
     cfg = prof.drive
     sim = simulated_config(ds)

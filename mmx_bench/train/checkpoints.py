@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -123,11 +124,15 @@ class Trained:
         return out
 
 
-def load_trained(network: str, profile: str, seed: int, data: Path | None) -> Trained:
+def load_trained(network: str, profile: str, seed: int, data: Path | None,
+                 check_data: Callable[[Dataset], object] | None = None) -> Trained:
     """The final network of ``network``'s stage for ``seed``; the tracking store is checked first, and a
-    missing or stale checkpoint refused, before any long work."""
+    missing or stale checkpoint refused, before any long work. ``check_data`` refuses a dataset the
+    evaluation cannot use (it raises) before the checkpoint is looked for, so that refusal names the real cause."""
     prof = load_profile(profile)
     ds = open_dataset(data or default_data_dir(profile))
+    if check_data is not None:
+        check_data(ds)
     tracking.check_tracking_uri()
     tag = profile_tag(profile, data)
     paths = stage_paths(tag, seed)
