@@ -81,6 +81,16 @@ def test_table2_with_three_seeds_reports_mean_std_interval_and_paired_difference
     assert "| Ours - BL | 1 | -0.0100 | [-0.0100, -0.0100] | 3 |" in md
 
 
+def test_the_provenance_line_names_a_network_with_fewer_seeds(tmp_path) -> None:
+    from mmx_bench.report import tables
+
+    idx = three_seed_index()
+    assert "; seeds 0, 1, 2; regenerate" in tables.provenance(idx, "cpu", "fp")  # every network has all three
+    del idx.runs[("mmen", 1)]  # a stage of seed 1 that has not finished: its mean is over two seeds
+    tables.table2(idx, tmp_path, "cpu", "fp")
+    assert "seeds 0, 1, 2 (fewer for: mmen 0, 2); regenerate" in (tmp_path / "table2.md").read_text()
+
+
 def test_table1_and_table3_missing_cells_name_what_is_missing(tmp_path) -> None:
     from mmx_bench.report import tables
 

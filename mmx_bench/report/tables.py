@@ -125,7 +125,18 @@ def provenance(idx: RunIndex, profile_tag: str, fingerprint: str) -> str:
     """The line under each table's title: which profile, dataset and commits its runs came from."""
     commits = sorted({r.data.tags.get("mlflow.source.git.commit", "?")[:12] for r in idx.runs.values()})
     return (f"Profile `{profile_tag}`, dataset `{fingerprint}`, from MLflow runs of commit(s) {', '.join(commits)}; "
-            "regenerate with the make target named in the title.\n")
+            f"{_seeds_line(idx)}; regenerate with the make target named in the title.\n")
+
+
+def _seeds_line(idx: RunIndex) -> str:
+    """The seeds the runs cover, naming each network that has fewer, so a mean over fewer seeds is never
+    read as one over all of them."""
+    by_net: dict[str, set[int]] = {}
+    for net, seed in idx.runs:
+        by_net.setdefault(net, set()).add(seed)
+    every = sorted(set().union(*by_net.values())) if by_net else []
+    fewer = [f"{net} {', '.join(map(str, sorted(s)))}" for net, s in sorted(by_net.items()) if len(s) < len(every)]
+    return f"seeds {', '.join(map(str, every)) or 'none'}" + (f" (fewer for: {'; '.join(fewer)})" if fewer else "")
 
 
 # --- Table I -----------------------------------------------------------------------------
