@@ -35,8 +35,10 @@ class RunIndex:
 
     runs: dict[tuple[str, int], object] = field(default_factory=dict)
     profile: str = ""  # whose MLflow experiment the runs came from (set by load_runs)
+    read: set[str] = field(default_factory=set)  # the networks a table asked for: its provenance names their seeds
 
     def seeds(self, network: str) -> list[int]:
+        self.read.add(network)
         return sorted(s for n, s in self.runs if n == network)
 
     def values(self, network: str, metric: str) -> list[float]:
@@ -133,7 +135,8 @@ def _seeds_line(idx: RunIndex) -> str:
     read as one over all of them."""
     by_net: dict[str, set[int]] = {}
     for net, seed in idx.runs:
-        by_net.setdefault(net, set()).add(seed)
+        if net in idx.read or not idx.read:  # a table that read the runs directly: all of them
+            by_net.setdefault(net, set()).add(seed)
     every = sorted(set().union(*by_net.values())) if by_net else []
     fewer = [f"{net} {', '.join(map(str, sorted(s)))}" for net, s in sorted(by_net.items()) if len(s) < len(every)]
     return f"seeds {', '.join(map(str, every)) or 'none'}" + (f" (fewer for: {'; '.join(fewer)})" if fewer else "")
