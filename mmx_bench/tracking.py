@@ -79,11 +79,13 @@ def _check_sqlite(uri: str) -> None:
 
 
 @cache
-def git_commit() -> str:
+def git_commit(root: Path = REPO_ROOT) -> str:
+    """HEAD's commit, marked ``-dirty`` when a tracked file other than a result differs from it: the
+    reports rewrite the committed ``results/`` as they run, and that is no change of the code."""
     try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO_ROOT, capture_output=True, text=True, check=True)
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=REPO_ROOT,
-                               capture_output=True, text=True, check=True).stdout.strip()
+        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", ".", ":(exclude)results"],
+                               cwd=root, capture_output=True, text=True, check=True).stdout.strip()
         return out.stdout.strip() + ("-dirty" if dirty else "")
     except (OSError, subprocess.CalledProcessError):
         return "unknown"

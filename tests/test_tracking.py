@@ -28,3 +28,24 @@ def test_a_stage_run_is_described_by_its_stage_files_comment() -> None:
     assert stage_description("s21_case3").endswith("(this run: case 3)")
     assert stage_description("s3_top2").startswith("Beyond the paper: MMEN with its main gate's two largest")
     assert stage_description("no_such_stage") == ""
+
+
+def test_a_rewritten_result_does_not_mark_the_commit_dirty_but_a_code_change_does(tmp_path) -> None:
+    import subprocess
+
+    def git(*args: str) -> None:
+        subprocess.run(["git", "-c", "user.name=t", "-c", "user.email=t@t", *args], cwd=tmp_path, check=True,
+                       capture_output=True)
+
+    (tmp_path / "results").mkdir()
+    (tmp_path / "results" / "table2.md").write_text("old\n")
+    (tmp_path / "code.py").write_text("x = 1\n")
+    git("init", "-q")
+    git("add", ".")
+    git("commit", "-q", "-m", "c")
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=tmp_path, capture_output=True, text=True).stdout.strip()
+    (tmp_path / "results" / "table2.md").write_text("new\n")  # a report rewrote a committed table
+    assert tracking.git_commit(tmp_path) == head
+    (tmp_path / "code.py").write_text("x = 2\n")
+    tracking.git_commit.cache_clear()  # asked once per process: a command's runs all name one commit
+    assert tracking.git_commit(tmp_path) == head + "-dirty"
