@@ -169,3 +169,22 @@ def test_an_unwritable_results_folder_is_refused_in_one_line(tmp_path) -> None:
         check_writable(tmp_path / "file" / "tiny")  # under a file: no folder can be made
     check_writable(tmp_path / "ok" / "tiny")
     assert (tmp_path / "ok" / "tiny").is_dir() and not list((tmp_path / "ok" / "tiny").iterdir())
+
+
+def test_a_resumed_stage_counts_the_time_of_its_earlier_attempt(tmp_path, monkeypatch) -> None:
+    import time
+
+    from mmx_bench.train.progress import StageClock
+
+    now = [1000.0]
+    monkeypatch.setattr(time, "time", lambda: now[0])
+    first = StageClock(tmp_path, resumes=False)
+    now[0] += 300.0  # three epochs, each saved with its checkpoint; then the process is killed
+    first.save()
+    now[0] += 50.0  # lost: the epoch it was in is trained again from the checkpoint
+    second = StageClock(tmp_path, resumes=True)
+    now[0] += 120.0
+    assert second.elapsed() == pytest.approx(420.0)  # 300 s up to the checkpoint + this attempt's 120 s
+    assert StageClock(tmp_path, resumes=False).elapsed() == 0.0  # a fresh start does not inherit the old time
+    (tmp_path / "elapsed_s").unlink()
+    assert StageClock(tmp_path, resumes=True).prior == 0.0  # killed before its first epoch ended

@@ -41,6 +41,7 @@ from mmx_bench.train.checkpoints import (
 from mmx_bench.train.evaluation import evaluate_stage, flop_metrics
 from mmx_bench.train.modules import StageModule
 from mmx_bench.train.preflight import StageRequest, open_request
+from mmx_bench.train.progress import StageClock
 from mmx_bench.train.runtime import Runtime, quiet_lightning, trainer_kwargs
 
 
@@ -87,14 +88,14 @@ def run_stage(stage: str, profile_name: str, seed: int, data_dir: Path | None = 
             print(f"[{stage} seed {seed}] restored {final} from its FINISHED MLflow run (not trained again)")
             return final
 
-    t0 = time.time()
+    clock = StageClock(work, resumes=(work / "checkpoints" / "last.ckpt").is_file())  # _fit resumes from it
     setup = _setup(stage, cfg, profile, seed, data_path, paths, fp)
     run_id = _open_run(c, work, stage, cfg, tag, seed, ds, profile_name, setup.params) if rank0 else None
     try:
-        net, best_score = _fit(setup, work, stage, seed, profile, uri, run_id, rank0)
+        net, best_score = _fit(setup, work, stage, seed, profile, uri, run_id, rank0, clock)
         if net is None:  # a DDP rank other than 0: its part is done
             return final
-        metrics = _record(c, run_id, setup, net, best_score, work, stage, seed, tag, fp, final, t0)
+        metrics = _record(c, run_id, setup, net, best_score, work, stage, seed, tag, fp, final, clock)
     except BaseException:
         if rank0:
             c.set_terminated(run_id, "FAILED")
@@ -171,7 +172,7 @@ def _open_run(c, work: Path, stage: str, cfg: StageConfig, tag: str, seed: int, 
 
 
 def _fit(setup: _Setup, work: Path, stage: str, seed: int, profile: Profile, uri: str, run_id: str | None,
-         rank0: bool) -> tuple[nn.Module | None, float]:
+         rank0: bool, clock: StageClock) -> tuple[nn.Module | None, float]:
     """Train (resuming from the last Lightning checkpoint if one is there); rank 0 gets the best-on-val
     network back, in fp32 and the default memory layout, with its val score."""
     import lightning as L
@@ -183,7 +184,7 @@ def _fit(setup: _Setup, work: Path, stage: str, seed: int, profile: Profile, uri
                          log_model=False) if rank0 else False
     ckpt_cb = ModelCheckpoint(dirpath=work / "checkpoints", filename="best", monitor="val_loss", mode="min",
                               save_last=True)
-    callbacks = [ckpt_cb, EpochPrinter(stage, seed)]
+    callbacks = [ckpt_cb, EpochPrinter(stage, seed, clock)]
     if os.environ.get("MMX_FAULT"):
         callbacks.append(FaultInjection(os.environ["MMX_FAULT"]))
     trainer = L.Trainer(max_epochs=setup.epochs, logger=logger, callbacks=callbacks,
@@ -201,7 +202,7 @@ def _fit(setup: _Setup, work: Path, stage: str, seed: int, profile: Profile, uri
 
 
 def _record(c, run_id: str, setup: _Setup, net: nn.Module, best_score: float, work: Path, stage: str, seed: int,
-            tag: str, fp: str, final: Path, t0: float) -> dict[str, float]:
+            tag: str, fp: str, final: Path, clock: StageClock) -> dict[str, float]:
     """Evaluate on test, log metrics and artifacts, mark the run FINISHED, and only then make the file."""
     from mlflow.entities import Metric
 
@@ -209,7 +210,7 @@ def _record(c, run_id: str, setup: _Setup, net: nn.Module, best_score: float, wo
     metrics, artifacts = evaluate_stage(stage, cfg, net, setup.dm, fp, work, setup.rt, setup.teachers)
     metrics |= flop_metrics(cfg, net, metrics)
     metrics["val_mse" if cfg.objective == "regress" else "val_loss"] = best_score
-    metrics["wall_time_s"] = time.time() - t0
+    metrics["wall_time_s"] = clock.elapsed()  # over every attempt, if the stage was killed and resumed
     now = int(time.time() * 1000)
     c.log_batch(run_id, metrics=[Metric(a, float(v), now, 0) for a, v in metrics.items()])
     meta = {"stage": stage, "network": cfg.network, "dataset": fp, "arch": arch_id(net), "seed": seed,
