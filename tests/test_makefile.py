@@ -20,12 +20,13 @@ def _make(tmp_path: Path, *args: str) -> subprocess.CompletedProcess:
 def test_make_results_runs_its_steps_in_order_and_every_report(tmp_path: Path) -> None:
     # MAKE=echo shows the steps the recipe runs, one sub-make each, without running them; register (it reopens
     # the training runs) and the report page come alone, so that make -j2 never runs a report beside them; the
-    # claims judge the ablations too, so they come after them (before, they trained the ablations a step early)
+    # claims judge the ablations too, so they come after them (before, they trained the ablations a step early);
+    # walltime lists every finished stage, so it waits for table-precision's baseline_fp32
     steps = [line.split()[1:] for line in _make(tmp_path, "-n", "results", "MAKE=echo make").stdout.splitlines()
              if line.startswith("make ")]
     assert steps == [["flops", "fitness"], ["matrix"],
                      ["table1", "table2", "table3", "figures", "diagnose", "drive", "robustness"],
-                     ["ablations"], ["table-ablations", "table-precision", "claims", "walltime"], ["register"],
+                     ["ablations"], ["table-ablations", "table-precision", "claims"], ["walltime"], ["register"],
                      ["report"]]
     assert {t for s in steps for t in s} >= set(REPORTS)  # every report of the suite is made
     dry = _make(tmp_path, "-n", "results")  # and each step's targets exist and plan their stages
@@ -38,3 +39,10 @@ def test_the_tables_that_show_mmen_top2_train_it_first(tmp_path: Path) -> None:
     for target in ("table2", "table3"):
         dry = _make(tmp_path, "-n", target)
         assert dry.returncode == 0 and "mmx_bench train s3_top2 " in dry.stdout, target
+
+
+def test_claims_drive_first(tmp_path: Path) -> None:
+    # two of the claims are judged from the drive runs: a rule without them could table the claims before
+    # the last network had driven (make -j2), or leave those two rows 'not resolved' on a fresh matrix
+    dry = _make(tmp_path, "-n", "claims")
+    assert dry.returncode == 0 and "mmx_bench drive-net mmen " in dry.stdout
