@@ -75,13 +75,32 @@ def log_model(run_id: str, weights: Path, example: dict[str, np.ndarray]) -> str
 
     mlflow.set_tracking_uri(tracking.tracking_uri())
     logging.getLogger("mlflow.pyfunc").setLevel(logging.ERROR)  # the CloudPickle and validation notices
-    with mlflow.start_run(run_id=run_id):
+    mlflow.start_run(run_id=run_id)
+    try:
         info = mlflow.pyfunc.log_model(name=MODEL_NAME, python_model=SteeringModel(),
                                        artifacts={"weights": str(weights)}, signature=signature(),
                                        input_example=example,
                                        pip_requirements=[f"torch=={torch.__version__.split('+')[0]}", "numpy"])
         mlflow.set_tag(MODEL_TAG, info.model_id)
+    finally:
+        # the training run had FINISHED; a model that failed to log (or Ctrl-C) does not make it FAILED
+        mlflow.end_run("FINISHED")
     return info.model_id
+
+
+def refinish_reopened(c, profile: str, tag: str) -> list[str]:
+    """Training runs that a killed ``register`` left open (RUNNING: no report reads them) are FINISHED
+    again when their stage's file names them: make writes that file only after the run FINISHED."""
+    from mmx_bench.train.checkpoints import stage_paths
+
+    fixed = []
+    for r in tracking.find_runs(c, tracking.experiment_name(profile), "tags.`mmx.kind` = 'train'", ("RUNNING",)):
+        final = stage_paths(tag, int(r.data.tags["mmx.seed"])).final(r.data.tags["mmx.stage"])
+        if final.is_file() and torch.load(final, map_location="cpu", weights_only=True)["meta"].get(
+                "run_id") == r.info.run_id:
+            c.set_terminated(r.info.run_id, "FINISHED")
+            fixed.append(r.info.run_id)
+    return fixed
 
 
 def register_version(c, run, model_id: str, name: str) -> str:
@@ -115,8 +134,10 @@ def register(profile: str, seeds: list[int] | None, data: Path | None) -> list[s
     tracking.check_tracking_uri()
     ds = open_dataset(data if data is not None else default_data_dir(profile))
     tag = profile_tag(profile, data)
-    idx = load_runs(profile, tag, ds.fingerprint, seeds)
     c = tracking.client()
+    for rid in refinish_reopened(c, profile, tag):
+        print(f"register: run {rid} was left open by an interrupted register: FINISHED again", flush=True)
+    idx = load_runs(profile, tag, ds.fingerprint, seeds)
     example = input_example(ds)
     lines = []
     for (network, seed), run in sorted(idx.runs.items()):

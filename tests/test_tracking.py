@@ -49,3 +49,44 @@ def test_a_rewritten_result_does_not_mark_the_commit_dirty_but_a_code_change_doe
     (tmp_path / "code.py").write_text("x = 2\n")
     tracking.git_commit.cache_clear()  # asked once per process: a command's runs all name one commit
     assert tracking.git_commit(tmp_path) == head + "-dirty"
+
+
+def test_a_training_run_left_open_by_a_killed_register_is_finished_again(tmp_path, monkeypatch) -> None:
+    import torch
+
+    from mmx_bench import models
+    from mmx_bench.train.checkpoints import stage_paths
+
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path}/mlflow.db")
+    monkeypatch.setenv("MMX_RUNS_DIR", str(tmp_path / "runs"))
+    c = tracking.client()
+    exp = c.create_experiment(tracking.experiment_name("tiny"))
+
+    def open_run(stage: str) -> str:  # a RUNNING training run, as register's reopening leaves it when killed
+        return c.create_run(exp, tags=tracking.run_tags("train", stage, stage, "tiny", 0, "fp")).info.run_id
+
+    reopened, training = open_run("baseline"), open_run("netgated")
+    final = stage_paths("tiny", 0).final("baseline")  # make writes it only after the run FINISHED
+    final.parent.mkdir(parents=True)
+    torch.save({"state_dict": {}, "meta": {"run_id": reopened}}, final)
+    assert models.refinish_reopened(c, "tiny", "tiny") == [reopened]
+    assert c.get_run(reopened).info.status == "FINISHED"
+    assert c.get_run(training).info.status == "RUNNING"  # no file names it: a stage still training, left alone
+
+
+def test_a_model_that_fails_to_log_leaves_its_training_run_finished(tmp_path, monkeypatch) -> None:
+    import mlflow.pyfunc
+    import pytest
+
+    from mmx_bench import models
+
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path}/mlflow.db")
+    rid = tracking.log_finished_run("mmx-tiny", "baseline", tracking.run_tags("train", "baseline", "baseline"))
+
+    def interrupted(**kwargs: object) -> None:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(mlflow.pyfunc, "log_model", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        models.log_model(rid, tmp_path / "weights.pt", models.input_example(None))
+    assert tracking.client().get_run(rid).info.status == "FINISHED"  # not FAILED: its training results stand
