@@ -33,6 +33,9 @@ TAG := $(PROFILE)
 DATA_FLAG :=
 endif
 DATASET := $(DATA_DIR)/manifest.json
+# Only a simulated dataset can be driven (an imported recording has no world to drive in): on one, the
+# claims wait for the drive runs they judge; on an imported recording they table without them.
+SIMULATED := $(if $(DATA),$(shell grep -qs '"generator": *"mmx_bench.sim"' $(DATASET) && echo yes),yes)
 # a drive is redone when the profile's drive settings may have changed
 PROFILE_FILE := $(CURDIR)/experiments/profiles/$(PROFILE).yaml
 # robustness is measured again when the corruptions change

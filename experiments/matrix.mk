@@ -225,7 +225,7 @@ fitness: $(call stages_for,$(FITNESS_STAGES)) $(foreach s,$(CHECK_SEEDS),$(forea
 diagnose: $(call stages_for,$(DIAGNOSIS_STAGES) lidar_only s12 s13) ## fixed windows, teacher crop, MMEN with forced routes -> results/PROFILE/diagnosis.*
 	$(call TABLE_CMD,diagnose)
 
-claims: $(call stages_for,$(MATRIX_STAGES) $(ABLATIONS_STAGES)) $(foreach s,$(SEEDS),$(foreach n,$(DRIVE_NETWORKS),$(RUNS)/seed$(s)/drive/$(n).json)) ## each of the paper's claims, judged over SEEDS -> results/PROFILE/claims.*
+claims: $(call stages_for,$(MATRIX_STAGES) $(ABLATIONS_STAGES)) $(if $(SIMULATED),$(foreach s,$(SEEDS),$(foreach n,$(DRIVE_NETWORKS),$(RUNS)/seed$(s)/drive/$(n).json))) ## each of the paper's claims, judged over SEEDS -> results/PROFILE/claims.*
 	$(call TABLE_CMD,claims)
 
 drive: $(foreach s,$(SEEDS),$(foreach n,$(DRIVE_NETWORKS),$(RUNS)/seed$(s)/drive/$(n).json)) ## closed-loop driving under sensor failures, every network -> results/PROFILE/drive.*

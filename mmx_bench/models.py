@@ -94,8 +94,12 @@ def refinish_reopened(c, profile: str, tag: str) -> list[str]:
     from mmx_bench.train.checkpoints import stage_paths
 
     fixed = []
-    for r in tracking.find_runs(c, tracking.experiment_name(profile), "tags.`mmx.kind` = 'train'", ("RUNNING",)):
-        final = stage_paths(tag, int(r.data.tags["mmx.seed"])).final(r.data.tags["mmx.stage"])
+    where = f"tags.`mmx.kind` = 'train' AND tags.`mmx.profile` = '{tag}'"
+    for r in tracking.find_runs(c, tracking.experiment_name(profile), where, ("RUNNING",)):
+        stage, seed = r.data.params.get("stage"), r.data.tags.get("mmx.seed", "")  # the stage's own name
+        if not stage or not seed.isdigit():
+            continue  # not a stage's run as the suite opens one
+        final = stage_paths(tag, int(seed)).final(stage)
         if final.is_file() and torch.load(final, map_location="cpu", weights_only=True)["meta"].get(
                 "run_id") == r.info.run_id:
             c.set_terminated(r.info.run_id, "FINISHED")

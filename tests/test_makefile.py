@@ -46,3 +46,10 @@ def test_claims_drive_first(tmp_path: Path) -> None:
     # the last network had driven (make -j2), or leave those two rows 'not resolved' on a fresh matrix
     dry = _make(tmp_path, "-n", "claims")
     assert dry.returncode == 0 and "mmx_bench drive-net mmen " in dry.stdout
+    # an imported recording cannot be driven (drive-net refuses it): its claims table without the drive runs
+    for generator, drives in (("mmx_bench.data.importers.rosbag", False), ("mmx_bench.sim", True)):
+        data = tmp_path / generator
+        data.mkdir()
+        (data / "manifest.json").write_text(f'{{"source": {{"generator": "{generator}"}}}}')
+        dry = _make(tmp_path, "-n", "claims", f"DATA={data}")
+        assert dry.returncode == 0 and ("mmx_bench drive-net mmen " in dry.stdout) == drives, generator

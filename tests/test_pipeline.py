@@ -381,14 +381,14 @@ def test_kill_9_then_rerun_resumes_the_same_run_and_matches_an_uninterrupted_one
     assert (work / "checkpoints" / "last.ckpt").is_file() and not (work.parent / "s11.pt").exists()
     c = tracking.client(smoke["env"]["MLFLOW_TRACKING_URI"])
     assert c.get_run(run_id).info.status == "RUNNING"  # a killed run never reaches a table (FINISHED only)
-    before_kill = float((work / "elapsed_s").read_text())  # the time up to epoch 1's checkpoint
-    assert before_kill > 0
+    assert float((work / "elapsed_s").read_text()) > 0  # the time up to epoch 1's checkpoint
+    (work / "elapsed_s").write_text("10000.0\n")  # as if that attempt had been long: the resumed run must add it
 
     resumed = run_stage_cmd(smoke, "s11", tmp_path / "runs")
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     assert f"resuming MLflow run {run_id}" in resumed.stdout
     assert c.get_run(run_id).info.status == "FINISHED"
-    assert c.get_run(run_id).data.metrics["wall_time_s"] > before_kill  # both attempts' time, not the last's
+    assert c.get_run(run_id).data.metrics["wall_time_s"] >= 10000.0  # both attempts' time, not the last's
     ours = [r for r in tracking.find_runs(c, "mmx-tiny", "tags.`mmx.network` = 's11'", ("FINISHED", "RUNNING"))
             if r.info.run_id == run_id]
     assert len(ours) == 1

@@ -88,7 +88,6 @@ def test_the_provenance_line_names_a_network_with_fewer_seeds(tmp_path) -> None:
     assert "; seeds 0, 1, 2; regenerate" in tables.provenance(idx, "cpu", "fp")  # every network has all three
     del idx.runs[("mmen", 1)]  # a stage of seed 1 that has not finished: its mean is over two seeds
     idx.runs[("s21_case3", 0)] = idx.runs[("mmen", 0)]  # a stage Table II does not read: not named
-    idx.read.clear()
     tables.table2(idx, tmp_path, "cpu", "fp")
     assert "seeds 0, 1, 2 (fewer for: mmen 0, 2); regenerate" in (tmp_path / "table2.md").read_text()
 

@@ -3,7 +3,7 @@
 from pathlib import Path
 
 from mmx_bench import tracking
-from mmx_bench.config import stage_description
+from mmx_bench.config import load_stage, stage_description
 from mmx_bench.data.format import Dataset
 
 
@@ -62,8 +62,12 @@ def test_a_training_run_left_open_by_a_killed_register_is_finished_again(tmp_pat
     c = tracking.client()
     exp = c.create_experiment(tracking.experiment_name("tiny"))
 
-    def open_run(stage: str) -> str:  # a RUNNING training run, as register's reopening leaves it when killed
-        return c.create_run(exp, tags=tracking.run_tags("train", stage, stage, "tiny", 0, "fp")).info.run_id
+    def open_run(stage: str) -> str:  # a RUNNING training run, tagged as a stage opens it (mmx.stage end_to_end)
+        tags = tracking.run_tags(tracking.run_kind(stage), tracking.run_stage_id(stage),
+                                 tracking.run_network_id(stage, load_stage(stage)), "tiny", 0, "fp")
+        rid = c.create_run(exp, run_name=f"{stage}-seed0", tags=tags).info.run_id
+        c.log_param(rid, "stage", stage)
+        return rid
 
     reopened, training = open_run("baseline"), open_run("netgated")
     final = stage_paths("tiny", 0).final("baseline")  # make writes it only after the run FINISHED

@@ -127,7 +127,8 @@ REPORTS: dict[str, Report] = {
     "diagnose": Report(("train", "diagnosis"), _diagnosis, _stages("$(DIAGNOSIS_STAGES) lidar_only s12 s13"),
                        "fixed windows, teacher crop, MMEN with forced routes -> results/PROFILE/diagnosis.*"),
     "claims": Report(("train", "ablation", "drive"), _claims,
-                     f"{_stages('$(MATRIX_STAGES) $(ABLATIONS_STAGES)')} {_per_network('drive', 'DRIVE_NETWORKS')}",
+                     f"{_stages('$(MATRIX_STAGES) $(ABLATIONS_STAGES)')} "
+                     f"$(if $(SIMULATED),{_per_network('drive', 'DRIVE_NETWORKS')})",
                      "each of the paper's claims, judged over SEEDS -> results/PROFILE/claims.*"),
     "drive": Report(("train", "drive"), _drive, _per_network("drive", "DRIVE_NETWORKS"),
                     "closed-loop driving under sensor failures, every network -> results/PROFILE/drive.*"),
