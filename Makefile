@@ -124,10 +124,11 @@ register: $(call stages_for,$(MATRIX_STAGES)) ## every trained network as an MLf
 # parallel but never a report before its runs (hours on the cpu profile; every step resumes). `register`
 # reopens each training run to log its model, so it runs alone: a report beside it would miss those runs.
 # `walltime` lists every finished stage, so it comes after the last ones (table-precision's baseline_fp32).
+# An imported recording is not driven (it has no world to drive in).
 results: ## the data's fitness, the matrix, every table and figure, drive, robustness, the ablations, the report (PROFILE, SEEDS)
 	$(MAKE) flops fitness
 	$(MAKE) matrix
-	$(MAKE) table1 table2 table3 figures diagnose drive robustness
+	$(MAKE) table1 table2 table3 figures diagnose $(if $(SIMULATED),drive) robustness
 	$(MAKE) ablations
 	$(MAKE) table-ablations table-precision claims
 	$(MAKE) walltime

@@ -53,3 +53,5 @@ def test_claims_drive_first(tmp_path: Path) -> None:
         (data / "manifest.json").write_text(f'{{"source": {{"generator": "{generator}"}}}}')
         dry = _make(tmp_path, "-n", "claims", f"DATA={data}")
         assert dry.returncode == 0 and ("mmx_bench drive-net mmen " in dry.stdout) == drives, generator
+        steps = _make(tmp_path, "-n", "results", "MAKE=echo make", f"DATA={data}").stdout
+        assert ("drive" in steps.split()) == drives, steps  # nor does make results try to
