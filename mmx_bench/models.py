@@ -91,7 +91,7 @@ def log_model(run_id: str, weights: Path, example: dict[str, np.ndarray]) -> str
 def refinish_reopened(c, profile: str, tag: str) -> list[str]:
     """Training runs that a killed ``register`` left open (RUNNING: no report reads them) are FINISHED
     again when their stage's file names them: make writes that file only after the run FINISHED."""
-    from mmx_bench.train.checkpoints import stage_paths
+    from mmx_bench.train.checkpoints import final_meta, stage_paths
 
     fixed = []
     where = f"tags.`mmx.kind` = 'train' AND tags.`mmx.profile` = '{tag}'"
@@ -100,8 +100,7 @@ def refinish_reopened(c, profile: str, tag: str) -> list[str]:
         if not stage or not seed.isdigit():
             continue  # not a stage's run as the suite opens one
         final = stage_paths(tag, int(seed)).final(stage)
-        if final.is_file() and torch.load(final, map_location="cpu", weights_only=True)["meta"].get(
-                "run_id") == r.info.run_id:
+        if final.is_file() and final_meta(final).get("run_id") == r.info.run_id:
             c.set_terminated(r.info.run_id, "FINISHED")
             fixed.append(r.info.run_id)
     return fixed

@@ -66,6 +66,11 @@ def save_final(path: Path, net: nn.Module, meta: dict) -> None:
     atomic_write_bytes(path, buf.getvalue())
 
 
+def final_meta(path: Path) -> dict:
+    """A finished stage's file's ``meta`` (its run id, metrics, dataset ...), the weights not read."""
+    return torch.load(path, map_location="cpu", weights_only=True, mmap=True)["meta"]
+
+
 def load_final(path: Path, fingerprint: str, net: nn.Module | None = None) -> dict:
     """Load a finished stage's file, refusing one from another dataset or network version."""
     if not path.is_file():

@@ -10,11 +10,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import torch
-
 from mmx_bench.config import EXPERIMENTS, STAGE_DIRS, list_stages, load_stage
 from mmx_bench.io import fmt_s
-from mmx_bench.train.checkpoints import StagePaths
+from mmx_bench.train.checkpoints import StagePaths, final_meta
 
 MATRIX_MK = EXPERIMENTS / "matrix.mk"
 
@@ -64,8 +62,7 @@ def stage_cost(stage: str) -> float:
 
 def finished_seconds(final: Path) -> float:
     """The wall time a finished stage recorded in its file (no weights read)."""
-    meta = torch.load(final, map_location="cpu", weights_only=True, mmap=True)["meta"]
-    return float(meta.get("metrics", {}).get("wall_time_s", 0.0))
+    return float(final_meta(final).get("metrics", {}).get("wall_time_s", 0.0))
 
 
 def progress(paths_for_seed: dict[int, StagePaths], current: str, seed: int) -> str:

@@ -88,7 +88,7 @@ def run_stage(stage: str, profile_name: str, seed: int, data_dir: Path | None = 
             print(f"[{stage} seed {seed}] restored {final} from its FINISHED MLflow run (not trained again)")
             return final
 
-    clock = StageClock(work, resumes=(work / "checkpoints" / "last.ckpt").is_file())  # _fit resumes from it
+    clock = StageClock(work, resumes=_last_checkpoint(work).is_file())  # _fit resumes from it
     setup = _setup(stage, cfg, profile, seed, data_path, paths, fp)
     run_id = _open_run(c, work, stage, cfg, tag, seed, ds, profile_name, setup.params) if rank0 else None
     try:
@@ -171,6 +171,11 @@ def _open_run(c, work: Path, stage: str, cfg: StageConfig, tag: str, seed: int, 
     return run_id
 
 
+def _last_checkpoint(work: Path) -> Path:
+    """Lightning's checkpoint at the end of the last finished epoch (``save_last``): a stage resumes from it."""
+    return work / "checkpoints" / "last.ckpt"
+
+
 def _fit(setup: _Setup, work: Path, stage: str, seed: int, profile: Profile, uri: str, run_id: str | None,
          rank0: bool, clock: StageClock) -> tuple[nn.Module | None, float]:
     """Train (resuming from the last Lightning checkpoint if one is there); rank 0 gets the best-on-val
@@ -191,7 +196,7 @@ def _fit(setup: _Setup, work: Path, stage: str, seed: int, profile: Profile, uri
                         deterministic=True, num_sanity_val_steps=0, enable_model_summary=False,
                         enable_progress_bar=sys.stderr.isatty(), default_root_dir=work, log_every_n_steps=5,
                         **trainer_kwargs(profile, setup.rt))
-    last = work / "checkpoints" / "last.ckpt"
+    last = _last_checkpoint(work)
     trainer.fit(setup.module, datamodule=setup.dm, ckpt_path=str(last) if last.is_file() else None)
     if trainer.global_rank != 0:
         return None, float("nan")
