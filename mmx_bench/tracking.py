@@ -21,6 +21,8 @@ from typing import TYPE_CHECKING
 from mmx_bench.config import REPO_ROOT, StageConfig, list_stages
 
 if TYPE_CHECKING:
+    from mlflow.entities import Run
+
     from mmx_bench.data.format import Dataset
 
 DEFAULT_DB = REPO_ROOT / "mlflow.db"
@@ -89,6 +91,16 @@ def git_commit(root: Path = REPO_ROOT) -> str:
         return out.stdout.strip() + ("-dirty" if dirty else "")
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
+
+
+def short_commit(commit: str) -> str:
+    """A commit's first 12 characters, keeping :func:`git_commit`'s "-dirty" mark of a run from a changed tree."""
+    return commit[:12] + ("-dirty" if commit.endswith("-dirty") else "")
+
+
+def run_commit(run: Run) -> str:
+    """The short commit (:func:`short_commit`) a finished run was made at, "?" if it has none."""
+    return short_commit(run.data.tags.get("mlflow.source.git.commit", "?"))
 
 
 # The mmx-bench subcommand that makes each kind of run: the MLflow UI's Source column names it.

@@ -92,6 +92,16 @@ def test_the_provenance_line_names_a_network_with_fewer_seeds(tmp_path) -> None:
     assert "seeds 0, 1, 2 (fewer for: mmen 0, 2); regenerate" in (tmp_path / "table2.md").read_text()
 
 
+def test_the_provenance_line_keeps_the_mark_of_a_run_from_a_changed_tree() -> None:
+    from mmx_bench.report import tables
+
+    idx = three_seed_index()
+    assert "from MLflow runs of commit(s) abc123; " in tables.provenance(idx, "cpu", "fp")
+    idx.runs[("mmen", 1)].data.tags["mlflow.source.git.commit"] = "0123456789abcdef-dirty"
+    # the same mark the report page shows: a table never hides that one of its runs ran uncommitted code
+    assert "commit(s) 0123456789ab-dirty, abc123; " in tables.provenance(idx, "cpu", "fp")
+
+
 def test_table1_and_table3_missing_cells_name_what_is_missing(tmp_path) -> None:
     from mmx_bench.report import tables
 

@@ -63,14 +63,9 @@ def report_runs(idx: RunIndex, tag: str, fingerprint: str) -> list:
     return runs
 
 
-def _short(commit: str) -> str:
-    """A commit's first 12 characters, keeping git_commit's "-dirty" mark of a run from a changed tree."""
-    return commit[:12] + ("-dirty" if commit.endswith("-dirty") else "")
-
-
 def _provenance(runs: list, tag: str, ds: Dataset) -> str:
     seeds = sorted({r.data.tags.get("mmx.seed", "?") for r in runs})
-    commits = sorted({_short(r.data.tags.get("mlflow.source.git.commit", "?")) for r in runs})
+    commits = sorted({tracking.run_commit(r) for r in runs})
     kinds = sorted({r.data.tags.get("mmx.kind", "?") for r in runs})
     frames = ", ".join(f"{split} {n}" for split, n in ds.frames.items())
     return (f"<p>Profile <code>{html.escape(tag)}</code>, dataset <code>{ds.fingerprint}</code> "

@@ -125,7 +125,7 @@ def _banner(missing: list[str]) -> str:
 
 def provenance(idx: RunIndex, profile_tag: str, fingerprint: str) -> str:
     """The line under each table's title: which profile, dataset and commits its runs came from."""
-    commits = sorted({r.data.tags.get("mlflow.source.git.commit", "?")[:12] for r in idx.runs.values()})
+    commits = sorted({tracking.run_commit(r) for r in idx.runs.values()})
     return (f"Profile `{profile_tag}`, dataset `{fingerprint}`, from MLflow runs of commit(s) {', '.join(commits)}; "
             f"{_seeds_line(idx)}; regenerate with the make target named in the title.\n")
 
