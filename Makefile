@@ -108,7 +108,9 @@ stages_for = $(foreach s,$(SEEDS),$(foreach st,$(1),$(RUNS)/seed$(s)/$(st).pt))
 # unless CHECK_SEEDS says otherwise; the reference networks on every seed of SEEDS (make fitness).
 CHECK_SEEDS ?= $(firstword $(SEEDS))
 FITNESS_STAGES := lidar_only single_camera three_cameras windows
-CHECK_STAGES := baseline_clean lidar_only_2x single_camera_2x three_cameras_2x windows_2x
+# (every check but the precision one, which table-precision reads on every seed; '=': CHECKS_STAGES comes with
+# experiments/matrix.mk, read below, and is expanded only where the fitness rule uses this)
+CHECK_STAGES = $(filter-out baseline_fp32,$(CHECKS_STAGES))
 
 # The stage rules, drive and robustness rules, and the reports (table1 ... robustness, walltime): generated.
 include experiments/matrix.mk

@@ -16,11 +16,12 @@ from mmx_bench.train.checkpoints import StagePaths, final_meta
 
 MATRIX_MK = EXPERIMENTS / "matrix.mk"
 
-# Rough training cost per stage, in units of one camera expert's forward+backward per
-# sample; only used to spread the measured seconds over the remaining stages (the time left).
-_COST = {"s11": 1.3, "lidar_gate": 0.4, "lidar_gating": 0.3, "s21": 3.5, "main_gate": 2.5, "mmen": 0.9,
-         "mmen_top2": 1.6, "lidar_only": 0.5, "single_camera": 1.0, "three_cameras": 3.0, "baseline": 3.5,
-         "netgated": 3.5, "sensor_dropout": 3.5}
+# Rough training cost per stage's network, relative to single_camera: the median stage time of the
+# one-commit cpu run (e6dc3b6, 3 seeds, make -j2 MMX_THREADS=1); only used to spread the measured seconds
+# over the remaining stages (the time left). A network not listed costs 1.
+_COST = {"s11": 0.75, "s11_concat": 0.75, "lidar_gate": 0.45, "lidar_gating": 0.3, "s21": 1.4, "s21_concat": 1.4,
+         "main_gate": 1.2, "mmen": 0.4, "mmen_top2": 1.0, "lidar_only": 0.75, "lidar_windows": 1.9,
+         "single_camera": 1.0, "three_cameras": 2.4, "baseline": 2.2, "netgated": 2.1, "sensor_dropout": 1.35}
 
 
 def rules() -> str:
