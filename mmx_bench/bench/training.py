@@ -235,8 +235,8 @@ def training_markdown(rows: list[dict[str, object]], fps: float, peaks: dict[str
     bf16 = rate[("baseline", "bf16-mixed", "memory")]
     native = cpu_has_native_bf16()
     return (f"\n## Training (batch {batch}, {threads} threads, Adam, Lightning fit)\n\n"
-            f"Simulator: {fps:.0f} frames/s (2 workers, writing included), simulating the data the runs below "
-            f"train on.\n"
+            f"Simulator: {fps:.0f} frames/s ({min(threads, 2)} workers, writing included), simulating the data the "
+            f"runs below train on.\n"
             f"Matmul peak ({peak_n} x {peak_n}, {threads} threads): fp32 {_gflops(peaks['32-true'])} GFLOP/s"
             + (f", bf16 {_gflops(peaks['bf16-mixed'])} GFLOP/s.\nbf16 autocast trains the baseline "
                f"{bf16 / fp32:.2f}x as fast as fp32 (both channels_last: {bf16:.0f} vs {fp32:.0f} samples/s).\n"

@@ -250,7 +250,8 @@ def _swap_into_place(tmp: Path, out: Path) -> None:
 
 def write_dataset(out: str | Path, splits: dict[str, dict[str, np.ndarray]], geometry: dict,
                   extra_manifest: dict | None = None, overwrite: bool = False) -> Path:
-    """Write in-memory arrays (an importer's) as a dataset; every field of :data:`FIELDS`
+    """Write in-memory arrays as a dataset (the tests' small datasets; importers stream with
+    :class:`DatasetWriter`); every field of :data:`FIELDS`
     is required per split, with the dtype-castable values and shapes given there."""
     sizes = {}
     for name, arrays in splits.items():

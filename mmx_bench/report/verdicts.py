@@ -1,4 +1,4 @@
-"""How a claim is judged from per-seed numbers: the one rule every report uses.
+"""How a claim is judged from per-seed numbers: the rule of every claim and ablation verdict.
 
 A comparison of two networks (or a network and its ablation) is paired by seed. With two or
 more seeds a directional claim *holds* when the 95% interval of the paired difference
@@ -6,6 +6,9 @@ excludes 0 on the claimed side, is *contradicted* when it excludes 0 on the othe
 is *not resolved* otherwise. An equivalence claim holds when the whole interval lies inside
 the margin, and is contradicted when the whole interval lies outside it. With one seed
 there is no interval: the verdict is ``not resolved`` and only the direction is reported.
+Thresholds of another kind are judged where they are defined: the fitness bands
+(``report.fitness``), the precision check's seed noise (``report.precision``) and the
+benchmark's targets (``bench.report``).
 """
 
 from __future__ import annotations

@@ -76,7 +76,7 @@ def _seed(cfg: DataConfig, *keys: int) -> np.random.Generator:
 
 
 def route_length(frames: int) -> float:
-    """Enough route for ``frames`` at about 0.22 m per frame, episodes overlapping."""
+    """Enough route for ``frames`` at 0.2 m per frame (episodes overlap), within 40-250 m."""
     return float(np.clip(frames * 0.2, 40.0, 250.0))
 
 

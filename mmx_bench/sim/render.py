@@ -7,7 +7,8 @@ ray: a box face (if the ray is low enough to hit it), else a wall or pillar, els
 the floor or the ceiling. Walls are vertical planes and the cameras have no
 pitch, so this column-then-row scheme is exactly perspective-correct.
 
-Speed (about 1 ms a frame for both sensors): per-column work (ray casts, materials,
+Speed (measured: about 3.5-5 ms a frame for both sensors, 2.3-3 ms of it the cameras, on one core
+of a shared 2-core AMD EPYC machine with other work running): per-column work (ray casts, materials,
 wall lighting) is cheap; per-pixel work is a handful of float32 array ops, writes
 in place, and one texture gather per sensor. Selections are ``np.copyto(where=)``
 (coherent masks, no temporaries) rather than chains of ``np.where``.

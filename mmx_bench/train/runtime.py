@@ -41,8 +41,8 @@ class Runtime:
 def channels_last_inputs(cams: torch.Tensor, lidar: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """The raw batch laid out so that every camera view and the LiDAR scan are NHWC in memory.
 
-    Same values, same shapes; convolutions then run in channels_last (with bf16, about
-    1.5x faster on this kind of CPU). ``cams[:, i]`` of the result is an NHWC view.
+    Same values, same shapes; convolutions then run in channels_last (oneDNN's preferred layout;
+    ``make bench`` measures what it gains). ``cams[:, i]`` of the result is an NHWC view.
     """
     cams = cams.permute(0, 1, 3, 4, 2).contiguous().permute(0, 1, 4, 2, 3)
     return cams, lidar.contiguous(memory_format=torch.channels_last)
