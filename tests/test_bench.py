@@ -106,7 +106,14 @@ def test_mixed_batch_uses_a_trained_gate_when_it_mixes_and_forces_the_mix_when_i
     with torch.no_grad():
         net.main_gate.fc.weight.zero_()
         net.main_gate.fc.bias.copy_(torch.tensor([0.0, 5.0, 0.0, 0.0]))  # always the center camera
-    torch.save({"state_dict": net.state_dict(), "meta": {}}, tmp_path / "runs" / prof / "seed0" / "s3.pt")
+    from mmx_bench.data.format import open_dataset
+    from mmx_bench.train.checkpoints import arch_id, save_final
+
+    s3 = tmp_path / "runs" / prof / "seed0" / "s3.pt"
+    save_final(s3, net, {"dataset": "another dataset", "arch": arch_id(net), "network": "mmen"})
+    mixed, _ = inputs.mixed_batch(10, prof)  # a stale file is refused, as by every stage, and not used
+    assert mixed.source.startswith("no trained MMEN")
+    save_final(s3, net, {"dataset": open_dataset(tiny_dataset).fingerprint, "arch": arch_id(net), "network": "mmen"})
     mixed, _ = inputs.mixed_batch(10, prof)
     assert mixed.route is not None and mixed.route.unique().numel() > 1 and "routes forced" in mixed.source
     assert mixed.cams.dtype == torch.uint8 and mixed.lidar.dtype == torch.float32 and len(mixed.lidar) == 10

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import torch
 
-from mmx_bench.config import data_root, runs_root
+from mmx_bench.config import data_root
 from mmx_bench.nets import create_network
 from mmx_bench.sensors import CAMS_SHAPE, LIDAR_INDEX, LIDAR_SHAPE, N_CAMS, SENSOR_NAMES
 
@@ -49,17 +49,20 @@ def mixed_batch(batch: int, profile: str | None) -> tuple[MixedBatch, torch.nn.M
     """
     from mmx_bench.data.format import open_dataset
     from mmx_bench.sensors import apply_failure, eval_camera_choice
+    from mmx_bench.train.checkpoints import StageError, load_stage_net, stage_paths
 
     net = create_network("mmen").eval()
     case, forced = paper_route_mix(batch)
     for prof in [profile] if profile else ["paper", "cpu", "tiny"]:
-        ckpt = runs_root() / prof / "seed0" / "s3.pt"
-        data = data_root() / prof
-        if not (ckpt.is_file() and (data / "manifest.json").is_file()):
+        paths, data = stage_paths(prof, 0), data_root() / prof
+        if not (paths.final("s3").is_file() and (data / "manifest.json").is_file()):
             continue
-        state = torch.load(ckpt, map_location="cpu", weights_only=False)
-        net.load_state_dict(state["state_dict"])
         ds = open_dataset(data)
+        try:  # the same refusal of a stale file (another dataset or network version) as every stage's
+            net = load_stage_net("s3", paths, ds.fingerprint).eval()
+        except StageError as e:
+            print(f"bench: not using {prof}'s trained MMEN: {e}", flush=True)
+            continue
         test = ds.split("test")
         n = min(batch, len(test))
         idx = torch.arange(batch) % n  # a test split smaller than the batch is repeated
