@@ -111,12 +111,12 @@ def drive_network(network: str, profile: str, seed: int, data: Path | None = Non
     frames_driven = sum(len(g.speed) for g in logs)
     tags = trained.run_tags("drive") | {"mmx.drive": drive_digest(cfg)}
     params = {f"drive.{k}": v for k, v in dataclasses.asdict(cfg).items()}
-    run_ids = {}
+    run_ids, summary = {}, {}  # per family: the MLflow run, its metrics
     with tempfile.TemporaryDirectory() as tmp:
         for family in ("whole", "mixed"):
             part = [g for g in logs if (g.episode.schedule.name == "mixed") == (family == "mixed")]
-            metrics = family_metrics(part, family, cfg.takeover_s) | {
-                "wall_time_s": wall, "steps_per_s": frames_driven / wall}
+            summary[family] = family_metrics(part, family, cfg.takeover_s)
+            metrics = summary[family] | {"wall_time_s": wall, "steps_per_s": frames_driven / wall}
             artifacts = [save_logs(Path(tmp) / f"episodes_{family}.npz", part)]
             if family == "mixed":
                 artifacts.append(write_gif(Path(tmp) / f"drive_{network}.gif", frames, logs[first_mixed], network))
@@ -124,7 +124,6 @@ def drive_network(network: str, profile: str, seed: int, data: Path | None = Non
                 tracking.experiment_name(profile), f"drive {network} {family} seed{seed}",
                 tags | {"mmx.schedule": family}, params, metrics, tuple(artifacts),
                 dataset=ds)
-    summary = family_metrics([g for g in logs if g.episode.schedule.name == "mixed"], "mixed", cfg.takeover_s)
-    print(f"[drive] {network} seed {seed}: autonomy (mixed) {summary['autonomy_mean_mixed']:.3f}, "
+    print(f"[drive] {network} seed {seed}: autonomy (mixed) {summary['mixed']['autonomy_mean_mixed']:.3f}, "
           f"{frames_driven} frames in {wall:.0f} s ({frames_driven / wall:.0f} steps/s)", flush=True)
     return trained.finish("drive", {"runs": run_ids, "drive": drive_digest(cfg)})
