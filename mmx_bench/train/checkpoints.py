@@ -86,6 +86,23 @@ def load_final(path: Path, fingerprint: str, net: nn.Module | None = None) -> di
     return ck
 
 
+def already_finished(final: Path, stage: str, seed: int, fingerprint: str, net: nn.Module | None = None) -> bool:
+    """Whether a stage's finished file exists (and says so); a stale one (another dataset or network version) is
+    refused instead of silently kept."""
+    if not final.is_file():
+        return False
+    load_final(final, fingerprint, net)
+    print(f"[{stage} seed {seed}] already finished: {final}")
+    return True
+
+
+def stage_meta(stage: str, network: str, fingerprint: str, net: nn.Module, seed: int, tag: str, run_id: str,
+               metrics: dict[str, float]) -> dict:
+    """What a finished stage's file records beside its weights (read back by :func:`final_meta`)."""
+    return {"stage": stage, "network": network, "dataset": fingerprint, "arch": arch_id(net), "seed": seed,
+            "profile": tag, "run_id": run_id, "metrics": metrics}
+
+
 def load_stage_net(stage: str, paths: StagePaths, fingerprint: str) -> nn.Module:
     """A finished stage's network with its checkpoint's weights (refusing a stale or missing file)."""
     net = build_net(load_stage(stage))

@@ -149,9 +149,7 @@ def run_diagnosis(stage: str, req: StageRequest, seed: int, data_dir: Path | Non
     tag = profile_tag(profile.name, data_dir)
     paths = checkpoints.stage_paths(tag, seed)
     final = paths.final(stage)
-    if final.is_file():
-        checkpoints.load_final(final, fp)
-        print(f"[{stage} seed {seed}] already finished: {final}")
+    if checkpoints.already_finished(final, stage, seed, fp):
         return final
     t0 = time.time()
     build, cases, summarise = DIAGNOSES[cfg.diagnosis]
@@ -172,9 +170,7 @@ def run_diagnosis(stage: str, req: StageRequest, seed: int, data_dir: Path | Non
               **{f"cfg.{a}": v for a, v in asdict(cfg).items()}}
     run_id = tracking.log_finished_run(tracking.experiment_name(profile.name), f"{stage}-seed{seed}", tags, params,
                                        {k: v for k, v in metrics.items() if np.isfinite(v)}, (pred_path,), uri)
-    meta = {"stage": stage, "network": cfg.network, "dataset": fp, "arch": checkpoints.arch_id(net), "seed": seed,
-            "profile": tag, "run_id": run_id, "metrics": metrics}
-    checkpoints.save_final(final, net, meta)
+    checkpoints.save_final(final, net, checkpoints.stage_meta(stage, cfg.network, fp, net, seed, tag, run_id, metrics))
     shown = ", ".join(f"{k} {v:.4g}" for k, v in metrics.items() if "regret" in k or "crop" in k)
     print(f"[{stage} seed {seed}] done in {metrics['wall_time_s']:.0f}s: {shown}", flush=True)
     return final

@@ -31,11 +31,12 @@ from mmx_bench.train.caches import load_teachers, teacher_cache
 from mmx_bench.train.checkpoints import (
     StageError,
     StagePaths,
-    arch_id,
+    already_finished,
     build_net,
     init_from,
     load_final,
     save_final,
+    stage_meta,
     stage_paths,
 )
 from mmx_bench.train.evaluation import evaluate_stage, flop_metrics
@@ -71,9 +72,7 @@ def run_stage(stage: str, profile_name: str, seed: int, data_dir: Path | None = 
     tag = profile_tag(profile_name, data_dir)
     paths = stage_paths(tag, seed)
     final = paths.final(stage)
-    if final.is_file():
-        load_final(final, fp, build_net(cfg))  # refuses a stale file instead of silently keeping it
-        print(f"[{stage} seed {seed}] already finished: {final}")
+    if already_finished(final, stage, seed, fp, build_net(cfg)):
         return final
     for need in cfg.needs:
         load_final(paths.final(need), fp, build_net(load_stage(need)))
@@ -218,8 +217,7 @@ def _record(c, run_id: str, setup: _Setup, net: nn.Module, best_score: float, wo
     metrics["wall_time_s"] = clock.elapsed()  # over every attempt, if the stage was killed and resumed
     now = int(time.time() * 1000)
     c.log_batch(run_id, metrics=[Metric(a, float(v), now, 0) for a, v in metrics.items()])
-    meta = {"stage": stage, "network": cfg.network, "dataset": fp, "arch": arch_id(net), "seed": seed,
-            "profile": tag, "run_id": run_id, "metrics": metrics}
+    meta = stage_meta(stage, cfg.network, fp, net, seed, tag, run_id, metrics)
     weights = work / "weights.pt"
     save_final(weights, net, meta)
     for a in [*artifacts, weights]:
