@@ -1,9 +1,11 @@
-"""Small file helpers: atomic writes (temp file, then rename), CSV text and Markdown tables."""
+"""Small file helpers: atomic writes (temp file, then rename), digests, CSV text and Markdown tables."""
 
 from __future__ import annotations
 
 import csv
+import hashlib
 import io
+import json
 import math
 import numbers
 import os
@@ -28,6 +30,20 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
 
 def atomic_write_text(path: Path, text: str) -> None:
     write_all({Path(path): text})
+
+
+def atomic_torch_save(path: Path, obj: object) -> None:
+    """``torch.save`` to ``path`` atomically (a checkpoint or a cache is whole or absent)."""
+    import torch
+
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def short_digest(obj: object) -> str:
+    """16 hex characters of the sha256 of ``obj`` as sorted-key JSON: the identity of a setting (a tag value)."""
+    return hashlib.sha256(json.dumps(obj, sort_keys=True).encode()).hexdigest()[:16]
 
 
 def write_all(files: dict[Path, str | bytes]) -> None:

@@ -11,8 +11,6 @@ the mixed family, an animation of the first mixed episode. The target file is wr
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 import sys
 import tempfile
 import time
@@ -28,6 +26,7 @@ from mmx_bench.drive.animation import write_gif
 from mmx_bench.drive.episodes import DriveMap, EpisodeLog, network_policy, plan_episodes, run_episodes
 from mmx_bench.drive.metrics import summarise
 from mmx_bench.drive.schedules import WHOLE
+from mmx_bench.io import short_digest
 from mmx_bench.nets import list_networks, network_spec
 from mmx_bench.sim.driver import HZ
 from mmx_bench.sim.generate import SIM_VERSION, split_maps
@@ -55,7 +54,7 @@ def simulated_config(ds: Dataset) -> DataConfig:
 
 
 def drive_digest(cfg: DriveConfig) -> str:
-    return hashlib.sha256(json.dumps(dataclasses.asdict(cfg), sort_keys=True).encode()).hexdigest()[:16]
+    return short_digest(dataclasses.asdict(cfg))
 
 
 def family_metrics(logs: list[EpisodeLog], family: str, takeover_s: float) -> dict[str, float]:

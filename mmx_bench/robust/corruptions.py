@@ -16,8 +16,6 @@ contains the one below it (the tests check that the scale is monotone).
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,6 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from mmx_bench.io import short_digest
 from mmx_bench.sensors import CAM_H, CAM_W, CAMS_SHAPE, LIDAR_COLS, LIDAR_RINGS, N_CAMS, keyed_uniform_int
 
 SEVERITIES = (1, 2, 3, 4, 5)
@@ -260,4 +259,4 @@ def sensor(name: str) -> str:
 
 def digest() -> str:
     """The corruptions' identity: :data:`VERSION` and :data:`SCALES` (tag ``mmx.robustness``)."""
-    return hashlib.sha256(json.dumps([VERSION, SCALES], sort_keys=True).encode()).hexdigest()[:16]
+    return short_digest([VERSION, SCALES])

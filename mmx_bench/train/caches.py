@@ -10,8 +10,6 @@ stage never reads stay NaN, and reading one is an error (``modules.cached``).
 from __future__ import annotations
 
 import hashlib
-import io
-import json
 from collections.abc import Callable
 from pathlib import Path
 
@@ -19,7 +17,7 @@ import torch
 
 from mmx_bench.config import StageConfig
 from mmx_bench.data.batches import balanced_indices, batch_loader
-from mmx_bench.io import atomic_write_bytes
+from mmx_bench.io import atomic_torch_save, short_digest
 from mmx_bench.sensors import FAILURE_CASES, apply_failure, eval_camera_choice, train_draws
 from mmx_bench.train.checkpoints import StagePaths, load_stage_net
 from mmx_bench.train.modules import stage_slot, stage_slots
@@ -63,8 +61,8 @@ def _path(cfg: StageConfig, paths: StagePaths, dm, split: str, name: str, pairs:
     """A cache's file, keyed by the dataset, the split, the pairs it holds and the bytes of every checkpoint the
     stage reads or starts from."""
     sources = sorted(set(cfg.needs) | {src.split(":", 1)[0] for src in cfg.init.values()})
-    key = hashlib.sha256(json.dumps([dm.fingerprint, split, hashlib.sha256(pairs.numpy().tobytes()).hexdigest(), [
-        hashlib.sha256(paths.final(n).read_bytes()).hexdigest() for n in sources]]).encode()).hexdigest()[:16]
+    key = short_digest([dm.fingerprint, split, hashlib.sha256(pairs.numpy().tobytes()).hexdigest(),
+                        [hashlib.sha256(paths.final(n).read_bytes()).hexdigest() for n in sources]])
     return paths.cache(f"{name}-{split}-{key}")
 
 
@@ -90,11 +88,6 @@ def _compute(dm, split: str, rt: Runtime, pairs: torch.Tensor, slots: list[tuple
     return out
 
 
-def _save(path, obj: object) -> None:
-    buf = io.BytesIO()
-    torch.save(obj, buf)
-    atomic_write_bytes(path, buf.getvalue())
-
 
 def teacher_cache(cfg: StageConfig, paths: StagePaths, dm, split: str, rt: Runtime, teachers: dict, seed: int,
                   epochs: int) -> torch.Tensor:
@@ -115,5 +108,5 @@ def teacher_cache(cfg: StageConfig, paths: StagePaths, dm, split: str, rt: Runti
     print(f"[{cfg.network}] caching teacher outputs on {split}: {len(pairs)} (sample, input variant) pairs",
           flush=True)
     out = _compute(dm, split, rt, pairs, slots, lambda j, cams, lidar: slot_teacher[j](cams, lidar)["gate_logits"])
-    _save(path, out)
+    atomic_torch_save(path, out)
     return out

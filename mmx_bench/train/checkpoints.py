@@ -8,7 +8,6 @@ another dataset or another version of the network.
 from __future__ import annotations
 
 import hashlib
-import io
 import json
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -20,7 +19,7 @@ from torch import nn
 from mmx_bench import tracking
 from mmx_bench.config import Profile, StageConfig, default_data_dir, load_profile, load_stage, profile_tag, runs_root
 from mmx_bench.data.format import Dataset, open_dataset
-from mmx_bench.io import atomic_write_bytes, atomic_write_text
+from mmx_bench.io import atomic_torch_save, atomic_write_text
 from mmx_bench.nets import create_network, network_spec
 
 
@@ -61,9 +60,7 @@ def arch_id(net: nn.Module) -> str:
 
 
 def save_final(path: Path, net: nn.Module, meta: dict) -> None:
-    buf = io.BytesIO()
-    torch.save({"state_dict": net.state_dict(), "meta": meta}, buf)
-    atomic_write_bytes(path, buf.getvalue())
+    atomic_torch_save(path, {"state_dict": net.state_dict(), "meta": meta})
 
 
 def final_meta(path: Path) -> dict:
