@@ -41,6 +41,11 @@ def atomic_torch_save(path: Path, obj: object) -> None:
     atomic_write_bytes(path, buf.getvalue())
 
 
+def fmt(x: float | None, spec: str = ".3f", missing: str = "-") -> str:
+    """A number for a report's cell, ``missing`` where there is none (None or NaN); infinities as ``inf``."""
+    return missing if x is None or (isinstance(x, numbers.Real) and math.isnan(x)) else f"{x:{spec}}"
+
+
 def short_digest(obj: object) -> str:
     """16 hex characters of the sha256 of ``obj`` as sorted-key JSON: the identity of a setting (a tag value)."""
     return hashlib.sha256(json.dumps(obj, sort_keys=True).encode()).hexdigest()[:16]

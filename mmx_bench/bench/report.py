@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 import statistics
 import tempfile
 from collections.abc import Mapping
@@ -12,7 +11,7 @@ from typing import TYPE_CHECKING, SupportsFloat, SupportsIndex, SupportsInt
 import torch
 
 from mmx_bench import tracking
-from mmx_bench.io import as_is, atomic_write_bytes, atomic_write_text, csv_text, markdown_table
+from mmx_bench.io import as_is, atomic_write_bytes, atomic_write_text, csv_text, fmt, markdown_table
 
 if TYPE_CHECKING:
     from mmx_bench.bench.timing import Timing
@@ -235,7 +234,7 @@ def parts_markdown(timings: list[Timing], rows: list[dict[str, object]]) -> str:
     ratio = {str(r["network"]): _float(r, "flop_ratio_vs_baseline") for r in b1}
 
     def cell(x: float | None, digits: int = 3) -> str:
-        return "" if x is None or math.isnan(x) else f"{x:.{digits}f}"
+        return fmt(x, f".{digits}f", "")
 
     def line(label: str, name: str) -> tuple[str, ...]:
         out = [label, cell(mflops[name], 2)]

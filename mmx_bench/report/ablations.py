@@ -94,8 +94,6 @@ def cell(idx: RunIndex, network: str, case: int) -> Cell:
     return Cell(per_seed)
 
 
-def _f(s: Stat, digits: int = 3) -> str:
-    return s.cell(digits)
 
 
 def ablation_tables(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str) -> list[Path]:
@@ -131,9 +129,9 @@ def _s11_section(idx: RunIndex, rows: list[list[object]]) -> tuple[str, dict[str
     for n, label in S11_VARIANTS.items():
         c = cells[n] = cell(idx, n, 0)
         _record(rows, "s11", n, 0, c)
-        md_rows.append((n, label, _param(idx, n, "cfg.alpha"), _param(idx, n, "cfg.beta"), _f(c.get("test_mse")),
-                        _f(c.get("gate_max")), _f(c.get("gate_entropy")),
-                        *(_pct(c.get(f"usage_{w}")) for w in WINDOW_NAMES), _f(c.get("experts_used"), 1)))
+        md_rows.append((n, label, _param(idx, n, "cfg.alpha"), _param(idx, n, "cfg.beta"), c.get("test_mse").cell(),
+                        c.get("gate_max").cell(), c.get("gate_entropy").cell(),
+                        *(_pct(c.get(f"usage_{w}")) for w in WINDOW_NAMES), c.get("experts_used").cell(1)))
     return ("\n## Step 1.1: the LiDAR window gate with and without its losses (clean test inputs)\n\n"
             "Mean max gate: 1 = one-hot, 0.2 = uniform. Entropy in nats (0 .. 1.61). Usage: share of test "
             f"frames on which that window has the largest gate value; used = windows with >= {USED:.0%}.\n\n"
@@ -148,7 +146,8 @@ def _s21_section(idx: RunIndex, rows: list[list[object]]) -> tuple[str, dict[str
         for n in (reg, noreg, concat):
             c = cells[n] = cell(idx, n, c_id)
             _record(rows, "s21", n, c_id, c)
-            md_rows.append((f"({c_id})", n, _f(c.get("test_mse")), _f(c.get("gate_max")), _f(c.get("gate_entropy")),
+            md_rows.append((f"({c_id})", n, c.get("test_mse").cell(), c.get("gate_max").cell(),
+                            c.get("gate_entropy").cell(),
                             *(_pct(c.get(f"usage_{s}")) for s in SENSOR_NAMES)))
     return ("\n## Step 2.1: the sensor gate with and without the sparsity loss (Fig. 8b), and concatenating "
             "instead of summing, each on its own case\n\n"
@@ -167,12 +166,12 @@ def _mmen_section(idx: RunIndex, rows: list[list[object]]) -> str:
             c.per_seed["gate_acc"] = {s: idx.runs[(acc_src, s)].data.metrics[f"gate_acc_case{c_id}"]
                                       for s in idx.seeds(acc_src)}
             _record(rows, "mmen", n, c_id, c)
-            md_rows.append((f"({c_id})", n, label, _f(c.get("test_mse")), _f(c.get("gate_acc"), 1),
-                            _f(c.get("gate_max")), *(_pct(c.get(f"usage_{s}")) for s in SENSOR_NAMES)))
+            md_rows.append((f"({c_id})", n, label, c.get("test_mse").cell(), c.get("gate_acc").cell(1),
+                            c.get("gate_max").cell(), *(_pct(c.get(f"usage_{s}")) for s in SENSOR_NAMES)))
     for n, label in MMEN_VARIANTS.items():  # the runs' own average over the cases; no gate columns
         s = stat(idx.values(n, "test_mse_avg"))
         rows.append(["mmen", n, "avg", "test_mse", s.mean, s.std, s.n])
-        md_rows.append(("Avg.", n, label, _f(s), "", "", "", "", "", ""))
+        md_rows.append(("Avg.", n, label, s.cell(), "", "", "", "", "", ""))
     return ("\n## MMEN trained in steps or end to end (Fig. 8a)\n\n"
             "Gate accuracy as in Table I: share of test frames on which the main gate picks the sensor that "
             "case's step-2.1 network weights most. Routed: share of frames sent to each sensor's expert.\n\n"

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mmx_bench.io import markdown_table, write_all
+from mmx_bench.io import fmt, markdown_table, write_all
 from mmx_bench.report import verdicts
 from mmx_bench.report.ablations import S21_PAIRS, cell
 from mmx_bench.report.tables import IncompleteTable, RunIndex, csv_text, provenance, stat
@@ -170,8 +170,8 @@ def claims_table(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str) -
             "(always with one seed). Equivalence: the whole interval inside +-10% of BL's mean. Measured: the "
             "mean paired difference (first named minus second), or the share / ratio named.\n\n"
           + markdown_table(("claim", "paper", "measured", "95% interval", "verdict"),
-                           [(c.text, c.paper, _fmt(c.measured), f"[{_fmt(c.low)}, {_fmt(c.high)}]", f"**{c.verdict}**")
-                            for c in claims], "llrrl")
+                           [(c.text, c.paper, fmt(c.measured, ".4g"), f"[{fmt(c.low, '.4g')}, {fmt(c.high, '.4g')}]",
+                             f"**{c.verdict}**") for c in claims], "llrrl")
           + "\n## The numbers behind each verdict\n\n" + "".join(f"- {c.text}: {c.detail}\n" for c in claims))
     write_all(dict(zip(paths, (csv_doc, md), strict=True)))  # all or none
     missing = [n for n in (*PAPER_AVG, "main_gate") if not idx.seeds(n)]
@@ -180,5 +180,3 @@ def claims_table(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str) -
     return paths
 
 
-def _fmt(x: float) -> str:
-    return "-" if math.isnan(x) else f"{x:.4g}"

@@ -20,7 +20,7 @@ import pandas as pd
 from mmx_bench import tracking
 from mmx_bench.drive.run import drive_networks
 from mmx_bench.drive.schedules import SCHEDULES
-from mmx_bench.io import markdown_table, write_all
+from mmx_bench.io import fmt, markdown_table, write_all
 from mmx_bench.nets import network_spec
 from mmx_bench.report import verdicts
 from mmx_bench.report.tables import IncompleteTable, RunIndex, csv_text, provenance, stat
@@ -163,9 +163,9 @@ def drive_table(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str, wo
     mixed = table[table.case == "mixed"].set_index("network")
     speed = {n: [idx.runs[(f"{n}@mixed", s)].data.metrics.get("steps_per_s", math.nan)
                  for s in idx.seeds(f"{n}@mixed")] for n in networks}
-    detail = [[n, _f(mixed.loc[n, "interventions_per_100m"], 2), _f(mixed.loc[n, "collisions"], 0),
-               _f(mixed.loc[n, "mean_abs_offset_m"], 3), _f(mixed.loc[n, "episodes"], 0),
-               _f(float(np.median(speed[n])) if speed[n] else math.nan, 0)] for n in networks]
+    detail = [[n, fmt(mixed.loc[n, "interventions_per_100m"], ".2f"), fmt(mixed.loc[n, "collisions"], ".0f"),
+               fmt(mixed.loc[n, "mean_abs_offset_m"], ".3f"), fmt(mixed.loc[n, "episodes"], ".0f"),
+               fmt(float(np.median(speed[n])) if speed[n] else math.nan, ".0f")] for n in networks]
     questions = [most_autonomous(idx, networks), offline_vs_closed_loop(idx, networks)]
     any_run = next((r for (k, _), r in idx.runs.items() if "@" in k), None)
     params = any_run.data.params if any_run is not None else {}
@@ -200,8 +200,6 @@ def _pm(mean: float, std: float) -> str:
     return "missing" if math.isnan(mean) else f"{mean:.3f} ± {std:.3f}"
 
 
-def _f(x: float, digits: int) -> str:
-    return "-" if isinstance(x, float) and math.isnan(x) else f"{x:.{digits}f}"
 
 
 def _banner(missing: list[str]) -> str:

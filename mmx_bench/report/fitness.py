@@ -18,7 +18,7 @@ import numpy as np
 
 from mmx_bench.data.bins import PAPER_BIN_PERCENT, STEER_BINS, bin_counts, distance_from_paper
 from mmx_bench.data.format import Dataset
-from mmx_bench.io import markdown_table, write_all
+from mmx_bench.io import fmt, markdown_table, write_all
 from mmx_bench.report import verdicts
 from mmx_bench.report.tables import IncompleteTable, RunIndex, csv_text, provenance, stat
 from mmx_bench.sensors import FAILURE_CASES
@@ -102,12 +102,6 @@ def fitness_rows(idx: RunIndex, ds: Dataset) -> list[Row]:
     return rows
 
 
-def _fmt(x: float) -> str:
-    if math.isnan(x):
-        return "-"
-    if math.isinf(x):
-        return "inf"
-    return f"{x:.3g}"
 
 
 def fitness_table(idx: RunIndex, ds: Dataset, out: Path, profile_tag: str) -> list[Path]:
@@ -129,8 +123,8 @@ def fitness_table(idx: RunIndex, ds: Dataset, out: Path, profile_tag: str) -> li
             "profile's schedule; ratios of the mean test MSE over seeds. The histogram and the bins come from "
             "the dataset.\n\n" + verdict + "\n\n"
           + markdown_table(("property", "paper", "band", "measured", "ok", "seeds", "note"),
-                           [(r.property, _fmt(r.paper), f"{_fmt(r.low)} - {_fmt(r.high)}", _fmt(r.measured), r.ok,
-                             r.n_seeds or "-", r.note) for r in rows], "lrcrccl"))
+                           [(r.property, fmt(r.paper, ".3g"), f"{fmt(r.low, '.3g')} - {fmt(r.high, '.3g')}",
+                             fmt(r.measured, ".3g"), r.ok, r.n_seeds or "-", r.note) for r in rows], "lrcrccl"))
     write_all(dict(zip(paths, (csv_doc, md), strict=True)))  # all or none
     if missing:
         raise IncompleteTable(f"fitness: no finished run for {'; '.join(missing)} (written to {paths[1]})")

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mmx_bench.io import markdown_table, write_all
+from mmx_bench.io import fmt, markdown_table, write_all
 from mmx_bench.report.tables import IncompleteTable, RunIndex, csv_text, provenance
 from mmx_bench.robust.corruptions import CORRUPTIONS, SCALES, SEVERITIES, sensor
 from mmx_bench.robust.run import robustness_networks
@@ -77,16 +77,18 @@ def robustness_table(idx: RunIndex, out: Path, profile_tag: str, fingerprint: st
     ra = {n: [ra_mean(idx, n, c) for c in corr] for n in networks}
     rr = {n: [rra(idx, n, c) for c in corr] for n in networks}
     mra = {n: float(np.mean(ra[n])) for n in networks}
-    ra_rows = [["clean MSE", "", *(_f(mean_metric(idx, n, "mse_clean"), 4) for n in networks)]]
-    ra_rows += [[c, sensor(c), *(_f(ra[n][i], 3) for n in networks)] for i, c in enumerate(corr)]
-    rra_rows = [[c, sensor(c), *(_f(rr[n][i], 3, signed=True) for n in networks)] for i, c in enumerate(corr)]
+    ra_rows = [["clean MSE", "", *(fmt(mean_metric(idx, n, "mse_clean"), ".4f", "missing") for n in networks)]]
+    ra_rows += [[c, sensor(c), *(fmt(ra[n][i], '.3f', 'missing') for n in networks)] for i, c in enumerate(corr)]
+    rra_rows = [[c, sensor(c), *(fmt(rr[n][i], '+.3f', 'missing') for n in networks)] for i, c in enumerate(corr)]
     # the means per degraded sensor too: a single-modality network has RA 1 under the other sensor's corruptions
     for which in ("camera", "lidar", ""):
         pick = [i for i, c in enumerate(corr) if sensor(c) == which or not which]
+        mean_ra = {n: float(np.mean([ra[n][i] for i in pick])) for n in networks}
+        mean_rr = {n: float(np.mean([rr[n][i] for i in pick])) for n in networks}
         ra_rows.append([f"**mRA**{f' ({which})' if which else ''}", "",
-                        *(f"**{_f(float(np.mean([ra[n][i] for i in pick])), 3)}**" for n in networks)])
+                        *(f"**{fmt(mean_ra[n], '.3f', 'missing')}**" for n in networks)])
         rra_rows.append([f"**mRRA**{f' ({which})' if which else ''}", "",
-                         *(f"**{_f(float(np.mean([rr[n][i] for i in pick])), 3, signed=True)}**" for n in networks)])
+                         *(f"**{fmt(mean_rr[n], '+.3f', 'missing')}**" for n in networks)])
     ranked = sorted((n for n in networks if not math.isnan(mra[n])), key=mra.get, reverse=True)
     seeds = sorted({s for n in networks for s in idx.seeds(n)})
     scales = [[c, SCALES[c][0], SCALES[c][1], " / ".join(f"{v:g}" for v in SCALES[c][2])] for c in corr]
@@ -185,5 +187,3 @@ def _div(a: float, b: float) -> float:
     return a / b if b else (math.nan if a == 0 or math.isnan(a) else math.inf)
 
 
-def _f(x: float, digits: int, signed: bool = False) -> str:
-    return "missing" if math.isnan(x) else f"{x:{'+' if signed else ''}.{digits}f}"
