@@ -7,7 +7,7 @@ import pandas as pd
 import pytest
 
 from mmx_bench import evaluate
-from mmx_bench.report import ablations
+from mmx_bench.report import ablations, verdicts
 from mmx_bench.report.tables import RunIndex
 
 
@@ -51,7 +51,7 @@ def _claims(e2e: list[float], steps: list[float], conf: list[tuple[float, float]
     s11 = {"s11": ablations.Cell({"gate_max": {s: a for s, (a, _) in enumerate(conf)}}),
            "s11_nosparsity": ablations.Cell({"gate_max": {s: b for s, (_, b) in enumerate(conf)}}),
            "s11_noentropy": ablations.Cell({})}
-    return ablations.claims(idx, s11, {})
+    return verdicts.claims_markdown(ablations.ablation_claims(idx, s11, {}))
 
 
 def test_claims_hold_only_when_the_paired_interval_excludes_zero_on_the_claimed_side() -> None:
@@ -59,10 +59,11 @@ def test_claims_hold_only_when_the_paired_interval_excludes_zero_on_the_claimed_
     assert "**holds**" in text[0] and "**holds**" in text[1]
     text = _claims([0.10, 0.11, 0.12], [0.20, 0.21, 0.22], [(0.5, 0.6), (0.4, 0.5), (0.3, 0.2)]).splitlines()
     assert "**contradicted**" in text[0] and "**not resolved**" in text[1]
-    assert "n/a (missing runs)" in text[2] and "n/a (missing runs)" in text[3]
+    # no step-2.1 cells, no windows-used numbers: nothing to judge, and the line says so
+    assert all("over 0 seed(s)" in line and "**not resolved**" in line for line in text[2:4])
 
 
 def test_one_seed_reports_only_the_direction() -> None:
     text = _claims([0.3], [0.2], [(0.4, 0.5)]).splitlines()
-    assert "one seed" in text[0] and "agrees with the claim" in text[0]
+    assert "over 1 seed(s)" in text[0] and "the direction agrees with the claim" in text[0]
     assert "does not agree" in text[1] and "holds" not in text[1]

@@ -12,7 +12,8 @@ from mmx_bench.config import REPO_ROOT
 
 LINE = re.compile(r"^Profile `(?P<tag>[^`]+)`, dataset `(?P<dataset>[0-9a-f]{64})`, from MLflow runs of commit\(s\) "
                   r"(?P<commits>[^;]+);", re.M)
-FOLDERS = sorted(p for p in (REPO_ROOT / "results").iterdir() if p.is_dir() and p.name not in ("archive", "calibration"))
+NOT_TABLES = ("archive", "calibration")  # earlier data's results and the calibration's probes
+FOLDERS = sorted(p for p in (REPO_ROOT / "results").iterdir() if p.is_dir() and p.name not in NOT_TABLES)
 
 
 @pytest.mark.parametrize("folder", FOLDERS, ids=[p.name for p in FOLDERS])

@@ -29,9 +29,9 @@ import pandas as pd
 
 from mmx_bench import evaluate
 from mmx_bench.io import markdown_table, write_all
-from mmx_bench.report import verdicts
 from mmx_bench.report.figures import N_FRAMES, SENSOR_COLORS, predictions, save_figure
 from mmx_bench.report.tables import IncompleteTable, RunIndex, Stat, _banner, csv_text, provenance, stat
+from mmx_bench.report.verdicts import Claim, claims_markdown, pair_claim
 from mmx_bench.sensors import FAILURE_CASES, SENSOR_NAMES, WINDOW_NAMES
 
 S11_VARIANTS = {"s11": "both losses", "s11_nosparsity": "no sparsity loss", "s11_noentropy": "no neg.-entropy loss",
@@ -100,11 +100,12 @@ def ablation_tables(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str
     """Write ``ablations.{csv,md}``: the step-1.1, step-2.1 and MMEN sections, then the claims they test."""
     missing = [n for n in needed() if not idx.seeds(n)]
     rows: list[list[object]] = []  # ablations.csv, filled by each section in the order of ablations.md
-    s11_md, s11_cells = _s11_section(idx, rows)
-    s21_md, s21_cells = _s21_section(idx, rows)
+    s11_md, s11 = _s11_section(idx, rows)
+    s21_md, s21 = _s21_section(idx, rows)
     md = ["# Ablations of section IV-D (`make table-ablations`)\n\n", provenance(idx, profile_tag, fingerprint),
           _banner(missing), s11_md, s21_md, _mmen_section(idx, rows)]
-    md.append("\n## The paper's claims, checked on these runs\n\n" + claims(idx, s11_cells, s21_cells)
+    md.append("\n## The paper's claims, checked on these runs\n\n"
+              + claims_markdown(ablation_claims(idx, s11, s21, readings=True))
               + "\nWith several seeds a claim holds when the 95% interval of its paired difference excludes 0 on the "
                 "claimed side; with one seed only the direction is reported (`SEEDS=\"0 1 2\"` for intervals).\n")
     paths = [out / "ablations.csv", out / "ablations.md"]
@@ -125,9 +126,9 @@ def _record(rows: list[list[object]], part: str, network: str, case: int, c: Cel
 
 def _s11_section(idx: RunIndex, rows: list[list[object]]) -> tuple[str, dict[str, Cell]]:
     """Step 1.1 with and without its gate losses on clean inputs: the Markdown section and its cells."""
-    md_rows, cells = [], {}
+    md_rows, cells = [], s11_cells(idx)
     for n, label in S11_VARIANTS.items():
-        c = cells[n] = cell(idx, n, 0)
+        c = cells[n]
         _record(rows, "s11", n, 0, c)
         md_rows.append((n, label, _param(idx, n, "cfg.alpha"), _param(idx, n, "cfg.beta"), c.get("test_mse").cell(),
                         c.get("gate_max").cell(), c.get("gate_entropy").cell(),
@@ -141,10 +142,10 @@ def _s11_section(idx: RunIndex, rows: list[list[object]]) -> tuple[str, dict[str
 
 def _s21_section(idx: RunIndex, rows: list[list[object]]) -> tuple[str, dict[str, Cell]]:
     """Each case's step-2.1 network with and without the sparsity loss, and concatenating: section and cells."""
-    md_rows, cells = [], {}
+    md_rows, cells = [], s21_cells(idx)
     for c_id, (reg, noreg), concat in zip(FAILURE_CASES, S21_PAIRS, S21_CONCAT, strict=True):
         for n in (reg, noreg, concat):
-            c = cells[n] = cell(idx, n, c_id)
+            c = cells[n]
             _record(rows, "s21", n, c_id, c)
             md_rows.append((f"({c_id})", n, c.get("test_mse").cell(), c.get("gate_max").cell(),
                             c.get("gate_entropy").cell(),
@@ -188,56 +189,53 @@ def _pct(s: Stat) -> str:
     return "missing" if s.n == 0 else f"{100 * s.mean:.0f}%"
 
 
-def claims(idx: RunIndex, s11: dict[str, Cell], s21: dict[str, Cell]) -> str:
-    """One line per claim: the numbers it rests on and what they say.
+def s11_cells(idx: RunIndex) -> dict[str, Cell]:
+    """Every step-1.1 variant on clean inputs (case 0)."""
+    return {n: cell(idx, n, 0) for n in S11_VARIANTS}
 
-    A claim compares a regular stage with its ablation seed by seed. With two or more seeds
-    it *holds* when the 95% interval of the paired difference excludes 0 on the claimed side,
-    is *contradicted* when it excludes 0 on the other, and is *not resolved* otherwise; with
-    one seed only the direction of the difference is reported.
-    """
-    def judge(label: str, a: dict[int, float], b: dict[int, float], claimed_sign: int, unit: str = "") -> str:
-        p = verdicts.paired(a, b)
-        if p.seeds == 0:
-            return f"- {label}: n/a (missing runs)"
-        d, nums = p.diff, f"{p.a.cell()} vs {p.b.cell()}{unit}"
-        if d.n < 2:
-            agrees = np.sign(d.mean) == claimed_sign
-            return (f"- {label}: {nums}; one seed, difference {d.mean:+.3f}: the direction "
-                    f"{'agrees' if agrees else 'does not agree'} with the claim (no interval with one seed)")
-        word = {verdicts.HOLDS: "**holds**", verdicts.CONTRADICTED: "**contradicted**"}.get(
-            verdicts.directional(p, claimed_sign), "**not resolved** (the interval contains 0)")
-        return f"- {label}: {nums}; paired difference {d.mean:+.3f}, 95% interval [{d.lo:+.3f}, {d.hi:+.3f}]: {word}"
 
-    def metric(c: Cell | None, m: str) -> dict[int, float]:
-        return c.per_seed.get(m, {}) if c is not None else {}
+def s21_cells(idx: RunIndex) -> dict[str, Cell]:
+    """Every step-2.1 network, regular, without the sparsity loss or concatenating, each on its own case."""
+    return {n: cell(idx, n, c) for c, (reg, noreg), concat in zip(FAILURE_CASES, S21_PAIRS, S21_CONCAT, strict=True)
+            for n in (reg, noreg, concat)}
+
+
+def ablation_claims(idx: RunIndex, s11: dict[str, Cell], s21: dict[str, Cell], readings: bool = False) -> list[Claim]:
+    """Section IV-D's claims, each comparing a regular stage with its ablation seed by seed (``make claims``
+    judges them with the others); with ``readings`` also the two comparisons of this suite's reading of the
+    stage networks (a sum of the gated features against their concatenation), which the paper does not make."""
+    def metric(name: str, m: str, cells: dict[str, Cell]) -> dict[int, float]:
+        return cells[name].per_seed.get(m, {}) if name in cells else {}
 
     def s21_mean(stages: list[str]) -> dict[int, float]:
-        """Per seed, the mean over the five cases (seeds that have all five)."""
-        per = [metric(s21[n], "gate_max") if n in s21 else {} for n in stages]
+        """Per seed, the mean max gate over the five cases' networks (seeds that have all five)."""
+        per = [metric(n, "gate_max", s21) for n in stages]
         seeds = set.intersection(*(set(p) for p in per))
         return {s: float(np.mean([p[s] for p in per])) for s in seeds}
 
-    e2e, steps = idx.by_seed("mmen_e2e", "test_mse_avg"), idx.by_seed("mmen", "test_mse_avg")
-    lines = [
-        judge("End-to-end training does not work well (Fig. 8a): test MSE over cases 1-5, end to end vs multi-step",
-              e2e, steps, +1),
-        judge("Without the sparsity loss the step-1.1 gate is less confident: mean max gate with vs without it",
-              metric(s11["s11"], "gate_max"), metric(s11["s11_nosparsity"], "gate_max"), +1),
-        judge("Without the sparsity loss the step-2.1 gates are less confident (Fig. 8b): mean max gate over the "
-              "five cases, with vs without it", s21_mean([r for r, _ in S21_PAIRS]),
-              s21_mean([n for _, n in S21_PAIRS]), +1),
-        judge("Without the negative-entropy loss the step-1.1 selection collapses onto fewer windows (the paper: "
-              "left, center and rightmost; the leftmost ignored): windows used with vs without it",
-              metric(s11["s11"], "experts_used"), metric(s11["s11_noentropy"], "experts_used"), +1,
-              f" (leftmost chosen on {_pct(s11['s11_noentropy'].get('usage_leftmost'))} of frames without it)"),
-        judge("(Not the paper's claim: its reading.) Fusing as equation 4's mixture makes the step-1.1 gate more "
-              "confident than concatenating: mean max gate, summed vs concatenated",
-              metric(s11["s11"], "gate_max"), metric(s11.get("s11_concat"), "gate_max"), +1),
-        judge("(Not the paper's claim: its reading.) The same for the step-2.1 gates: mean max gate over the five "
-              "cases, summed vs concatenated", s21_mean([r for r, _ in S21_PAIRS]), s21_mean(S21_CONCAT), +1),
-    ]
-    return "\n".join(lines) + "\n"
+    regular, without = [r for r, _ in S21_PAIRS], [n for _, n in S21_PAIRS]
+    out = [pair_claim("mmen_e2e_worse", "End-to-end training of MMEN works worse than the multi-step training "
+                      "(Fig. 8a)", "worse (no number)", idx.by_seed("mmen_e2e", "test_mse_avg"),
+                      idx.by_seed("mmen", "test_mse_avg"), +1, "test MSE avg, end to end vs multi-step"),
+           pair_claim("sparsity_confident_s11", "The sparsity loss makes the step-1.1 gate more confident",
+                      "more confident (Fig. 5)", metric("s11", "gate_max", s11),
+                      metric("s11_nosparsity", "gate_max", s11), +1, "mean max gate, with vs without it"),
+           pair_claim("sparsity_confident_s21", "The sparsity loss makes the step-2.1 gates more confident",
+                      "more confident (Fig. 8b)", s21_mean(regular), s21_mean(without), +1,
+                      "mean max gate over cases 1-5, with vs without it"),
+           pair_claim("nentropy_prevents_collapse", "The negative-entropy loss keeps the step-1.1 selection from "
+                      "collapsing onto fewer windows", "3 windows without it: left / center / rightmost",
+                      metric("s11", "experts_used", s11), metric("s11_noentropy", "experts_used", s11), +1,
+                      "windows used (>= 5% of frames), with vs without it")]
+    if readings:
+        out += [pair_claim("mixture_confident_s11", "(Not the paper's claim: its reading.) Fusing as equation 4's "
+                           "mixture makes the step-1.1 gate more confident than concatenating", "-",
+                           metric("s11", "gate_max", s11), metric("s11_concat", "gate_max", s11), +1,
+                           "mean max gate, summed vs concatenated"),
+                pair_claim("mixture_confident_s21", "(Not the paper's claim: its reading.) The same for the "
+                           "step-2.1 gates", "-", s21_mean(regular), s21_mean(S21_CONCAT), +1,
+                           "mean max gate over cases 1-5, summed vs concatenated")]
+    return out
 
 
 # --- Fig. 8 --------------------------------------------------------------------------------

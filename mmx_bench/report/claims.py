@@ -8,16 +8,15 @@ rule of :mod:`mmx_bench.report.verdicts`: paired by seed, a 95% interval, and ``
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from mmx_bench.io import fmt, markdown_table, write_all
 from mmx_bench.report import verdicts
-from mmx_bench.report.ablations import S21_PAIRS, cell
+from mmx_bench.report.ablations import ablation_claims, s11_cells, s21_cells
 from mmx_bench.report.tables import IncompleteTable, RunIndex, csv_text, provenance, stat
-from mmx_bench.sensors import FAILURE_CASES
+from mmx_bench.report.verdicts import Claim, pair_claim, signed
 
 EQUIVALENCE_MARGIN = 0.10  # "MMEN equals BL": within +-10% of BL's mean test MSE
 ALWAYS = 0.95  # "always picks LiDAR": at least 95% of the frames
@@ -28,31 +27,6 @@ PAPER_FLOP_RATIO = {"camera": 204.69 / 58.15, "lidar": 204.69 / 35.71}
 PAPER_AVG = {"mmen": 0.026, "baseline": 0.026, "netgated": 0.022, "sensor_dropout": 0.031}
 PAPER_CASE2 = {"mmen": 0.033, "baseline": 0.026, "netgated": 0.023, "sensor_dropout": 0.045}
 LABEL = {"mmen": "MMEN", "baseline": "BL", "netgated": "NG", "sensor_dropout": "SD"}
-
-
-@dataclass(frozen=True)
-class Claim:
-    id: str
-    text: str
-    paper: str  # the paper's number or statement
-    measured: float
-    low: float
-    high: float
-    verdict: str
-    detail: str  # the numbers behind the verdict, in words
-
-
-def _pair_claim(cid: str, text: str, paper: str, a: dict[int, float], b: dict[int, float], sign: int,
-                what: str) -> Claim:
-    p = verdicts.paired(a, b)
-    v = verdicts.directional(p, sign)
-    return Claim(cid, text, paper, p.diff.mean, p.diff.lo, p.diff.hi, v,
-                 f"{what}: {p.a.cell(4)} vs {p.b.cell(4)}, paired difference {_signed(p.diff.mean)} over "
-                 f"{p.seeds} seed(s)")
-
-
-def _signed(x: float) -> str:
-    return "n/a" if math.isnan(x) else f"{x:+.4f}"
 
 
 def _all_of(cid: str, text: str, paper: str, parts: list[Claim], sign: int) -> Claim:
@@ -86,38 +60,24 @@ def build_claims(idx: RunIndex) -> list[Claim]:
         verdicts.directional(p, +1), "")
     out.append(Claim("mmen_equals_baseline_avg", "MMEN's average test MSE equals the baseline's (within +-10%)",
                      "0.026 vs 0.026", p.diff.mean, p.diff.lo, p.diff.hi, v,
-                     f"MMEN {p.a.cell(4)} vs BL {p.b.cell(4)}, paired difference {_signed(p.diff.mean)}, margin "
+                     f"MMEN {p.a.cell(4)} vs BL {p.b.cell(4)}, paired difference {signed(p.diff.mean)}, margin "
                      f"+-{margin:.4f}{way}"))
     # Table II: NetGated is best on average.
     others = [n for n in PAPER_AVG if n != "netgated"]
-    parts = [_pair_claim(f"netgated_best_avg_vs_{n}", "", "", idx.by_seed("netgated", "test_mse_avg"),
+    parts = [pair_claim(f"netgated_best_avg_vs_{n}", "", "", idx.by_seed("netgated", "test_mse_avg"),
                          idx.by_seed(n, "test_mse_avg"), -1, f"NG vs {LABEL[n]}") for n in others]
     out.append(_all_of("netgated_best_avg", "NetGated has the lowest average test MSE",
                        " / ".join(f"{LABEL[n]} {PAPER_AVG[n]}" for n in PAPER_AVG), parts, -1))
     # Table II case 2: Sensor Dropout is worst with the LiDAR off.
     others = [n for n in PAPER_CASE2 if n != "sensor_dropout"]
-    parts = [_pair_claim(f"sensor_dropout_worst_case2_vs_{n}", "", "",
+    parts = [pair_claim(f"sensor_dropout_worst_case2_vs_{n}", "", "",
                          idx.by_seed("sensor_dropout", "test_mse_case2"), idx.by_seed(n, "test_mse_case2"), +1,
                          f"SD vs {LABEL[n]}") for n in others]
     out.append(_all_of("sensor_dropout_worst_case2", "Sensor Dropout has the highest test MSE with the LiDAR off "
                        "(case 2)", " / ".join(f"{LABEL[n]} {PAPER_CASE2[n]}" for n in PAPER_CASE2), parts, +1))
     out.append(_flops_claim(idx))
     # Section IV-D and Fig. 8.
-    out.append(_pair_claim("mmen_e2e_worse", "End-to-end training of MMEN works worse than the multi-step "
-                           "training (Fig. 8a)", "worse (no number)", idx.by_seed("mmen_e2e", "test_mse_avg"),
-                           idx.by_seed("mmen", "test_mse_avg"), +1, "test MSE avg, end to end vs multi-step"))
-    c_reg, c_nos, c_noe = (cell(idx, n, 0) for n in ("s11", "s11_nosparsity", "s11_noentropy"))
-    out.append(_pair_claim("sparsity_confident_s11", "The sparsity loss makes the step-1.1 gate more confident",
-                           "more confident (Fig. 5)", c_reg.per_seed.get("gate_max", {}),
-                           c_nos.per_seed.get("gate_max", {}), +1, "mean max gate, with vs without it"))
-    out.append(_pair_claim("sparsity_confident_s21", "The sparsity loss makes the step-2.1 gates more confident",
-                           "more confident (Fig. 8b)", _s21_gate_max(idx, [r for r, _ in S21_PAIRS]),
-                           _s21_gate_max(idx, [n for _, n in S21_PAIRS]), +1,
-                           "mean max gate over cases 1-5, with vs without it"))
-    out.append(_pair_claim("nentropy_prevents_collapse", "The negative-entropy loss keeps the step-1.1 selection "
-                           "from collapsing onto fewer windows", "3 windows without it: left / center / rightmost",
-                           c_reg.per_seed.get("experts_used", {}), c_noe.per_seed.get("experts_used", {}), +1,
-                           "windows used (>= 5% of frames), with vs without it"))
+    out += ablation_claims(idx, s11_cells(idx), s21_cells(idx))
     out += drive_claims(idx)
     return out
 
@@ -128,15 +88,7 @@ def drive_claims(idx: RunIndex) -> list[Claim]:
     from mmx_bench.report.drive import most_autonomous, offline_vs_closed_loop
 
     nets = drive_networks()
-    return [Claim(q.id, q.text, "- (not driven in the paper)", q.measured, q.low, q.high, q.verdict, q.detail)
-            for q in (most_autonomous(idx, nets), offline_vs_closed_loop(idx, nets))]
-
-
-def _s21_gate_max(idx: RunIndex, stages: list[str]) -> dict[int, float]:
-    """Per seed, the mean over the five cases of each case's network's mean max gate."""
-    per = [cell(idx, n, c).per_seed.get("gate_max", {}) for n, c in zip(stages, FAILURE_CASES, strict=True)]
-    seeds = set.intersection(*(set(p) for p in per))
-    return {s: float(np.mean([p[s] for p in per])) for s in seeds}
+    return [most_autonomous(idx, nets), offline_vs_closed_loop(idx, nets)]
 
 
 def _flops_claim(idx: RunIndex) -> Claim:

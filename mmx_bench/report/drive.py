@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import math
 import tempfile
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +23,7 @@ from mmx_bench.io import fmt, markdown_table, write_all
 from mmx_bench.nets import network_spec
 from mmx_bench.report import verdicts
 from mmx_bench.report.tables import IncompleteTable, RunIndex, csv_text, provenance, stat
+from mmx_bench.report.verdicts import Claim
 
 COLUMNS = ["network", "case", "autonomy_mean", "autonomy_std", "interventions_per_100m", "collisions",
            "mean_abs_offset_m", "episodes", "n_seeds"]
@@ -62,25 +62,17 @@ def per_seed(idx: RunIndex, network: str, schedule: str, measure: str = "autonom
 
 
 # --- the two questions ---------------------------------------------------------------------
-@dataclass(frozen=True)
-class Question:
-    id: str
-    text: str
-    measured: float
-    low: float
-    high: float
-    verdict: str
-    detail: str
+NOT_IN_PAPER = "- (not driven in the paper)"
 
 
-def most_autonomous(idx: RunIndex, networks: list[str]) -> Question:
+def most_autonomous(idx: RunIndex, networks: list[str]) -> Claim:
     """MMEN's mixed-episode autonomy against every other network's, paired by seed: holds if MMEN is
     higher than each, contradicted if any is higher than MMEN. Its numbers are those of the rival that
     contradicts it, if one does, else of the closest (the paired difference whose interval reaches lowest)."""
     qid, text = "mmen_most_autonomous_mixed", "MMEN drives with the highest autonomy in mixed episodes"
     means = {n: float(np.mean(list(v.values()))) for n in networks if (v := per_seed(idx, n, "mixed"))}
     if "mmen" not in means or len(means) < 2:
-        return Question(qid, text, math.nan, math.nan, math.nan, verdicts.NOT_RESOLVED,
+        return Claim(qid, text, NOT_IN_PAPER, math.nan, math.nan, math.nan, verdicts.NOT_RESOLVED,
                         "no drive runs of MMEN and another network (make drive)")
     mmen = per_seed(idx, "mmen", "mixed")
     pairs = {n: verdicts.paired(mmen, per_seed(idx, n, "mixed")) for n in means if n != "mmen"}
@@ -91,14 +83,14 @@ def most_autonomous(idx: RunIndex, networks: list[str]) -> Question:
     rival = min(pairs, key=rank.get)
     p = pairs[rival]
     order = ", ".join(f"{n} {means[n]:.3f}" for n in sorted(means, key=means.get, reverse=True))
-    return Question(qid, text, p.diff.mean, p.diff.lo, p.diff.hi, verdicts.all_of(list(said.values())),
+    return Claim(qid, text, NOT_IN_PAPER, p.diff.mean, p.diff.lo, p.diff.hi, verdicts.all_of(list(said.values())),
                     f"highest: {max(means, key=means.get)}; MMEN - {rival} "
                     f"({'higher than MMEN' if said[rival] == verdicts.CONTRADICTED else 'the closest rival'}) = "
                     f"{p.diff.mean:+.3f} "
                     f"paired over {p.seeds} seed(s); autonomy of all: {order}")
 
 
-def offline_vs_closed_loop(idx: RunIndex, networks: list[str]) -> Question:
+def offline_vs_closed_loop(idx: RunIndex, networks: list[str]) -> Claim:
     """Within each whole-episode case, Spearman's rho between the networks' -(offline test MSE) and their
     autonomy, averaged over the cases with at least three networks that have both (case 0: every
     network; cases 1-5: the multimodal ones), per seed; it holds when the interval over seeds lies
@@ -122,10 +114,10 @@ def offline_vs_closed_loop(idx: RunIndex, networks: list[str]) -> Question:
         if per_case:
             rhos[s] = float(np.mean(per_case))
     if not rhos:
-        return Question(qid, text, math.nan, math.nan, math.nan, verdicts.NOT_RESOLVED,
+        return Claim(qid, text, NOT_IN_PAPER, math.nan, math.nan, math.nan, verdicts.NOT_RESOLVED,
                         "no seed has training and drive runs of three networks in one case (make drive)")
     st = stat(list(rhos.values()))
-    return Question(qid, text, st.mean, st.lo, st.hi, verdicts.above(st, 0.0),
+    return Claim(qid, text, NOT_IN_PAPER, st.mean, st.lo, st.hi, verdicts.above(st, 0.0),
                     f"Spearman's rho between -(offline test MSE) and whole-episode autonomy, within each case and "
                     f"averaged over cases: {st.cell(3)} over {st.n} seed(s); per seed "
                     + ", ".join(f"{s}: {r:.3f}" for s, r in rhos.items()))

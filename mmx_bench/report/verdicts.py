@@ -82,6 +82,46 @@ def above(s: Stat, threshold: float) -> str:
     return NOT_RESOLVED
 
 
+@dataclass(frozen=True)
+class Claim:
+    """One claim, judged: the paper's number or statement, ours (the mean paired difference, or the share or
+    ratio named), its 95% interval, the verdict and the numbers behind it in words."""
+
+    id: str
+    text: str
+    paper: str
+    measured: float
+    low: float
+    high: float
+    verdict: str
+    detail: str
+
+
+def signed(x: float) -> str:
+    return "n/a" if math.isnan(x) else f"{x:+.4f}"
+
+
+def pair_claim(cid: str, text: str, paper: str, a: dict[int, float], b: dict[int, float], sign: int,
+               what: str) -> Claim:
+    """``a`` against ``b`` paired by seed, claimed to differ with ``sign`` (+1: ``a`` larger). With one seed the
+    detail says whether the direction agrees, which is all one seed can say."""
+    p = paired(a, b)
+    detail = (f"{what}: {p.a.cell(4)} vs {p.b.cell(4)}, paired difference {signed(p.diff.mean)} over "
+              f"{p.seeds} seed(s)")
+    if p.seeds == 1:
+        agrees = math.copysign(1, p.diff.mean) == sign and p.diff.mean != 0
+        detail += f"; the direction {'agrees' if agrees else 'does not agree'} with the claim (no interval)"
+    return Claim(cid, text, paper, p.diff.mean, p.diff.lo, p.diff.hi, directional(p, sign), detail)
+
+
+def claims_markdown(claims: list[Claim]) -> str:
+    """One line per claim: what it says, the numbers it rests on, its interval and verdict."""
+    def interval(c: Claim) -> str:
+        return "" if math.isnan(c.low) else f", 95% interval [{c.low:+.4f}, {c.high:+.4f}]"
+
+    return "".join(f"- {c.text}: {c.detail}{interval(c)}: **{c.verdict}**\n" for c in claims)
+
+
 def all_of(parts: list[str]) -> str:
     """A claim made of several: holds if every part holds, contradicted if any part is."""
     if CONTRADICTED in parts:
