@@ -148,7 +148,7 @@ def test_expert_stays_in_free_space() -> None:
     style = textures.make_style(np.random.default_rng(0))
     w = world.make_world(np.random.default_rng(5), style, 120.0)
     rec = drive(w, 800, np.random.default_rng(5))
-    assert w.is_free(rec.pose[:, :2]).mean() > 0.99
+    assert np.mean([w.free_at(float(x), float(y)) for x, y in rec.pose[:, :2]]) > 0.99
 
 
 def test_a_changed_habit_leaves_the_episode_starts_alone() -> None:

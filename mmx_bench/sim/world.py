@@ -79,19 +79,9 @@ class World:
     path_offset: np.ndarray  # [P] lateral offset (left positive) the expert keeps to pass obstacles
     path_width: np.ndarray  # [P] corridor width
 
-    def is_free(self, xy: np.ndarray, margin: float = 0.0) -> np.ndarray:
-        """Whether points ``[..., 2]`` lie in free space (and ``margin`` around them in x and y)."""
-        ok = np.ones(xy.shape[:-1], dtype=bool)
-        for dx, dy in ((0, 0), (margin, 0), (-margin, 0), (0, margin), (0, -margin)) if margin else ((0, 0),):
-            ij = np.floor((xy + np.array([dx, dy]) - self.origin) / CELL).astype(np.int64)
-            inside = (ij[..., 0] >= 0) & (ij[..., 1] >= 0) & (ij[..., 0] < self.free.shape[1]) & (
-                ij[..., 1] < self.free.shape[0])
-            ok &= inside & self.free[np.clip(ij[..., 1], 0, self.free.shape[0] - 1),
-                                     np.clip(ij[..., 0], 0, self.free.shape[1] - 1)]
-        return ok
-
     def free_at(self, x: float, y: float, margin: float = 0.0) -> bool:
-        """:meth:`is_free` for one point, in plain Python: the driver asks once per step."""
+        """Whether a point lies in free space (and ``margin`` around it in x and y); plain Python, as the
+        driver asks once per step."""
         gy, gx = self.free.shape
         ox, oy = float(self.origin[0]), float(self.origin[1])
         for dx, dy in ((0, 0), (margin, 0), (-margin, 0), (0, margin), (0, -margin)) if margin else ((0, 0),):

@@ -21,7 +21,7 @@ from mmx_bench.train.runtime import Runtime, output_fn
 
 
 def evaluate_stage(
-    stage: str, cfg: StageConfig, net: nn.Module, dm, fingerprint: str, out_dir: Path, rt: Runtime, teachers: dict,
+    cfg: StageConfig, net: nn.Module, dm, fingerprint: str, out_dir: Path, rt: Runtime, teachers: dict,
 ) -> tuple[dict[str, float], list[Path]]:
     """Test metrics of docs/design.md section 6 and the per-sample predictions artifact."""
     fn = output_fn(net, rt)

@@ -211,7 +211,7 @@ def _record(c, run_id: str, setup: _Setup, net: nn.Module, best_score: float, wo
     from mlflow.entities import Metric
 
     cfg = setup.cfg
-    metrics, artifacts = evaluate_stage(stage, cfg, net, setup.dm, fp, work, setup.rt, setup.teachers)
+    metrics, artifacts = evaluate_stage(cfg, net, setup.dm, fp, work, setup.rt, setup.teachers)
     metrics |= flop_metrics(cfg, net, metrics)
     metrics["val_mse" if cfg.objective == "regress" else "val_loss"] = best_score
     metrics["wall_time_s"] = clock.elapsed()  # over every attempt, if the stage was killed and resumed
