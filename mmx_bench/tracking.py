@@ -1,4 +1,8 @@
-"""The one place that talks to MLflow: tracking URI, tags, runs, queries.
+"""MLflow for the whole suite: tracking URI, tags, run queries, finished runs in one call.
+
+The trainer (``train/stages.py``: Lightning's logger, then the test metrics and the weights) and the
+models (``models.py``: pyfunc models and the registry) log through MLflow's own APIs, with the client
+and tags made here.
 
 The tracking URI is always passed explicitly (MLflow 3 refuses the old ``./mlruns``
 file store that some integrations fall back to): ``MLFLOW_TRACKING_URI`` if set, else
