@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from mmx_bench.io import fmt, markdown_table, write_all
+from mmx_bench.nets import network_spec
 from mmx_bench.report import verdicts
 from mmx_bench.report.ablations import ablation_claims, s11_cells, s21_cells
 from mmx_bench.report.tables import IncompleteTable, RunIndex, csv_text, provenance, stat
@@ -21,8 +22,17 @@ from mmx_bench.report.verdicts import Claim, pair_claim, signed
 EQUIVALENCE_MARGIN = 0.10  # "MMEN equals BL": within +-10% of BL's mean test MSE
 ALWAYS = 0.95  # "always picks LiDAR": at least 95% of the frames
 FLOP_TOLERANCE = 0.05  # each route's FLOP ratio within 5% of the paper's
-# Table III: the baseline's FLOPs over each MMEN route's
-PAPER_FLOP_RATIO = {"camera": 204.69 / 58.15, "lidar": 204.69 / 35.71}
+
+
+def _paper_flop_ratio() -> dict[str, float]:
+    """Table III (the registry's paper numbers): the baseline's FLOPs over each MMEN route's, by route key."""
+    base = network_spec("baseline").rows[0].paper_mflops
+    return {row.key: base / row.paper_mflops for row in network_spec("mmen").rows}
+
+
+PAPER_FLOP_RATIO = _paper_flop_ratio()
+FLOPS_TEXT = "MMEN needs 3.5-5.7x fewer FLOPs than the baseline"  # section IV-E's words
+FLOPS_PAPER = " - ".join(f"{r:.2f}x" for r in sorted(PAPER_FLOP_RATIO.values()))
 # Table II, average and case 2 (Ours / BL / NG / SD)
 PAPER_AVG = {"mmen": 0.026, "baseline": 0.026, "netgated": 0.022, "sensor_dropout": 0.031}
 PAPER_CASE2 = {"mmen": 0.033, "baseline": 0.026, "netgated": 0.023, "sensor_dropout": 0.045}
@@ -58,8 +68,9 @@ def build_claims(idx: RunIndex) -> list[Claim]:
     # which way it differs, wherever the interval says so (also when equivalence is not resolved)
     way = {verdicts.HOLDS: " (MMEN worse)", verdicts.CONTRADICTED: " (MMEN better)"}.get(
         verdicts.directional(p, +1), "")
-    out.append(Claim("mmen_equals_baseline_avg", "MMEN's average test MSE equals the baseline's (within +-10%)",
-                     "0.026 vs 0.026", p.diff.mean, p.diff.lo, p.diff.hi, v,
+    out.append(Claim("mmen_equals_baseline_avg", f"MMEN's average test MSE equals the baseline's (within "
+                     f"+-{EQUIVALENCE_MARGIN:.0%})", f"{PAPER_AVG['mmen']} vs {PAPER_AVG['baseline']}",
+                     p.diff.mean, p.diff.lo, p.diff.hi, v,
                      f"MMEN {p.a.cell(4)} vs BL {p.b.cell(4)}, paired difference {signed(p.diff.mean)}, margin "
                      f"+-{margin:.4f}{way}"))
     # Table II: NetGated is best on average.
@@ -97,13 +108,13 @@ def _flops_claim(idx: RunIndex) -> Claim:
     routes = {r: idx.by_seed("mmen", f"flops_paper_{r}") for r in PAPER_FLOP_RATIO}
     mixed = idx.by_seed("mmen", "flops_paper")
     if not base or not all(routes.values()) or not mixed:
-        return Claim("mmen_flops_fewer", "MMEN needs 3.5-5.7x fewer FLOPs than the baseline", "3.52x - 5.73x",
+        return Claim("mmen_flops_fewer", FLOPS_TEXT, FLOPS_PAPER,
                      math.nan, math.nan, math.nan, verdicts.NOT_RESOLVED, "missing runs")
     b = float(np.mean(list(base.values())))
     ratio = {r: b / float(np.mean(list(v.values()))) for r, v in routes.items()}
     ok = all(abs(ratio[r] / PAPER_FLOP_RATIO[r] - 1) <= FLOP_TOLERANCE for r in ratio)
     weighted = b / float(np.mean(list(mixed.values())))
-    return Claim("mmen_flops_fewer", "MMEN needs 3.5-5.7x fewer FLOPs than the baseline", "3.52x - 5.73x", weighted,
+    return Claim("mmen_flops_fewer", FLOPS_TEXT, FLOPS_PAPER, weighted,
                  ratio["camera"], ratio["lidar"], verdicts.HOLDS if ok else verdicts.CONTRADICTED,
                  f"camera route {ratio['camera']:.2f}x, LiDAR route {ratio['lidar']:.2f}x (each within "
                  f"{FLOP_TOLERANCE:.0%} of the paper's?), {weighted:.2f}x weighted by the routes MMEN took on the "
@@ -119,7 +130,8 @@ def claims_table(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str) -
     md = ("# The paper's claims, judged (`make claims`)\n\n" + provenance(idx, profile_tag, fingerprint)
           + f"\n{n_seeds} seed(s). A comparison is paired by seed; *holds* / *contradicted* when the 95% interval "
             "of the paired difference excludes 0 on the claimed / the other side, *not resolved* otherwise "
-            "(always with one seed). Equivalence: the whole interval inside +-10% of BL's mean. Measured: the "
+            "(always with one seed). Equivalence: the whole interval inside "
+            f"+-{EQUIVALENCE_MARGIN:.0%} of BL's mean. Measured: the "
             "mean paired difference (first named minus second), or the share / ratio named.\n\n"
           + markdown_table(("claim", "paper", "measured", "95% interval", "verdict"),
                            [(c.text, c.paper, fmt(c.measured, ".4g"), f"[{fmt(c.low, '.4g')}, {fmt(c.high, '.4g')}]",
