@@ -11,17 +11,9 @@ import torch
 
 from mmx_bench.config import DriveConfig, load_profile
 from mmx_bench.data.format import Dataset, DatasetError
-from mmx_bench.drive.episodes import (
-    DriveMap,
-    EpisodeLog,
-    constant_policy,
-    expert_policy,
-    heading_error,
-    network_policy,
-    plan_episodes,
-    run_episodes,
-)
+from mmx_bench.drive.episodes import DriveMap, EpisodeLog, heading_error, plan_episodes, run_episodes
 from mmx_bench.drive.metrics import episode_metrics, summarise
+from mmx_bench.drive.policies import constant_policy, expert_policy, network_policy
 from mmx_bench.drive.run import drive_networks, family_metrics, simulated_config
 from mmx_bench.drive.schedules import SCHEDULES, make_schedule
 from mmx_bench.nets import create_network

@@ -20,14 +20,16 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 import torch
+from torch import Tensor
 
 from mmx_bench.config import DriveConfig, SimConfig
 from mmx_bench.drive.schedules import SCHEDULES, Schedule, make_schedule
 from mmx_bench.sensors import apply_failure
-from mmx_bench.sim.driver import HZ, PATH_DS, RIG_AHEAD, Route, rig, truck_speed, truck_step
+from mmx_bench.sim.driver import HZ, MAX_PACE, PATH_DS, RIG_AHEAD, Route, rig, truck_speed, truck_step
 from mmx_bench.sim.render import Renderer
 from mmx_bench.sim.world import CELL, World
 
@@ -36,6 +38,9 @@ HEADING_DS = 1.0  # the path's direction is taken over this far ahead (smooths t
 # A heading counts as "on the path" when it is close to the path's direction anywhere from 1 m behind to
 # 2 m ahead: turning into a corner is not leaving the path.
 HEADING_WINDOW = tuple(range(-int(1.0 / PATH_DS), int(2.0 / PATH_DS) + 1, int(0.25 / PATH_DS)))
+# Start poses: a little off-centre and mis-aligned, with this much more than the clearance around them
+START_LAT_M, START_YAW_SD_DEG, START_MARGIN_M, START_DRAWS = 0.1, 4.0, 0.1, 100
+END_OF_ROUTE_M = 1.5  # an episode ends this close to its route's end
 
 # A policy maps the masked raw batch (cams uint8 [E, 3, 3, H, W], lidar float32 [E, 2, 16, 450]) and the
 # expert's command at each truck's true state (numpy [E]) to {"steer": [E]} and optionally {"route": [E]}.
@@ -82,19 +87,19 @@ def plan_episodes(maps: list[DriveMap], cfg: DriveConfig) -> list[Episode]:
     out = []
     for m, dm in enumerate(maps):
         r = dm.route
-        need = int((cfg.duration_s * 1.4 + 2.0) / PATH_DS)  # the path an episode may drive at full pace
+        need = int((cfg.duration_s * MAX_PACE + 2.0) / PATH_DS)  # the path an episode may drive at full pace
         for s in range(cfg.starts_per_map):
             rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, m, s]))
-            for _ in range(100):  # a start in free space, a little off-centre and mis-aligned
+            for _ in range(START_DRAWS):  # a start in free space, a little off-centre and mis-aligned
                 k = int(rng.integers(0, max(r.n - need, 1)))
-                lat = float(rng.uniform(-0.1, 0.1))
-                dyaw = float(rng.normal(0.0, math.radians(4.0)))
+                lat = float(rng.uniform(-START_LAT_M, START_LAT_M))
+                dyaw = float(rng.normal(0.0, math.radians(START_YAW_SD_DEG)))
                 bx, by, yaw = _on_path(r, k, lat, dyaw)
-                if min(dm.clearance_at(*rig(bx, by, yaw)), dm.clearance_at(bx, by)) >= cfg.clearance_m + 0.1:
+                if min(dm.clearance_at(*rig(bx, by, yaw)), dm.clearance_at(bx, by)) >= cfg.clearance_m + START_MARGIN_M:
                     break
             else:
-                raise ValueError(f"test map {m}: no start with {cfg.clearance_m + 0.1:.2f} m of clearance in 100 "
-                                 "draws (drive.clearance_m too large for these corridors?)")
+                raise ValueError(f"test map {m}: no start with {cfg.clearance_m + START_MARGIN_M:.2f} m of clearance "
+                                 f"in {START_DRAWS} draws (drive.clearance_m too large for these corridors?)")
             for code, name in enumerate(SCHEDULES):
                 srng = np.random.default_rng(np.random.SeedSequence([cfg.seed, m, s, 1000 + code]))
                 sched = make_schedule(name, n_steps, HZ, srng, (cfg.mixed_lo_s, cfg.mixed_hi_s))
@@ -155,6 +160,68 @@ def heading_error(r: Route, idx: int, yaw: float) -> float:
     return best
 
 
+class _Row(NamedTuple):
+    """One step of one episode, as :class:`EpisodeLog` keeps it."""
+
+    command: float  # the policy's answer (NaN allowed)
+    executed: float  # what steered the truck
+    expert: float  # the expert's command at the same state
+    autonomous: bool
+    intervention: bool
+    collision: bool
+    offset: float
+    speed: float
+    after_x: float  # where the command took the rig (before any reset)
+    after_y: float
+    x: float  # the rig pose the sensors were rendered at
+    y: float
+    yaw: float
+    route: int
+    case: int
+
+
+@dataclass
+class _Drive:
+    """What stays fixed while a policy drives: the maps, their renderers, one noise stream per episode."""
+
+    maps: list[DriveMap]
+    episodes: list[Episode]
+    cfg: DriveConfig
+    habits: SimConfig
+    renderers: list[Renderer]
+    streams: list[np.random.Generator]
+
+    @classmethod
+    def of(cls, maps: list[DriveMap], episodes: list[Episode], cfg: DriveConfig, habits: SimConfig,
+           render_seed: int) -> _Drive:
+        renderers = [Renderer(dm.world, np.random.default_rng(np.random.SeedSequence([render_seed, m])),
+                              noise_std=habits.camera_noise, blur_px=habits.camera_blur_px)
+                     for m, dm in enumerate(maps)]
+        # one stream per episode, keyed by what the episode is (map, start, schedule), not by its place in the list
+        streams = [np.random.default_rng(np.random.SeedSequence(
+            [render_seed, ep.map_index, ep.start, SCHEDULES.index(ep.schedule.name)])) for ep in episodes]
+        return cls(maps, episodes, cfg, habits, renderers, streams)
+
+    def observe(self, trucks: list[_Truck], live: list[int], t: int) -> tuple[list, np.ndarray, Tensor, Tensor]:
+        """Each live truck's rig pose and expert command, and the masked sensor batch rendered there."""
+        poses, expert, rendered = [], [], []
+        for e in live:
+            tr, ep = trucks[e], self.episodes[e]
+            dm = self.maps[ep.map_index]
+            rx, ry = rig(tr.bx, tr.by, tr.yaw)
+            poses.append((rx, ry, tr.yaw))
+            speed = truck_speed(dm.speed_map, tr.u)
+            expert.append(dm.route.pursuit(tr.idx, tr.bx, tr.by, tr.yaw, rx, ry, speed, self.habits))
+            rendered.append(self.renderers[ep.map_index].frame(np.array(poses[-1]), self.streams[e]))
+        cams = torch.from_numpy(np.stack([c for c, _ in rendered]))
+        # quantised as the dataset stores the scan (float16)
+        lidar = torch.from_numpy(np.stack([lv for _, lv in rendered]).astype(np.float16).astype(np.float32))
+        case = torch.tensor([int(self.episodes[e].schedule.case[t]) for e in live])
+        cam_off = torch.tensor([int(self.episodes[e].schedule.cam_off[t]) for e in live])
+        cams, lidar = apply_failure(cams, lidar, case, cam_off)
+        return poses, np.array(expert), cams, lidar
+
+
 def run_episodes(policy: Policy, maps: list[DriveMap], episodes: list[Episode], cfg: DriveConfig,
                  habits: SimConfig, render_seed: int = 0, on_step: Callable[[int, int], None] | None = None,
                  keep_frames: int | None = None) -> tuple[list[EpisodeLog], list[tuple[np.ndarray, np.ndarray]]]:
@@ -165,59 +232,35 @@ def run_episodes(policy: Policy, maps: list[DriveMap], episodes: list[Episode], 
     give the same log, whichever other episodes drive beside it.
     """
     n_steps = round(cfg.duration_s * HZ)
-    takeover_steps = max(round(cfg.takeover_s * HZ), 1)
-    renderers = [Renderer(dm.world, np.random.default_rng(np.random.SeedSequence([render_seed, m])),
-                          noise_std=habits.camera_noise, blur_px=habits.camera_blur_px)
-                 for m, dm in enumerate(maps)]
-    # one stream per episode, keyed by what the episode is (map, start, schedule), not by its place in the list
-    streams = [np.random.default_rng(np.random.SeedSequence(
-        [render_seed, ep.map_index, ep.start, SCHEDULES.index(ep.schedule.name)])) for ep in episodes]
-    trucks = []
-    for ep in episodes:
-        r = maps[ep.map_index].route
-        trucks.append(_Truck(*_on_path(r, ep.start, ep.lat, ep.dyaw), idx=ep.start))
+    drive = _Drive.of(maps, episodes, cfg, habits, render_seed)
+    trucks = [_Truck(*_on_path(maps[ep.map_index].route, ep.start, ep.lat, ep.dyaw), idx=ep.start) for ep in episodes]
     frames: list[tuple[np.ndarray, np.ndarray]] = []
-    limit = math.radians(cfg.heading_limit_deg)
     for t in range(n_steps):
         live = [e for e, tr in enumerate(trucks) if not tr.done]
         if not live:
             break
-        poses, expert, rendered = [], [], []
-        for e in live:
-            tr, dm = trucks[e], maps[episodes[e].map_index]
-            rx, ry = rig(tr.bx, tr.by, tr.yaw)
-            poses.append((rx, ry, tr.yaw))
-            speed = truck_speed(dm.speed_map, tr.u)
-            expert.append(dm.route.pursuit(tr.idx, tr.bx, tr.by, tr.yaw, rx, ry, speed, habits))
-            rendered.append(renderers[episodes[e].map_index].frame(np.array(poses[-1]), streams[e]))
-        cams = torch.from_numpy(np.stack([c for c, _ in rendered]))
-        # quantised as the dataset stores the scan (float16)
-        lidar = torch.from_numpy(np.stack([lv for _, lv in rendered]).astype(np.float16).astype(np.float32))
-        case = torch.tensor([int(episodes[e].schedule.case[t]) for e in live])
-        cam_off = torch.tensor([int(episodes[e].schedule.cam_off[t]) for e in live])
-        cams, lidar = apply_failure(cams, lidar, case, cam_off)
-        expert_np = np.array(expert)
-        out = policy(cams, lidar, expert_np)
+        poses, expert, cams, lidar = drive.observe(trucks, live, t)
+        out = policy(cams, lidar, expert)
         command = np.asarray(out["steer"], dtype=np.float64).reshape(-1)
         route = np.asarray(out.get("route", np.full(len(live), -1)), dtype=np.int64).reshape(-1)
         if keep_frames is not None and keep_frames in live:
             i = live.index(keep_frames)
             frames.append((cams[i].numpy(), lidar[i].numpy()))
         for i, e in enumerate(live):
-            tr, dm, ep = trucks[e], maps[episodes[e].map_index], episodes[e]
-            row = _step(tr, dm, cfg, habits, command[i], expert_np[i], limit, takeover_steps)
-            tr.rows.append((*row, *poses[i], route[i], int(ep.schedule.case[t])))
-            if tr.idx >= dm.route.n - int(1.5 / PATH_DS):
-                tr.done = True  # the end of the route
+            tr, ep = trucks[e], episodes[e]
+            dm = maps[ep.map_index]
+            tr.rows.append(_step(tr, dm, cfg, habits, command[i], expert[i], poses[i], route[i],
+                                 int(ep.schedule.case[t])))
+            tr.done = tr.idx >= dm.route.n - int(END_OF_ROUTE_M / PATH_DS)
         if on_step is not None:
             on_step(t + 1, n_steps)
     return [_log(ep, tr.rows) for ep, tr in zip(episodes, trucks, strict=True)], frames
 
 
 def _step(tr: _Truck, dm: DriveMap, cfg: DriveConfig, habits: SimConfig, command: float, expert: float,
-          limit: float, takeover_steps: int) -> tuple:
+          pose: tuple[float, float, float], route: int, case: int) -> _Row:
     """Move one truck by one step under the policy's ``command`` (or the expert's), judge where it got
-    to, hand over if it must; the log row's first part."""
+    to, hand over if it must; the step's log row."""
     r, w = dm.route, dm.world
     auto = tr.takeover_left == 0
     bad_command = auto and not math.isfinite(command)
@@ -231,7 +274,7 @@ def _step(tr: _Truck, dm: DriveMap, cfg: DriveConfig, habits: SimConfig, command
     offset = r.offset(rig_idx, rx, ry)
     collision = not w.free_at(rx, ry, CONTACT_M)
     near = min(dm.clearance_at(rx, ry), dm.clearance_at(tr.bx, tr.by)) < cfg.clearance_m
-    unsafe = collision or near or heading_error(r, tr.idx, tr.yaw) > limit
+    unsafe = collision or near or heading_error(r, tr.idx, tr.yaw) > math.radians(cfg.heading_limit_deg)
     intervene = auto and (unsafe or bad_command)
     if not auto:
         tr.takeover_left -= 1
@@ -239,41 +282,16 @@ def _step(tr: _Truck, dm: DriveMap, cfg: DriveConfig, habits: SimConfig, command
         tr.bx, tr.by, tr.yaw = _on_path(r, rig_idx)
         tr.idx = r.nearest(tr.idx, tr.bx, tr.by)
     if intervene:
-        tr.takeover_left = takeover_steps
-    return command, executed, expert, auto, intervene, collision, offset, speed, rx, ry
+        tr.takeover_left = max(round(cfg.takeover_s * HZ), 1)
+    return _Row(command, executed, expert, auto, intervene, collision, offset, speed, rx, ry, *pose, route, case)
 
 
-def _log(ep: Episode, rows: list) -> EpisodeLog:
-    # row: command, executed, expert, auto, intervene, collision, offset, speed, after x, y, pose x, y, yaw, route, case
-    a = np.array(rows, dtype=np.float64).reshape(-1, 15)
-    return EpisodeLog(ep, a[:, 10:13], a[:, 8:10], a[:, 0], a[:, 1], a[:, 2], a[:, 13].astype(np.int64),
-                      a[:, 14].astype(np.int64), a[:, 3] > 0, a[:, 4] > 0, a[:, 5] > 0, a[:, 6], a[:, 7])
-
-
-# --- policies -----------------------------------------------------------------------------
-def expert_policy(cams: torch.Tensor, lidar: torch.Tensor, expert: np.ndarray) -> dict[str, np.ndarray]:
-    """The expert itself (pure pursuit at the true state): the reference for what a policy could do."""
-    return {"steer": expert}
-
-
-def constant_policy(value: float) -> Policy:
-    def policy(cams: torch.Tensor, lidar: torch.Tensor, expert: np.ndarray) -> dict[str, np.ndarray]:
-        return {"steer": np.full(len(expert), value)}
-
-    return policy
-
-
-def network_policy(outputs: Callable[[torch.Tensor, torch.Tensor], dict[str, torch.Tensor]]) -> Policy:
-    """A trained network's outputs function (``runtime.output_fn``: eval mode, the profile's precision
-    and layout, as the offline evaluation runs it): one batched forward per step; MMEN also reports its
-    route. A module's ``forward_aux`` does as well (the tests)."""
-
-    @torch.inference_mode()
-    def policy(cams: torch.Tensor, lidar: torch.Tensor, expert: np.ndarray) -> dict[str, np.ndarray]:
-        out = outputs(cams, lidar)
-        res = {"steer": out["steer"].float().cpu().numpy()}
-        if "route" in out:
-            res["route"] = out["route"].cpu().numpy()
-        return res
-
-    return policy
+def _log(ep: Episode, rows: list[_Row]) -> EpisodeLog:
+    a = np.array(rows, dtype=np.float64).reshape(-1, len(_Row._fields))
+    col = {name: a[:, i] for i, name in enumerate(_Row._fields)}
+    return EpisodeLog(ep, pose=np.stack([col["x"], col["y"], col["yaw"]], 1),
+                      after=np.stack([col["after_x"], col["after_y"]], 1), command=col["command"],
+                      executed=col["executed"], expert=col["expert"], route=col["route"].astype(np.int64),
+                      case=col["case"].astype(np.int64), autonomous=col["autonomous"] > 0,
+                      intervention=col["intervention"] > 0, collision=col["collision"] > 0, offset=col["offset"],
+                      speed=col["speed"])

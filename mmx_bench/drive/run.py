@@ -23,8 +23,9 @@ from mmx_bench import tracking
 from mmx_bench.config import DataConfig, DriveConfig, from_dict
 from mmx_bench.data.format import Dataset, DatasetError
 from mmx_bench.drive.animation import write_gif
-from mmx_bench.drive.episodes import DriveMap, EpisodeLog, network_policy, plan_episodes, run_episodes
+from mmx_bench.drive.episodes import DriveMap, EpisodeLog, plan_episodes, run_episodes
 from mmx_bench.drive.metrics import summarise
+from mmx_bench.drive.policies import network_policy
 from mmx_bench.drive.schedules import WHOLE
 from mmx_bench.io import short_digest
 from mmx_bench.nets import list_networks, network_spec

@@ -127,9 +127,12 @@ def rig(bx: float, by: float, yaw: float) -> tuple[float, float]:
     return bx + RIG_AHEAD * math.cos(yaw), by + RIG_AHEAD * math.sin(yaw)
 
 
+MAX_PACE = 1.4  # m/s, the fastest operator's pace
+
+
 def draw_pace(rng: np.random.Generator) -> float:
     """The operator's pace on a map (m/s), the first draw of its recording."""
-    return float(rng.uniform(0.9, 1.4))
+    return float(rng.uniform(0.9, MAX_PACE))
 
 
 def truck_speed(speed_map: float, u: float) -> float:
