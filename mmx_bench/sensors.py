@@ -45,6 +45,7 @@ CASES = {
     5: "LiDAR right 60 deg off",
 }
 FAILURE_CASES = (1, 2, 3, 4, 5)
+PARTIAL_LIDAR_CASES = (3, 4, 5)  # the cases that disable a third of the scan
 NO_CAMERA = -1  # case 1's draw that disables no camera
 _LIDAR_OFF_COLS = {2: (0, LIDAR_COLS), 3: (0, 150), 4: (150, 300), 5: (300, 450)}
 
@@ -68,8 +69,9 @@ def failure_masks(case: torch.Tensor, cam_choice: torch.Tensor) -> tuple[torch.T
     """
     if case.shape != cam_choice.shape or case.dim() != 1:
         raise ValueError(f"case {tuple(case.shape)} and cam_choice {tuple(cam_choice.shape)}: expected two [B] tensors")
-    if bool(((case < 0) | (case > 5)).any()):
-        raise ValueError(f"failure case values {sorted(set(case.tolist()))}: expected values in 0..5")
+    if bool(((case < min(CASES)) | (case > max(CASES))).any()):
+        raise ValueError(f"failure case values {sorted(set(case.tolist()))}: expected values in "
+                         f"{min(CASES)}..{max(CASES)}")
     dev = case.device
     cams_idx = torch.arange(N_CAMS, device=dev)
     cam_keep = ~((case == 1)[:, None] & (cam_choice[:, None] == cams_idx[None, :]))
@@ -119,7 +121,7 @@ def keyed_uniform_int(keys: Sequence[int | str], index: np.ndarray | torch.Tenso
 
 def eval_camera_choice(fingerprint: str, split: str, index: np.ndarray | torch.Tensor) -> torch.Tensor:
     """Case 1's disabled camera at evaluation: depends on (dataset, split, sample) only."""
-    return torch.from_numpy(keyed_uniform_int(("case1", fingerprint, split), index, 4) - 1)
+    return torch.from_numpy(keyed_uniform_int(("case1", fingerprint, split), index, N_CAMS + 1) + NO_CAMERA)
 
 
 def train_draws(
@@ -128,7 +130,7 @@ def train_draws(
     """Training draws: each sample's case (uniform over ``cases``) and case 1's camera."""
     cases_t = torch.tensor([check_case(c) for c in cases], dtype=torch.int64)
     pick = keyed_uniform_int(("train-case", seed, epoch), index, len(cases_t))
-    cam = keyed_uniform_int(("train-cam", seed, epoch), index, 4) - 1
+    cam = keyed_uniform_int(("train-cam", seed, epoch), index, N_CAMS + 1) + NO_CAMERA  # none, or a camera
     return cases_t[torch.from_numpy(pick)], torch.from_numpy(cam)
 
 

@@ -140,7 +140,7 @@ def batch_figure(rows: list[dict[str, object]], path: Path) -> Path | None:
         if sel:
             ratio = statistics.median(_float(r, "flop_ratio_vs_baseline") for r in sel)
             ax.axhline(ratio, color="k", ls="--", lw=1, label="FLOP ratio")
-            ax.axhline(0.8 * ratio, color="k", ls=":", lw=1, label="80% of it")
+            ax.axhline(TARGET_LARGE / 100 * ratio, color="k", ls=":", lw=1, label=f"{TARGET_LARGE:.0f}% of it")
         ax.set_xscale("log", base=2)
         ax.set_xlabel("batch size")
         ax.set_title(f"MMEN routed to {route}" if route != "mixed" else "MMEN, mixed routes")
@@ -246,7 +246,8 @@ def parts_markdown(timings: list[Timing], rows: list[dict[str, object]]) -> str:
     out = [line(c.network, c.network) for c in timings if c.variant == variants[0]]
     out += [line(f"whole route: {n}", n) for n in ("mmen_lidar", "mmen_camera", "baseline") if n in mflops]
     for n in ("mmen_lidar", "mmen_camera"):
-        budget = [ms[("baseline", v)] / (0.8 * ratio[n]) if ("baseline", v) in ms and n in ratio else None
+        share = TARGET_LARGE / 100
+        budget = [ms[("baseline", v)] / (share * ratio[n]) if ("baseline", v) in ms and n in ratio else None
                   for v in variants]
         out.append((f"80% target: {n} at most", "", *(x for t in budget for x in (cell(t), ""))))
     header = ("part", "MFLOPs", *(x for v in variants for x in (f"{v} ms", "GFLOP/s")))

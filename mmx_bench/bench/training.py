@@ -107,6 +107,7 @@ def train_rate(case: TrainCase, data: Path, batch: int, steps: int, skip: int, n
     """Training samples/s of ``case.stage`` (random weights; its frozen parts frozen) for ``steps`` batches;
     for s3 the share of samples its main gate routed to LiDAR goes to ``case.lidar_shares``."""
     from mmx_bench.data.batches import batch_loader
+    from mmx_bench.data.bins import STEER_BINS
     from mmx_bench.data.module import DriveDataModule
     from mmx_bench.train.checkpoints import build_net
     from mmx_bench.train.modules import StageModule
@@ -116,8 +117,8 @@ def train_rate(case: TrainCase, data: Path, batch: int, steps: int, skip: int, n
     cfg = load_stage(case.stage)
     torch.manual_seed(0)
     net = build_net(cfg)
-    dm = DriveDataModule(data, batch_size=batch, samples_per_bin=math.ceil(steps * batch / 7) + 1, seed=0,
-                         num_workers=num_workers)
+    per_bin = math.ceil(steps * batch / len(STEER_BINS)) + 1  # enough balanced samples for the steps
+    dm = DriveDataModule(data, batch_size=batch, samples_per_bin=per_bin, seed=0, num_workers=num_workers)
     module = StageModule(net, cfg, 0, dm.fingerprint, None, channels_last=case.channels_last)
     loader = dm.train_dataloader()
     if case.source == "memory":

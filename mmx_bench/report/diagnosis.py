@@ -20,7 +20,7 @@ from pathlib import Path
 from mmx_bench.data.bins import STEER_BINS
 from mmx_bench.io import markdown_table, write_all
 from mmx_bench.report.tables import IncompleteTable, RunIndex, _banner, csv_text, provenance, stat
-from mmx_bench.sensors import FAILURE_CASES, SENSOR_NAMES, WINDOW_NAMES, WINDOW_R
+from mmx_bench.sensors import FAILURE_CASES, PARTIAL_LIDAR_CASES, SENSOR_NAMES, WINDOW_NAMES, WINDOW_R
 
 NEEDED = ("windows", "lidar_only", "lidar_gating", "lidar_gate", "teacher_crop", "mmen_routes", "s3_lr", "s3_bn",
           "mmen")
@@ -114,7 +114,7 @@ def _crop_on_disabled(cell: _Cells) -> str:
           cell("mmen_routes", f"test_crop_disabled_share_case{c}", "e", c, 3),
           cell("mmen_routes", f"test_crop_hits_disabled_case{c}", "e", c, 3),
           cell("mmen_routes", f"test_mse_case{c}_crop_hits_disabled", "e", c),
-          cell("mmen_routes", f"test_mse_case{c}_route_lidar", "e", c)) for c in (3, 4, 5)]
+          cell("mmen_routes", f"test_mse_case{c}_route_lidar", "e", c)) for c in PARTIAL_LIDAR_CASES]
     return ("\n## (e) The LiDAR crop on disabled columns (cases 3-5)\n\n"
             + markdown_table(("case", "routed to LiDAR", "disabled share of its crop", "frames: LiDAR and crop on "
                               "disabled columns", "LiDAR MSE on those frames", "LiDAR MSE, all frames"), t, "lrrrrr"))

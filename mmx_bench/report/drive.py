@@ -24,6 +24,7 @@ from mmx_bench.nets import network_spec
 from mmx_bench.report import verdicts
 from mmx_bench.report.tables import IncompleteTable, RunIndex, csv_text, provenance, stat
 from mmx_bench.report.verdicts import Claim
+from mmx_bench.sensors import CASES
 
 COLUMNS = ["network", "case", "autonomy_mean", "autonomy_std", "interventions_per_100m", "collisions",
            "mean_abs_offset_m", "episodes", "n_seeds"]
@@ -100,7 +101,7 @@ def offline_vs_closed_loop(idx: RunIndex, networks: list[str]) -> Claim:
     rhos: dict[int, float] = {}
     for s in sorted({s for n in networks for s in idx.seeds(f"{n}@whole")}):
         per_case = []
-        for c in range(6):
+        for c in CASES:
             pairs = []
             for n in networks:
                 run, drive = idx.runs.get((n, s)), idx.runs.get((f"{n}@whole", s))

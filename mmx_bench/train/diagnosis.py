@@ -35,6 +35,7 @@ from mmx_bench.nets.gates import window_gate_value
 from mmx_bench.sensors import (
     FAILURE_CASES,
     LIDAR_INDEX,
+    PARTIAL_LIDAR_CASES,
     SENSOR_NAMES,
     WINDOW,
     crop_lidar,
@@ -118,7 +119,7 @@ def mmen_routes_metrics(preds: dict[int, dict[str, np.ndarray]]) -> dict[str, fl
         out[f"test_mse_case{case}_oracle"] = float(err.min(1).mean())
         out[f"test_regret_case{case}"] = gate - float(fixed.min())
         out[f"test_regret_oracle_case{case}"] = gate - float(err.min(1).mean())
-        if case not in (3, 4, 5):  # the cases that disable a part of the scan
+        if case not in PARTIAL_LIDAR_CASES:
             continue
         share = overlap_share(p["g_l_forced"], case)
         to_lidar = p["route"] == LIDAR_INDEX
