@@ -66,24 +66,30 @@ def finished_seconds(final: Path) -> float:
     return float(final_meta(final).get("metrics", {}).get("wall_time_s", 0.0))
 
 
+def seconds_per_cost(done: list[tuple[str, Path]]) -> float | None:
+    """The measured seconds per cost unit (``stage_cost``) over finished stages and their files; None before
+    any has finished. The time left is this rate times the cost left."""
+    cost = sum(stage_cost(s) for s, _ in done)
+    return sum(finished_seconds(f) for _, f in done) / cost if cost > 0 else None
+
+
 def progress(paths_for_seed: dict[int, StagePaths], current: str, seed: int) -> str:
     """``matrix k/N done; about ... of stage time left`` over every stage and seed of the group ``current``
     belongs to (one folder of ``STAGE_DIRS``). Stage time: ``make -jN`` runs N stages at once."""
     stages = next((g for g in (list_stages(w, strict=False) for w in STAGE_DIRS) if current in g), [current])
-    done_s, done_cost, todo_cost = 0.0, 0.0, 0.0
-    n_done, n_all = 0, 0
+    done: list[tuple[str, Path]] = []
+    todo: list[str] = []
     for paths in paths_for_seed.values():
         for s in stages:
-            n_all += 1
             f = paths.final(s)
             if f.is_file():
-                n_done += 1
-                done_s += finished_seconds(f)
-                done_cost += stage_cost(s)
+                done.append((s, f))
             else:
-                todo_cost += stage_cost(s)
-    eta = f", about {fmt_s(done_s / done_cost * todo_cost)} of stage time left" if done_cost > 0 else ""
-    return f"[matrix] starting {current} seed {seed}: {n_done}/{n_all} stages done{eta} (make status: the whole plan)"
+                todo.append(s)
+    rate = seconds_per_cost(done)
+    eta = f", about {fmt_s(rate * sum(map(stage_cost, todo)))} of stage time left" if rate is not None else ""
+    return (f"[matrix] starting {current} seed {seed}: {len(done)}/{len(done) + len(todo)} stages done{eta} "
+            "(make status: the whole plan)")
 
 
 def _network_rules(folder: str, var: str, nets: list[str], deps: str) -> list[str]:

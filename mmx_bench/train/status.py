@@ -21,7 +21,7 @@ from pathlib import Path
 from mmx_bench.config import STAGE_DIRS, list_stages
 from mmx_bench.io import fmt_s
 from mmx_bench.train.checkpoints import stage_paths
-from mmx_bench.train.matrix import finished_seconds, stage_cost
+from mmx_bench.train.matrix import seconds_per_cost, stage_cost
 
 _STAGE = re.compile(r"-m mmx_bench (train|drive-net|robustness-net) (\S+) .*?--seed (\d+)")
 _OTHER = re.compile(r"-m mmx_bench ([a-z][a-z0-9-]*)")
@@ -98,9 +98,7 @@ def status(plan: Plan, tag: str, seeds: list[int], jobs: int = 2) -> str:
     if other := [x for x in plan.stages if x[0] not in costs]:
         finished["other"], left["other"] = [], other
     done = [x for f in finished.values() for x in f]
-    done_cost = sum(cost(s) for s, _ in done)
-    rate = (sum(finished_seconds(stage_paths(tag, seed).final(s)) for s, seed in done) / done_cost
-            if done_cost > 0 else None)  # seconds per cost unit
+    rate = seconds_per_cost([(s, stage_paths(tag, seed).final(s)) for s, seed in done])
 
     def time(stages: list[tuple[str, int]], parallel: int = 1) -> str:
         return fmt_s(rate * sum(cost(s) for s, _ in stages) / parallel) if rate is not None else "?"
