@@ -87,14 +87,15 @@ def run_stage(stage: str, profile_name: str, seed: int, data_dir: Path | None = 
             print(f"[{stage} seed {seed}] restored {final} from its FINISHED MLflow run (not trained again)")
             return final
 
+    job = _Job(stage, seed, profile, tag, uri, ds, work, final)
     clock = StageClock(work, resumes=_last_checkpoint(work).is_file())  # _fit resumes from it
     setup = _setup(stage, cfg, profile, seed, data_path, paths, fp)
-    run_id = _open_run(c, work, stage, cfg, tag, seed, ds, profile_name, setup.params) if rank0 else None
+    run_id = _open_run(c, job, cfg, setup.params) if rank0 else None
     try:
-        net, best_score = _fit(setup, work, stage, seed, profile, uri, run_id, rank0, clock)
+        net, best_score = _fit(setup, job, run_id, rank0, clock)
         if net is None:  # a DDP rank other than 0: its part is done
             return final
-        metrics = _record(c, run_id, setup, net, best_score, work, stage, seed, tag, fp, final, clock)
+        metrics = _record(c, run_id, setup, net, best_score, job, clock)
     except BaseException:
         if rank0:
             c.set_terminated(run_id, "FAILED")
@@ -103,6 +104,21 @@ def run_stage(stage: str, profile_name: str, seed: int, data_dir: Path | None = 
                         if a.startswith(("test_mse", "gate_acc")) and "_bin" not in a)
     print(f"[{stage} seed {seed}] done in {metrics['wall_time_s']:.0f}s: {summary}", flush=True)
     return final
+
+
+@dataclass(frozen=True)
+class _Job:
+    """Which stage trains where: the stage and seed, the profile and its tag, the MLflow store, the dataset,
+    the work folder and the finished file it makes last."""
+
+    stage: str
+    seed: int
+    profile: Profile
+    tag: str
+    uri: str
+    ds: Dataset
+    work: Path
+    final: Path
 
 
 @dataclass
@@ -145,25 +161,25 @@ def _setup(stage: str, cfg: StageConfig, profile: Profile, seed: int, data_path:
     return _Setup(cfg, rt, net, dm, teachers, module, epochs, params)
 
 
-def _open_run(c, work: Path, stage: str, cfg: StageConfig, tag: str, seed: int, ds: Dataset, profile_name: str,
-              params: dict) -> str:
+def _open_run(c, job: _Job, cfg: StageConfig, params: dict) -> str:
     """The stage's MLflow run: an interrupted attempt's (reattached) or a new one, with its params, its
     dataset as an input and its stage file's comment as description."""
-    exp_id = tracking.experiment_id(c, tracking.experiment_name(profile_name))
+    stage, seed = job.stage, job.seed
+    exp_id = tracking.experiment_id(c, tracking.experiment_name(job.profile.name))
     tags = tracking.run_tags(tracking.run_kind(stage), tracking.run_stage_id(stage),
-                             tracking.run_network_id(stage, cfg), tag, seed, ds.fingerprint)
+                             tracking.run_network_id(stage, cfg), job.tag, seed, job.ds.fingerprint)
     tags["mlflow.note.content"] = stage_description(stage)
-    run_id = tracking.resume_run_id(c, work)
+    run_id = tracking.resume_run_id(c, job.work)
     if run_id is None:
         run_id = c.create_run(exp_id, run_name=f"{stage}-seed{seed}", tags=tags).info.run_id
-        atomic_write_text(work / "mlflow_run_id", run_id)
+        atomic_write_text(job.work / "mlflow_run_id", run_id)
     else:
         c.update_run(run_id, status="RUNNING")
         print(f"[{stage} seed {seed}] resuming MLflow run {run_id}")
     try:
         existing = c.get_run(run_id).data.params
         c.log_batch(run_id, params=[tracking.param(a, v) for a, v in params.items() if a not in existing])
-        tracking.log_dataset(c, run_id, ds, "train")  # a reattached run keeps its one input
+        tracking.log_dataset(c, run_id, job.ds, "train")  # a reattached run keeps its one input
     except BaseException:
         c.set_terminated(run_id, "FAILED")
         raise
@@ -175,8 +191,8 @@ def _last_checkpoint(work: Path) -> Path:
     return work / "checkpoints" / "last.ckpt"
 
 
-def _fit(setup: _Setup, work: Path, stage: str, seed: int, profile: Profile, uri: str, run_id: str | None,
-         rank0: bool, clock: StageClock) -> tuple[nn.Module | None, float]:
+def _fit(setup: _Setup, job: _Job, run_id: str | None, rank0: bool,
+         clock: StageClock) -> tuple[nn.Module | None, float]:
     """Train (resuming from the last Lightning checkpoint if one is there); rank 0 gets the best-on-val
     network back, in fp32 and the default memory layout, with its val score."""
     import lightning as L
@@ -184,11 +200,12 @@ def _fit(setup: _Setup, work: Path, stage: str, seed: int, profile: Profile, uri
 
     from mmx_bench.train.progress import EpochPrinter, FaultInjection
 
-    logger = StageLogger(experiment_name=tracking.experiment_name(profile.name), tracking_uri=uri, run_id=run_id,
-                         log_model=False) if rank0 else False
+    profile, work = job.profile, job.work
+    logger = StageLogger(experiment_name=tracking.experiment_name(profile.name), tracking_uri=job.uri,
+                         run_id=run_id, log_model=False) if rank0 else False
     ckpt_cb = ModelCheckpoint(dirpath=work / "checkpoints", filename="best", monitor="val_loss", mode="min",
                               save_last=True)
-    callbacks = [ckpt_cb, EpochPrinter(stage, seed, clock)]
+    callbacks = [ckpt_cb, EpochPrinter(job.stage, job.seed, clock)]
     if os.environ.get("MMX_FAULT"):
         callbacks.append(FaultInjection(os.environ["MMX_FAULT"]))
     trainer = L.Trainer(max_epochs=setup.epochs, logger=logger, callbacks=callbacks,
@@ -205,25 +222,25 @@ def _fit(setup: _Setup, work: Path, stage: str, seed: int, profile: Profile, uri
     return net.float().cpu().to(memory_format=torch.contiguous_format), float(ckpt_cb.best_model_score)
 
 
-def _record(c, run_id: str, setup: _Setup, net: nn.Module, best_score: float, work: Path, stage: str, seed: int,
-            tag: str, fp: str, final: Path, clock: StageClock) -> dict[str, float]:
+def _record(c, run_id: str, setup: _Setup, net: nn.Module, best_score: float, job: _Job,
+            clock: StageClock) -> dict[str, float]:
     """Evaluate on test, log metrics and artifacts, mark the run FINISHED, and only then make the file."""
     from mlflow.entities import Metric
 
-    cfg = setup.cfg
+    cfg, fp, work = setup.cfg, job.ds.fingerprint, job.work
     metrics, artifacts = evaluate_stage(cfg, net, setup.dm, fp, work, setup.rt, setup.teachers)
     metrics |= flop_metrics(cfg, net, metrics)
     metrics["val_mse" if cfg.objective == "regress" else "val_loss"] = best_score
     metrics["wall_time_s"] = clock.elapsed()  # over every attempt, if the stage was killed and resumed
     now = int(time.time() * 1000)
     c.log_batch(run_id, metrics=[Metric(a, float(v), now, 0) for a, v in metrics.items()])
-    meta = stage_meta(stage, cfg.network, fp, net, seed, tag, run_id, metrics)
+    meta = stage_meta(job.stage, cfg.network, fp, net, job.seed, job.tag, run_id, metrics)
     weights = work / "weights.pt"
     save_final(weights, net, meta)
     for a in [*artifacts, weights]:
         c.log_artifact(run_id, str(a))
     c.set_terminated(run_id, "FINISHED")
-    os.replace(weights, final)  # last: the make target exists only for a finished, recorded stage
+    os.replace(weights, job.final)  # last: the make target exists only for a finished, recorded stage
     return metrics
 
 
