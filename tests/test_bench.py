@@ -10,7 +10,7 @@ import torch
 
 from mmx_bench import tracking
 from mmx_bench.bench import inference, inputs, report
-from mmx_bench.bench.timing import Timing
+from mmx_bench.bench.timing import Rounds, Timing
 from mmx_bench.nets import create_network, flop_rows
 from mmx_bench.sensors import LIDAR_INDEX
 
@@ -27,8 +27,8 @@ def quick_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[list[dict[str, 
     uri = f"sqlite:///{out}/mlflow.db"
     mp = pytest.MonkeyPatch()
     mp.setenv("MMX_RUNS_DIR", str(out / "no-runs"))  # no checkpoint: the forced mix
-    rows = inference.run_bench(out, batches=(1, 4), rounds=2, min_run_time=1e-4, warmup=1, uri=uri, mflops=MFLOPS,
-                          training=False, onnx=False)
+    rows = inference.run_bench(out, batches=(1, 4), how=Rounds(rounds=2, min_run_time=1e-4, warmup=1, quick=True),
+                               uri=uri, mflops=MFLOPS, training=False, onnx=False)
     mp.undo()
     return rows, out, uri
 

@@ -30,7 +30,7 @@ from mmx_bench import deploy, tracking
 from mmx_bench.bench.inputs import MixedBatch, gate_routes, mixed_batch, random_batch, route_fractions
 from mmx_bench.bench.parts import mmen_part_timings, onnx_part_timings
 from mmx_bench.bench.runners import OnnxRunners, TorchRunners
-from mmx_bench.bench.timing import Timing, measure, result_rows
+from mmx_bench.bench.timing import FULL, QUICK, Rounds, Timing, measure, result_rows
 from mmx_bench.config import results_root
 from mmx_bench.io import atomic_write_text
 from mmx_bench.nets import flop_rows
@@ -122,22 +122,21 @@ def part_timings(variants: tuple[str, ...], runners: OnnxRunners | None) -> list
     return parts + (onnx_part_timings(runners) if runners is not None else [])
 
 
-def training_half(out_dir: Path, threads: int, baseline_mflops: float, min_run_time: float,
+def training_half(out_dir: Path, threads: int, baseline_mflops: float, quick: bool,
                   ) -> tuple[list[dict[str, object]], str, list[Path]]:
     """The training bench: its rows, its section of bench.md, and ``bench_train.csv``."""
     from mmx_bench.bench import training
 
-    rows, md = training.run_training_bench(threads, baseline_mflops=baseline_mflops, quick=min_run_time < 0.1)
+    rows, md = training.run_training_bench(threads, baseline_mflops=baseline_mflops, quick=quick)
     path = out_dir / "bench_train.csv"
     atomic_write_text(path, report.rows_csv(list(dict.fromkeys(k for r in rows for k in r)), rows))
     return rows, md, [path]
 
 
-def run_bench(out_dir: Path, *, batches: tuple[int, ...] = CURVE_BATCHES, threads: int = 2, rounds: int = 5,
-              min_run_time: float = 0.5, warmup: int = 10, ablation: bool = False, profile: str | None = None,
-              log: bool = True, uri: str | None = None, mflops: dict[str, float] | None = None,
-              training: bool = True, onnx: bool = True, rows: tuple[str, ...] | None = None,
-              ) -> list[dict[str, object]]:
+def run_bench(out_dir: Path, *, batches: tuple[int, ...] = CURVE_BATCHES, threads: int = 2, how: Rounds = FULL,
+              ablation: bool = False, profile: str | None = None, log: bool = True, uri: str | None = None,
+              mflops: dict[str, float] | None = None, training: bool = True, onnx: bool = True,
+              rows: tuple[str, ...] | None = None) -> list[dict[str, object]]:
     """Measure, write ``bench.csv`` / ``bench.md`` / ``bench_batch.png`` under ``out_dir``, log to MLflow (the
     exported ONNX files as artifacts); returns the rows.
 
@@ -163,10 +162,11 @@ def run_bench(out_dir: Path, *, batches: tuple[int, ...] = CURVE_BATCHES, thread
         parts = part_timings(variants, runners) if 1 in batches else []
         timings += parts
         load_before = _load()
-        print(f"bench: {len(timings)} timings, {rounds} rounds, {threads} threads (load {load_before})", flush=True)
-        measure(timings, threads, rounds, min_run_time, warmup)
+        print(f"bench: {len(timings)} timings, {how.rounds} rounds, {threads} threads (load {load_before})",
+              flush=True)
+        measure(timings, threads, how)
         result = result_rows(timings[: len(timings) - len(parts)], mflops["baseline"], threads)
-        train_rows, training_md, artifacts = training_half(out_dir, threads, mflops["baseline"], min_run_time) \
+        train_rows, training_md, artifacts = training_half(out_dir, threads, mflops["baseline"], how.quick) \
             if training else ([], "", [])
         figure = report.batch_figure(result, out_dir / "bench_batch.png")
         if figure is not None:
@@ -175,9 +175,9 @@ def run_bench(out_dir: Path, *, batches: tuple[int, ...] = CURVE_BATCHES, thread
                                                (report.parts_markdown(parts, result) if parts else "") + training_md)
         print(md_path.read_text())
         if log:
-            params = {"threads": threads, "rounds": rounds, "min_run_time_s": min_run_time, "warmup": warmup,
-                      "batches": " ".join(map(str, batches)), "torch": torch.__version__, "dtype": "float32",
-                      "mixed_batch": mixed.source[:250]}
+            params = {"threads": threads, "rounds": how.rounds, "min_run_time_s": how.min_run_time,
+                      "warmup": how.warmup, "batches": " ".join(map(str, batches)), "torch": torch.__version__,
+                      "dtype": "float32", "mixed_batch": mixed.source[:250]}
             exported = tuple(sorted(onnx_dir.glob("*.onnx")))
             options = {v: o.label() for v, o in VARIANTS.items() if o is not None}
             report.log_bench(result, stages, params, (csv_path, md_path, *artifacts), exported, uri, options)
@@ -191,10 +191,10 @@ def run_bench(out_dir: Path, *, batches: tuple[int, ...] = CURVE_BATCHES, thread
 def main(args: argparse.Namespace) -> list[dict[str, object]]:
     """``mmx-bench bench`` (the command line parses the arguments; this module does not import it)."""
     batches = tuple(int(b) for b in args.batches.split()) if args.batches else CURVE_BATCHES
-    rounds, min_run_time, warmup = args.rounds, args.min_run_time, 10
+    how = Rounds(rounds=args.rounds, min_run_time=args.min_run_time)
     if args.quick:
-        batches, rounds, min_run_time, warmup = (1, 8), 1, 0.01, 1
+        batches, how = (1, 8), QUICK
     return run_bench(Path(args.out) if args.out else results_root(), batches=batches, threads=args.threads,
-                     rounds=rounds, min_run_time=min_run_time, warmup=warmup, ablation=args.ablation,
+                     how=how, ablation=args.ablation,
                      profile=args.profile, log=not args.no_mlflow, training=not args.no_training,
                      onnx=not args.no_onnx)

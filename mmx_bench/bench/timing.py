@@ -25,13 +25,28 @@ class Timing:
     times: list[float] = field(default_factory=list)  # per round: the median seconds per call
 
 
-def measure(timings: list[Timing], threads: int, rounds: int, min_run_time: float, warmup: int,
-            log: Callable[[str], None] = print) -> None:
+@dataclass(frozen=True)
+class Rounds:
+    """How long the benchmark measures: ``rounds`` interleaved rounds, each timing a blocked autorange of at
+    least ``min_run_time`` s after ``warmup`` calls; ``quick`` (``--quick``, the tests) also shortens the
+    training half."""
+
+    rounds: int = 5
+    min_run_time: float = 0.5
+    warmup: int = 10
+    quick: bool = False
+
+
+FULL, QUICK = Rounds(), Rounds(rounds=1, min_run_time=0.01, warmup=1, quick=True)
+
+
+def measure(timings: list[Timing], threads: int, how: Rounds, log: Callable[[str], None] = print) -> None:
     """Warm every timing up, then time them all once per round (interleaved), in inference mode."""
     torch.set_num_threads(threads)
+    rounds, min_run_time = how.rounds, how.min_run_time
     with torch.inference_mode():
         for c in timings:
-            for _ in range(warmup if c.batch == 1 else max(1, warmup // 5)):
+            for _ in range(how.warmup if c.batch == 1 else max(1, how.warmup // 5)):
                 c.fn()
         for r in range(rounds):
             # Rotate the order each round so no timing always follows the same neighbour.
