@@ -15,9 +15,9 @@ import torch
 from conftest_data import TINY
 
 from mmx_bench import sensors
+from mmx_bench.cli import main as cli_main
 from mmx_bench.data.batches import BalancedSampler, DriveDataset, balanced_indices
 from mmx_bench.data.bins import PAPER_BIN_PERCENT, STEER_BINS, distance_from_paper, steer_bin
-from mmx_bench.data.cli import main as cli_main
 from mmx_bench.data.format import FIELDS, FORMAT_VERSION, DatasetError, open_dataset, write_dataset
 from mmx_bench.data.module import DriveDataModule
 from mmx_bench.data.validate import validate_dataset

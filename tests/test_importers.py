@@ -19,7 +19,7 @@ from rosbags.rosbag2 import StoragePlugin
 from rosbags.rosbag2 import Writer as Writer2
 from rosbags.typesys import Stores, get_typestore
 
-from mmx_bench.data.cli import main as data_main
+from mmx_bench.cli import main as data_main
 from mmx_bench.data.importers import depthmap
 from mmx_bench.data.importers.common import InputError, SteerSpec
 from mmx_bench.data.importers.rosbag import BagOptions, read_bag

@@ -89,20 +89,6 @@ def _show(args: argparse.Namespace) -> int:
     return 0
 
 
-def _run(fn):
-    """One-line errors and exit code 2 for bad input (as every mmx-bench command), never a traceback."""
-    def run(args: argparse.Namespace) -> int:
-        from mmx_bench.config import ConfigError
-        from mmx_bench.data.format import DatasetError
-
-        try:
-            return fn(args)
-        except (DatasetError, ConfigError, ValueError) as e:
-            print(f"mmx-bench: error: {e}", file=sys.stderr)
-            return 2
-    return run
-
-
 def add_data_commands(subparsers: argparse._SubParsersAction) -> None:
     """Add ``data`` with its subcommands; each sets ``func(args) -> exit code``."""
     p = subparsers.add_parser("data", help="simulate, validate and look at datasets")
@@ -118,36 +104,26 @@ def add_data_commands(subparsers: argparse._SubParsersAction) -> None:
     sim.add_argument("--workers", type=int, default=2, help="processes (default 2)")
     sim.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
     sim.add_argument("--quiet", action="store_true", help="no progress bar")
-    sim.set_defaults(func=_run(_simulate))
+    sim.set_defaults(func=_simulate)
 
     st = sub.add_parser("steering", help="the expert's steering histogram for a profile, without rendering")
     st.add_argument("--profile", default="cpu")
     st.add_argument("--split", default="train", choices=["train", "val", "test"])
     st.add_argument("--sim", action="append", metavar="KEY=VALUE", help="override a world / driver setting")
-    st.set_defaults(func=_run(_steering))
+    st.set_defaults(func=_steering)
 
     val = sub.add_parser("validate", help="check a dataset; explains the first fault")
     val.add_argument("path")
-    val.set_defaults(func=_run(_validate))
+    val.set_defaults(func=_validate)
 
     show = sub.add_parser("show", help="write a montage and a steering histogram (PNG)")
     show.add_argument("path")
     show.add_argument("--split", default="test")
     show.add_argument("--out", help="folder for the PNGs (default PATH/figures)")
     show.add_argument("--frames", type=int, default=6)
-    show.set_defaults(func=_run(_show))
+    show.set_defaults(func=_show)
 
     from mmx_bench.data.importers.cli import add_import_commands
 
-    add_import_commands(sub, wrap=_run)
+    add_import_commands(sub)
 
-
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="mmx-bench")
-    add_data_commands(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(argv)
-    return args.func(args)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

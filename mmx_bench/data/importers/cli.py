@@ -79,8 +79,9 @@ def _import_pcap(args: argparse.Namespace) -> int:
     return _finish(args, recs, {"importer": "import-pcap", "pcaps": [r.name for r in recs]})
 
 
-def add_import_commands(data_subparsers: argparse._SubParsersAction, wrap=lambda f: f) -> None:
-    """Add ``import-bag`` and ``import-pcap`` to ``mmx-bench data``; ``wrap`` turns errors into one line."""
+def add_import_commands(data_subparsers: argparse._SubParsersAction) -> None:
+    """Add ``import-bag`` and ``import-pcap`` to ``mmx-bench data`` (whose errors ``mmx_bench.cli.main`` prints in
+    one line)."""
     from mmx_bench.data.importers.depthmap import RING_ORDERS
 
     bag = data_subparsers.add_parser("import-bag", help="import ROS1 .bag / ROS2 (.db3, .mcap) recordings",
@@ -105,7 +106,7 @@ def add_import_commands(data_subparsers: argparse._SubParsersAction, wrap=lambda
                           "split is by recording, the others train")
     bag.add_argument("--test-bag", action="append", default=[], metavar="NAME", help="a recording for the test split")
     _common_args(bag)
-    bag.set_defaults(func=wrap(_import_bag))
+    bag.set_defaults(func=_import_bag)
 
     pc = data_subparsers.add_parser("import-pcap", help="import a raw VLP-16 pcap with camera folders and a CSV",
                                     description="LiDAR from a Velodyne pcap (velodyne-decoder), cameras from "
@@ -117,4 +118,4 @@ def add_import_commands(data_subparsers: argparse._SubParsersAction, wrap=lambda
     pc.add_argument("--model", default="VLP16", help="velodyne-decoder model name (default VLP16)")
     _common_args(pc)
     # one capture per call, so its split is by time: no --val-bag / --test-bag
-    pc.set_defaults(func=wrap(_import_pcap), val_bag=[], test_bag=[])
+    pc.set_defaults(func=_import_pcap, val_bag=[], test_bag=[])
