@@ -30,6 +30,15 @@ LIDAR_INDEX = 3  # the LiDAR among the four sensors (SENSOR_NAMES): its gate out
 CAMS_SHAPE = (N_CAMS, 3, CAM_H, CAM_W)
 LIDAR_SHAPE = (2, LIDAR_RINGS, LIDAR_COLS)
 
+
+def geometry(max_range_m: float, **extra: object) -> dict:
+    """A dataset manifest's ``geometry`` (part of its fingerprint): the layout every dataset shares, the LiDAR's
+    range scale, and what its maker knows beside (the simulator: camera yaws, FOV and mounting heights)."""
+    return {"cam_names": list(CAM_NAMES), "cam_hw": [CAM_H, CAM_W], "lidar_rings": LIDAR_RINGS,
+            "lidar_cols": LIDAR_COLS, "lidar_ring_top_deg": LIDAR_RING_TOP_DEG,
+            "lidar_ring_step_deg": LIDAR_RING_STEP_DEG, "lidar_col_step_deg": LIDAR_COL_STEP_DEG,
+            "max_range_m": float(max_range_m), **extra}
+
 # --- LiDAR windows (docs/design.md section 3) ---------------------------------------
 WINDOW = 150  # 60 degrees of the 180-degree scan
 WINDOW_STARTS = (0, 75, 150, 225, 300)

@@ -49,20 +49,8 @@ LIDAR_AZ = np.radians(90.0 - sensors.LIDAR_COL_STEP_DEG * (np.arange(sensors.LID
 LIDAR_DIRS = np.stack([np.cos(LIDAR_AZ), np.sin(LIDAR_AZ)], -1)  # unit: ray parameter = horizontal distance
 LIDAR_EL = np.radians(sensors.LIDAR_RING_TOP_DEG - sensors.LIDAR_RING_STEP_DEG * np.arange(sensors.LIDAR_RINGS))
 
-geometry = {
-    "cam_names": list(sensors.CAM_NAMES),
-    "cam_yaw_deg": list(sensors.CAM_YAW_DEG),
-    "cam_fov_deg": sensors.CAM_FOV_DEG,
-    "cam_hw": [sensors.CAM_H, sensors.CAM_W],
-    "cam_height_m": CAM_HEIGHT,
-    "lidar_rings": sensors.LIDAR_RINGS,
-    "lidar_cols": sensors.LIDAR_COLS,
-    "lidar_ring_top_deg": sensors.LIDAR_RING_TOP_DEG,
-    "lidar_ring_step_deg": sensors.LIDAR_RING_STEP_DEG,
-    "lidar_col_step_deg": sensors.LIDAR_COL_STEP_DEG,
-    "lidar_height_m": LIDAR_HEIGHT,
-    "max_range_m": MAX_RANGE_M,
-}
+geometry = sensors.geometry(MAX_RANGE_M, cam_yaw_deg=list(sensors.CAM_YAW_DEG), cam_fov_deg=sensors.CAM_FOV_DEG,
+                            cam_height_m=CAM_HEIGHT, lidar_height_m=LIDAR_HEIGHT)
 
 
 _RIG_DIRS = np.concatenate([CAM_DIRS.reshape(-1, 2), LIDAR_DIRS])  # every column's ray: cameras, then LiDAR

@@ -38,7 +38,8 @@ def _steer_spec(args: argparse.Namespace):
 
 
 def _finish(args: argparse.Namespace, recs: list, source: dict) -> int:
-    from mmx_bench.data.importers.common import SplitSpec, import_recordings, lidar_geometry
+    from mmx_bench.data.importers.common import SplitSpec, import_recordings
+    from mmx_bench.sensors import geometry
 
     splits = SplitSpec(val=args.val_bag, test=args.test_bag, train_frac=args.time_split[0],
                        val_frac=args.time_split[1])
@@ -46,7 +47,7 @@ def _finish(args: argparse.Namespace, recs: list, source: dict) -> int:
                "split": "by recording" if splits.by_recording else f"by time {list(args.time_split)}",
                "steer": {"range": list(args.steer_range or (-1.0, 1.0)), "sign": args.steer_sign,
                          "deadband": args.steer_deadband}}
-    report = import_recordings(recs, args.out, splits, lidar_geometry(args.max_range_m), source,
+    report = import_recordings(recs, args.out, splits, geometry(args.max_range_m), source,
                                rate_hz=args.rate_hz, tolerance_s=args.tolerance, overwrite=args.overwrite,
                                figures=not args.no_figures)
     print("\n".join(report.lines()))

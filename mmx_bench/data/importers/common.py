@@ -281,18 +281,3 @@ def _summary(sy: _Synced, map_id: int, sizes: dict[str, int]) -> dict:
             "frames_dropped": res.n_dropped, "dropped_missing": dict(sorted(res.missing.items())),
             "splits": {s: int((assign == s).sum()) for s in sizes if (assign == s).any()},
             "steer_clipped": rec.steer_clipped, **rec.info}
-
-
-def lidar_geometry(max_range_m: float, **extra: object) -> dict:
-    """The manifest's geometry: the paper's sensor layout, with the LiDAR's range scale."""
-    return {
-        "cam_names": list(sensors.CAM_NAMES),
-        "cam_hw": [sensors.CAM_H, sensors.CAM_W],
-        "lidar_rings": sensors.LIDAR_RINGS,
-        "lidar_cols": sensors.LIDAR_COLS,
-        "lidar_ring_top_deg": sensors.LIDAR_RING_TOP_DEG,
-        "lidar_ring_step_deg": sensors.LIDAR_RING_STEP_DEG,
-        "lidar_col_step_deg": sensors.LIDAR_COL_STEP_DEG,
-        "max_range_m": float(max_range_m),
-        **extra,
-    }
