@@ -23,6 +23,7 @@ import logging
 import tempfile
 import warnings
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -31,6 +32,9 @@ from torch import nn
 from mmx_bench.io import atomic_write_bytes
 from mmx_bench.nets.base import finite_lidar, read_inputs
 from mmx_bench.sensors import CAMS_SHAPE, LIDAR_INDEX, LIDAR_SHAPE, N_CAMS, SENSOR_NAMES
+
+if TYPE_CHECKING:
+    from onnxruntime import InferenceSession
 
 MAX_BATCH = 4096
 
@@ -126,7 +130,7 @@ def export_network(net: nn.Module, folder: Path, name: str) -> dict[str, Path]:
 
 
 # --- running them ----------------------------------------------------------------------------
-def ort_session(path: Path, threads: int = 2):  # -> onnxruntime.InferenceSession
+def ort_session(path: Path, threads: int = 2) -> InferenceSession:
     """A CPU execution provider session with ``threads`` intra-op threads (one inter-op), not spinning.
 
     ONNX Runtime's intra-op threads spin for a while after each run by default. MMEN runs two sessions

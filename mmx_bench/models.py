@@ -12,6 +12,7 @@ running it again adds nothing that is there already.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import mlflow.pyfunc
 import numpy as np
@@ -21,6 +22,11 @@ from mmx_bench import tracking
 from mmx_bench.config import default_data_dir, profile_tag
 from mmx_bench.data.format import Dataset
 from mmx_bench.sensors import CAMS_SHAPE, LIDAR_SHAPE
+
+if TYPE_CHECKING:
+    from mlflow import MlflowClient
+    from mlflow.entities import Run
+    from mlflow.models import ModelSignature
 
 MODEL_NAME = "model"  # runs:/<id>/model
 REGISTERED = ("mmen", "baseline", "netgated", "sensor_dropout")
@@ -46,7 +52,7 @@ class SteeringModel(mlflow.pyfunc.PythonModel):
             return self.net(cams, lidar).float().numpy()
 
 
-def signature():  # -> mlflow.models.ModelSignature
+def signature() -> ModelSignature:
     """The raw batch of docs/design.md section 1 as tensors, any batch size; the steering out."""
     from mlflow.models import ModelSignature
     from mlflow.types import Schema, TensorSpec
@@ -88,7 +94,7 @@ def log_model(run_id: str, weights: Path, example: dict[str, np.ndarray]) -> str
     return info.model_id
 
 
-def refinish_reopened(c, profile: str, tag: str) -> list[str]:
+def refinish_reopened(c: MlflowClient, profile: str, tag: str) -> list[str]:
     """Training runs that a killed ``register`` left open (RUNNING: no report reads them) are FINISHED
     again when their stage's file names them: make writes that file only after the run FINISHED."""
     from mmx_bench.train.checkpoints import final_meta, stage_paths
@@ -106,7 +112,7 @@ def refinish_reopened(c, profile: str, tag: str) -> list[str]:
     return fixed
 
 
-def register_version(c, run, model_id: str, name: str) -> str:
+def register_version(c: MlflowClient, run: Run, model_id: str, name: str) -> str:
     """Register the run's model as a version of ``name`` (once per run); returns the version."""
     from mlflow.exceptions import MlflowException
 

@@ -25,7 +25,8 @@ from typing import TYPE_CHECKING
 from mmx_bench.config import REPO_ROOT, StageConfig, list_stages
 
 if TYPE_CHECKING:
-    from mlflow.entities import Run
+    from mlflow import MlflowClient
+    from mlflow.entities import Param, Run
 
     from mmx_bench.data.format import Dataset
 
@@ -131,7 +132,7 @@ def run_tags(kind: str, stage: str, network: str, profile: str = "-", seed: int 
 DIGEST_CHARS = 36  # MLflow refuses a longer dataset digest
 
 
-def log_dataset(c, run_id: str, ds: Dataset, context: str) -> None:
+def log_dataset(c: MlflowClient, run_id: str, ds: Dataset, context: str) -> None:
     """The run's dataset as an MLflow dataset input (the runs table's Dataset column): named after its
     folder, its fingerprint as digest (the first 36 characters, MLflow's limit; ``mmx.dataset`` holds it
     whole), its path as source, ``context`` the split it is used for here
@@ -147,7 +148,7 @@ def log_dataset(c, run_id: str, ds: Dataset, context: str) -> None:
     c.log_inputs(run_id, [DatasetInput(entry, [InputTag("mlflow.data.context", context)])])
 
 
-def client(uri: str | None = None):  # -> mlflow.MlflowClient (imported lazily: mlflow is slow to import)
+def client(uri: str | None = None) -> MlflowClient:  # mlflow imported lazily: it is slow to import
     for name in ("alembic", "mlflow.store.db.utils"):
         logging.getLogger(name).setLevel(logging.WARNING)
     from mlflow import MlflowClient
@@ -177,7 +178,7 @@ def artifact_location(uri: str) -> str | None:
     return None
 
 
-def experiment_id(c, name: str) -> str:
+def experiment_id(c: MlflowClient, name: str) -> str:
     exp = c.get_experiment_by_name(name)
     if exp is not None:
         return exp.experiment_id
@@ -190,7 +191,8 @@ def experiment_id(c, name: str) -> str:
         return exp.experiment_id
 
 
-def find_runs(c, experiment: str, filter_string: str = "", statuses: tuple[str, ...] = ("FINISHED",)) -> list:
+def find_runs(c: MlflowClient, experiment: str, filter_string: str = "",
+              statuses: tuple[str, ...] = ("FINISHED",)) -> list[Run]:
     """Runs of ``experiment`` matching an MLflow filter, newest first, with one of ``statuses``."""
     exp = c.get_experiment_by_name(experiment)
     if exp is None:
@@ -275,13 +277,13 @@ def run_network_id(stage: str, cfg: StageConfig) -> str:
     return stage if stage.startswith(("s11", "s21")) or not is_matrix_stage(stage) else cfg.network
 
 
-def param(k: str, v: object):
+def param(k: str, v: object) -> Param:
     from mlflow.entities import Param
 
     return Param(k, str(v)[:6000])
 
 
-def resume_run_id(c, work: Path) -> str | None:
+def resume_run_id(c: MlflowClient, work: Path) -> str | None:
     """The MLflow run of an interrupted attempt at this stage, to reattach to (never a finished one)."""
     f = work / "mlflow_run_id"
     if not f.is_file():

@@ -6,11 +6,16 @@ runs log them as artifacts and ``make drive`` draws the composites from MLflow.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from mmx_bench.sensors import CASES, SENSOR_NAMES
 from mmx_bench.sim.driver import DT
 from mmx_bench.sim.world import World
+
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
 
 CASE_COLOURS = ("#1b9e77", "#7570b3", "#d95f02", "#e7298a", "#66a61e", "#e6ab02")  # case 0 .. 5
 
@@ -21,7 +26,7 @@ def episode(npz: dict[str, np.ndarray], i: int) -> dict[str, np.ndarray]:
     return {k: v[m] for k, v in npz.items() if k not in ("episode", "map_index", "schedule")}
 
 
-def plot_trajectory(ax, world: World, ep: dict[str, np.ndarray], title: str) -> None:
+def plot_trajectory(ax: Axes, world: World, ep: dict[str, np.ndarray], title: str) -> None:
     """The map's walls, the expert's path, the truck's track coloured by case, interventions as crosses."""
     for a, b in zip(world.p0, world.p1, strict=True):
         ax.plot([a[0], b[0]], [a[1], b[1]], color="0.3", lw=0.6)
@@ -43,7 +48,7 @@ def plot_trajectory(ax, world: World, ep: dict[str, np.ndarray], title: str) -> 
     ax.tick_params(labelsize=6)
 
 
-def plot_gate(ax_case, ax_route, ep: dict[str, np.ndarray], title: str) -> None:
+def plot_gate(ax_case: Axes, ax_route: Axes, ep: dict[str, np.ndarray], title: str) -> None:
     """The failure case over time (top) and the sensor MMEN's main gate chose (bottom)."""
     t = np.arange(len(ep["case"])) * DT
     ax_case.step(t, ep["case"], where="post", color="black")

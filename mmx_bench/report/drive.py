@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 import tempfile
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
@@ -25,6 +26,11 @@ from mmx_bench.report import verdicts
 from mmx_bench.report.tables import IncompleteTable, RunIndex, csv_text, provenance, stat
 from mmx_bench.report.verdicts import Claim
 from mmx_bench.sensors import CASES
+
+if TYPE_CHECKING:
+    from collections.abc import Callable
+
+    from mmx_bench.sim.world import World
 
 COLUMNS = ["network", "case", "autonomy_mean", "autonomy_std", "interventions_per_100m", "collisions",
            "mean_abs_offset_m", "episodes", "n_seeds"]
@@ -135,7 +141,8 @@ def spearman(pairs: list[tuple[float, float]]) -> float | None:
 
 
 # --- the table and figures -----------------------------------------------------------------
-def drive_table(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str, world_of) -> list[Path]:
+def drive_table(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str,
+                world_of: Callable[[int], World]) -> list[Path]:
     """drive.csv, drive.md and the two figures; ``world_of(map_index)`` gives a test map's World."""
     networks = drive_networks()
     rows, missing = [], []
@@ -206,7 +213,7 @@ def _load_npz(idx: RunIndex, network: str, seed: int) -> dict[str, np.ndarray]:
             return {k: z[k] for k in z.files}
 
 
-def figures(idx: RunIndex, out: Path, world_of) -> list[Path]:
+def figures(idx: RunIndex, out: Path, world_of: Callable[[int], World]) -> list[Path]:
     """figures/drive_trajectories.png (the first mixed episode, every network) and figures/drive_mmen_gate.png."""
     import matplotlib
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 import functools
 import tempfile
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import matplotlib
 
@@ -21,11 +22,15 @@ from mmx_bench.io import atomic_write_bytes
 from mmx_bench.report.tables import IncompleteTable, RunIndex
 from mmx_bench.sensors import FAILURE_CASES, SENSOR_NAMES, WINDOW_NAMES
 
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+    from mlflow.entities import Run
+
 N_FRAMES = 250  # "Only the first 250 test frames are shown here due to the space limitation."
 SENSOR_COLORS = {"left": "tab:blue", "center": "tab:green", "right": "tab:orange", "lidar": "tab:purple"}
 
 
-def predictions(run) -> pd.DataFrame:
+def predictions(run: Run) -> pd.DataFrame:
     """The run's per-sample test outputs (downloaded once per run and process)."""
     return _predictions(run.info.run_id).copy()
 
@@ -36,7 +41,7 @@ def _predictions(run_id: str) -> pd.DataFrame:
         return pd.read_csv(tracking.download_artifact(run_id, "predictions_test.csv", d))
 
 
-def save_figure(fig, path: Path, run) -> Path:
+def save_figure(fig: Figure, path: Path, run: Run | None) -> Path:
     with tempfile.NamedTemporaryFile(suffix=".png") as f:
         fig.savefig(f.name, dpi=110, bbox_inches="tight")
         atomic_write_bytes(path, Path(f.name).read_bytes())

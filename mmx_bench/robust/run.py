@@ -15,11 +15,17 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from mmx_bench import evaluate, tracking
 from mmx_bench.robust.corruptions import CORRUPTIONS, SCALES, SEVERITIES, Source, corrupted, digest
+
+if TYPE_CHECKING:
+    from collections.abc import Iterable
+
+    from mmx_bench.train.runtime import OutputFn
 
 SPLIT = "test"
 
@@ -42,7 +48,7 @@ def _metrics(pred: dict[str, np.ndarray], key: str) -> dict[str, float]:
     return out
 
 
-def robustness_metrics(fn, loader, src: Source, device: str = "cpu") -> dict[str, float]:
+def robustness_metrics(fn: OutputFn, loader: Iterable, src: Source, device: str = "cpu") -> dict[str, float]:
     """Every metric of the run (module docstring) for ``fn(cams, lidar) -> outputs`` over ``loader``."""
     out = _metrics(evaluate.predict(fn, loader, 0, src.fingerprint, src.split, device), "clean")
     for name in CORRUPTIONS:

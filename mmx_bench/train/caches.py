@@ -12,6 +12,7 @@ from __future__ import annotations
 import hashlib
 from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
 
@@ -22,6 +23,9 @@ from mmx_bench.sensors import FAILURE_CASES, apply_failure, eval_camera_choice, 
 from mmx_bench.train.checkpoints import StagePaths, load_stage_net
 from mmx_bench.train.modules import stage_slot, stage_slots
 from mmx_bench.train.runtime import Runtime, output_fn
+
+if TYPE_CHECKING:
+    from mmx_bench.data.module import DriveDataModule
 
 
 def scored_by_s21(cfg: StageConfig) -> bool:
@@ -40,7 +44,7 @@ def load_teachers(cfg: StageConfig, paths: StagePaths, fingerprint: str, rt: Run
     return out
 
 
-def read_pairs(cfg: StageConfig, dm, seed: int, epochs: int, split: str) -> torch.Tensor:
+def read_pairs(cfg: StageConfig, dm: DriveDataModule, seed: int, epochs: int, split: str) -> torch.Tensor:
     """``[P, 2]`` (sample index, slot of ``modules.stage_slots``): every pair the stage reads from ``split``,
     each once. Training: each epoch's balanced draw with its cases and camera draws; validation: each
     sample in each of the stage's cases, case 1 with the sample's fixed camera."""
@@ -89,8 +93,8 @@ def _compute(dm, split: str, rt: Runtime, pairs: torch.Tensor, slots: list[tuple
 
 
 
-def teacher_cache(cfg: StageConfig, paths: StagePaths, dm, split: str, rt: Runtime, teachers: dict, seed: int,
-                  epochs: int) -> torch.Tensor:
+def teacher_cache(cfg: StageConfig, paths: StagePaths, dm: DriveDataModule, split: str, rt: Runtime, teachers: dict,
+                  seed: int, epochs: int) -> torch.Tensor:
     """Teacher logits ``[N, slots, k]`` of the pairs the stage reads from ``split``.
 
     s12: the s11 gate on clean inputs (1 slot). s22: each case's s21 teacher on that case's

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -19,9 +20,12 @@ from mmx_bench.sensors import FAILURE_CASES, LIDAR_INDEX
 from mmx_bench.train.caches import scored_by_s21
 from mmx_bench.train.runtime import Runtime, output_fn
 
+if TYPE_CHECKING:
+    from mmx_bench.data.module import DriveDataModule
+
 
 def evaluate_stage(
-    cfg: StageConfig, net: nn.Module, dm, fingerprint: str, out_dir: Path, rt: Runtime, teachers: dict,
+    cfg: StageConfig, net: nn.Module, dm: DriveDataModule, fingerprint: str, out_dir: Path, rt: Runtime, teachers: dict,
 ) -> tuple[dict[str, float], list[Path]]:
     """Test metrics of docs/design.md section 6 and the per-sample predictions artifact."""
     fn = output_fn(net, rt)

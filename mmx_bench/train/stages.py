@@ -12,6 +12,7 @@ import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import IO, TYPE_CHECKING
 
 import torch
 from lightning.pytorch.loggers import MLFlowLogger
@@ -44,6 +45,9 @@ from mmx_bench.train.modules import StageModule
 from mmx_bench.train.preflight import StageRequest, open_request
 from mmx_bench.train.progress import StageClock
 from mmx_bench.train.runtime import Runtime, quiet_lightning, trainer_kwargs
+
+if TYPE_CHECKING:
+    from mlflow import MlflowClient
 
 
 class StageLogger(MLFlowLogger):
@@ -244,7 +248,7 @@ def _record(c, run_id: str, setup: _Setup, net: nn.Module, best_score: float, jo
     return metrics
 
 
-def hold_stage_lock(work: Path, stage: str, seed: int):
+def hold_stage_lock(work: Path, stage: str, seed: int) -> IO[str]:
     """An exclusive lock on the stage's work folder for this process's lifetime: a second trainer of the
     same stage, seed and data refuses in one line instead of writing into the same run."""
     import fcntl
@@ -265,7 +269,7 @@ def hold_stage_lock(work: Path, stage: str, seed: int):
     return f
 
 
-def restore_finished(c, work: Path, final: Path, fingerprint: str, net: nn.Module) -> bool:
+def restore_finished(c: MlflowClient, work: Path, final: Path, fingerprint: str, net: nn.Module) -> bool:
     """If this stage's run already FINISHED (an interrupt came after it was recorded, and make then
     deleted the ``.pt``), put its weights back from MLflow instead of training a second run."""
     f = work / "mlflow_run_id"
