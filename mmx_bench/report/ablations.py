@@ -30,7 +30,7 @@ import pandas as pd
 from mmx_bench import evaluate
 from mmx_bench.io import markdown_table, write_all
 from mmx_bench.report.figures import N_FRAMES, SENSOR_COLORS, predictions, save_figure
-from mmx_bench.report.tables import IncompleteTable, RunIndex, Stat, _banner, csv_text, provenance, stat
+from mmx_bench.report.tables import IncompleteTable, RunIndex, Stat, banner, csv_text, finish, provenance, stat
 from mmx_bench.report.verdicts import Claim, claims_markdown, pair_claim
 from mmx_bench.sensors import FAILURE_CASES, SENSOR_NAMES, WINDOW_NAMES
 
@@ -103,7 +103,7 @@ def ablation_tables(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str
     s11_md, s11 = _s11_section(idx, rows)
     s21_md, s21 = _s21_section(idx, rows)
     md = ["# Ablations of section IV-D (`make table-ablations`)\n\n", provenance(idx, profile_tag, fingerprint),
-          _banner(missing), s11_md, s21_md, _mmen_section(idx, rows)]
+          banner(missing), s11_md, s21_md, _mmen_section(idx, rows)]
     md.append("\n## The paper's claims, checked on these runs\n\n"
               + claims_markdown(ablation_claims(idx, s11, s21, readings=True))
               + "\nWith several seeds a claim holds when the 95% interval of its paired difference excludes 0 on the "
@@ -111,10 +111,7 @@ def ablation_tables(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str
     paths = [out / "ablations.csv", out / "ablations.md"]
     write_all({paths[0]: csv_text(["part", "stage", "case", "metric", "mean", "std", "n_seeds"], rows),
                paths[1]: "".join(md)})  # all or none
-    if missing:
-        raise IncompleteTable(f"no finished run for {', '.join(missing)} (written as 'missing' in "
-                              f"{', '.join(map(str, paths))})")
-    return paths
+    return finish("table-ablations", paths, missing)
 
 
 def _record(rows: list[list[object]], part: str, network: str, case: int, c: Cell) -> None:

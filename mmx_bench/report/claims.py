@@ -16,7 +16,7 @@ from mmx_bench.io import fmt, markdown_table, write_all
 from mmx_bench.nets import network_spec
 from mmx_bench.report import verdicts
 from mmx_bench.report.ablations import ablation_claims, s11_cells, s21_cells
-from mmx_bench.report.tables import IncompleteTable, RunIndex, csv_text, provenance, stat
+from mmx_bench.report.tables import RunIndex, csv_text, finish, provenance, stat
 from mmx_bench.report.verdicts import Claim, pair_claim, signed
 
 EQUIVALENCE_MARGIN = 0.10  # "MMEN equals BL": within +-10% of BL's mean test MSE
@@ -139,8 +139,6 @@ def claims_table(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str) -
           + "\n## The numbers behind each verdict\n\n" + "".join(f"- {c.text}: {c.detail}\n" for c in claims))
     write_all(dict(zip(paths, (csv_doc, md), strict=True)))  # all or none
     missing = [n for n in (*PAPER_AVG, "main_gate") if not idx.seeds(n)]
-    if missing:
-        raise IncompleteTable(f"claims: no finished run for {', '.join(missing)} (written to {paths[1]})")
-    return paths
+    return finish("claims", paths, missing)
 
 

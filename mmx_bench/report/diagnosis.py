@@ -19,7 +19,7 @@ from pathlib import Path
 
 from mmx_bench.data.bins import STEER_BINS
 from mmx_bench.io import markdown_table, write_all
-from mmx_bench.report.tables import IncompleteTable, RunIndex, _banner, csv_text, provenance, stat
+from mmx_bench.report.tables import RunIndex, banner, csv_text, finish, provenance, stat
 from mmx_bench.sensors import FAILURE_CASES, PARTIAL_LIDAR_CASES, SENSOR_NAMES, WINDOW_NAMES, WINDOW_R
 
 NEEDED = ("windows", "lidar_only", "lidar_gating", "lidar_gate", "teacher_crop", "mmen_routes", "s3_lr", "s3_bn",
@@ -44,7 +44,7 @@ def diagnosis_table(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str
     missing = [n for n in NEEDED if not idx.seeds(n)]
     cell = _Cells(idx)
     # the sections fill cell.rows as they are built, so diagnosis.csv follows diagnosis.md
-    md = ["# Diagnosis (`make diagnose`)\n\n", provenance(idx, profile_tag, fingerprint), _banner(missing),
+    md = ["# Diagnosis (`make diagnose`)\n\n", provenance(idx, profile_tag, fingerprint), banner(missing),
           "\nTest MSE, mean ± std over seeds (95% intervals in diagnosis.csv).\n",
           _fixed_windows(cell), _choosing_the_window(cell), _distillation(cell), _forced_routes(cell),
           _crop_on_disabled(cell), _step3_training(cell)]
@@ -52,9 +52,7 @@ def diagnosis_table(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str
     write_all({paths[0]: csv_text(["part", "network", "case", "metric", "mean", "std", "ci95_low", "ci95_high",
                                    "n_seeds"], cell.rows),
                paths[1]: "".join(md)})  # all or none
-    if missing:
-        raise IncompleteTable(f"diagnosis: no finished run for {', '.join(missing)} (written to {paths[1]})")
-    return paths
+    return finish("diagnosis", paths, missing)
 
 
 def _fixed_windows(cell: _Cells) -> str:

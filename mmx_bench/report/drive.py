@@ -23,7 +23,7 @@ from mmx_bench.drive.schedules import SCHEDULES
 from mmx_bench.io import fmt, markdown_table, write_all
 from mmx_bench.nets import network_spec
 from mmx_bench.report import verdicts
-from mmx_bench.report.tables import IncompleteTable, RunIndex, csv_text, provenance, stat
+from mmx_bench.report.tables import RunIndex, banner, csv_text, finish, provenance, stat
 from mmx_bench.report.verdicts import Claim
 from mmx_bench.sensors import CASES
 
@@ -170,7 +170,7 @@ def drive_table(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str,
     any_run = next((r for (k, _), r in idx.runs.items() if "@" in k), None)
     params = any_run.data.params if any_run is not None else {}
     md = ("# Closed-loop driving under sensor failures (`make drive`)\n\n" + provenance(idx, profile_tag, fingerprint)
-          + _banner(missing)
+          + banner(missing, "drive ")
           + "\nEvery network steers the simulated truck at 5 Hz on the test maps (which no network trained on), "
             "from the same seeded starts, with the sensors rendered at the truck's actual pose; the failure "
             "masks of the offline cases are applied to what it sees. When the truck comes within "
@@ -191,9 +191,7 @@ def drive_table(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str,
                                                                for q in questions], "lll"))
     write_all(dict(zip(paths, (csv_doc, md), strict=True)))  # all or none
     paths += figures(idx, out, world_of)
-    if missing:
-        raise IncompleteTable(f"drive: no finished drive run for {', '.join(missing)} (written to {paths[1]})")
-    return paths
+    return finish("drive", paths, missing, "drive ")
 
 
 def _pm(mean: float, std: float) -> str:
@@ -202,8 +200,6 @@ def _pm(mean: float, std: float) -> str:
 
 
 
-def _banner(missing: list[str]) -> str:
-    return f"\n**Incomplete:** no finished drive run for {', '.join(missing)}.\n" if missing else ""
 
 
 def _load_npz(idx: RunIndex, network: str, seed: int) -> dict[str, np.ndarray]:

@@ -20,7 +20,7 @@ from mmx_bench.data.bins import PAPER_BIN_PERCENT, STEER_BINS, bin_counts, dista
 from mmx_bench.data.format import Dataset
 from mmx_bench.io import fmt, markdown_table, write_all
 from mmx_bench.report import verdicts
-from mmx_bench.report.tables import IncompleteTable, RunIndex, csv_text, provenance, stat
+from mmx_bench.report.tables import RunIndex, csv_text, finish, provenance, stat
 from mmx_bench.sensors import FAILURE_CASES
 
 # (network or stage in MLflow, metric): what each reference reports as its test MSE
@@ -126,6 +126,4 @@ def fitness_table(idx: RunIndex, ds: Dataset, out: Path, profile_tag: str) -> li
                            [(r.property, fmt(r.paper, ".3g"), f"{fmt(r.low, '.3g')} - {fmt(r.high, '.3g')}",
                              fmt(r.measured, ".3g"), r.ok, r.n_seeds or "-", r.note) for r in rows], "lrcrccl"))
     write_all(dict(zip(paths, (csv_doc, md), strict=True)))  # all or none
-    if missing:
-        raise IncompleteTable(f"fitness: no finished run for {'; '.join(missing)} (written to {paths[1]})")
-    return paths
+    return finish("fitness", paths, missing)

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from mmx_bench.io import fmt, markdown_table, write_all
-from mmx_bench.report.tables import IncompleteTable, RunIndex, csv_text, provenance
+from mmx_bench.report.tables import RunIndex, banner, csv_text, finish, provenance
 from mmx_bench.robust.corruptions import CORRUPTIONS, SCALES, SEVERITIES, sensor
 from mmx_bench.robust.run import robustness_networks
 from mmx_bench.sensors import SENSOR_NAMES
@@ -93,7 +93,7 @@ def robustness_table(idx: RunIndex, out: Path, profile_tag: str, fingerprint: st
     seeds = sorted({s for n in networks for s in idx.seeds(n)})
     scales = [[c, SCALES[c][0], SCALES[c][1], " / ".join(f"{v:g}" for v in SCALES[c][2])] for c in corr]
     md = ("# Robustness beyond zeroed sensors (`make robustness`)\n\n" + provenance(idx, profile_tag, fingerprint)
-          + (f"\n**Incomplete:** no finished robustness run for {', '.join(missing)}.\n" if missing else "")
+          + banner(missing, "robustness ")
           + f"\nEvery network on {_samples(idx)} of the test split, clean and under each corruption at severities "
             f"1-5, seeds {', '.join(map(str, seeds)) or '-'} (MSE: the mean over seeds). The corruptions are seeded "
             "per sample, so every network sees the same corrupted bytes; camera corruptions act on all three cameras, "
@@ -114,10 +114,7 @@ def robustness_table(idx: RunIndex, out: Path, profile_tag: str, fingerprint: st
     paths = [out / "robustness.csv", out / "robustness.md"]
     write_all({paths[0]: csv_text(COLUMNS, table), paths[1]: md})  # all or none
     paths += figure(idx, out, networks)
-    if missing:
-        raise IncompleteTable(f"robustness: no finished robustness run for {', '.join(missing)} "
-                              f"(written to {paths[1]})")
-    return paths
+    return finish("robustness", paths, missing, "robustness ")
 
 
 def routing(idx: RunIndex, network: str = "mmen") -> str:

@@ -112,15 +112,19 @@ def stat(values: list[float]) -> Stat:
     return Stat(mean, std, mean - half, mean + half, n)
 
 
-def _finish(missing: list[str], paths: list[Path]) -> list[Path]:
+def finish(what: str, paths: list[Path], missing: list[str], kind: str = "") -> list[Path]:
+    """Every report's last step, after it wrote ``paths``: return them, or raise :class:`IncompleteTable` naming
+    the runs it lacked (``kind``: "drive ", "robustness ") and where the table, with those cells marked missing,
+    was written."""
     if missing:
-        raise IncompleteTable(f"{len(missing)} cells have no finished run (written as 'missing' in "
-                              f"{', '.join(str(p) for p in paths)}): {', '.join(missing)}")
+        raise IncompleteTable(f"{what}: no finished {kind}run for {'; '.join(missing)} (written, with what is "
+                              f"missing marked, to {', '.join(map(str, paths))})")
     return paths
 
 
-def _banner(missing: list[str]) -> str:
-    return f"\n**Incomplete:** no finished run for {', '.join(missing)}.\n" if missing else ""
+def banner(missing: list[str], kind: str = "") -> str:
+    """The line under a report's provenance naming the runs it lacks."""
+    return f"\n**Incomplete:** no finished {kind}run for {', '.join(missing)}.\n" if missing else ""
 
 
 def provenance(idx: RunIndex, profile_tag: str, fingerprint: str) -> str:
@@ -154,10 +158,10 @@ def table1(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str) -> list
     paths = [out / "table1.csv", out / "table1.md"]
     csv_doc = csv_text(["case", "gate_acc_mean", "gate_acc_std", "n_seeds"], rows)
     md = ("# Table I: accuracy of the Main Gating Network (`make table1`)\n\n"
-          + provenance(idx, profile_tag, fingerprint) + _banner(missing) + "\n"
+          + provenance(idx, profile_tag, fingerprint) + banner(missing) + "\n"
           + markdown_table(("Case", "Accuracy (%)"), md_rows, "cr"))
     write_all(dict(zip(paths, (csv_doc, md), strict=True)))  # all or none
-    return _finish(missing, paths)
+    return finish("table1", paths, missing)
 
 
 # --- Table II ----------------------------------------------------------------------------
@@ -178,7 +182,7 @@ def table2(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str) -> list
     md_rows = [(label[k], " / ".join(cells[(k, n)].cell() for n in TABLE2_NETWORKS)) for k in keys]
     n_seeds = max((s.n for s in cells.values()), default=0)
     md = ("# Table II: test MSE with different inputs disabled (`make table2`)\n\n"
-          + provenance(idx, profile_tag, fingerprint) + _banner(missing)
+          + provenance(idx, profile_tag, fingerprint) + banner(missing)
           + (f"\nMean ± sample std over {n_seeds} seeds; 95% intervals in table2.csv.\n" if n_seeds > 1 else "")
           + "\n" + markdown_table(("Case", "Test MSE (" + "/".join(TABLE2_LABELS) + ")"), md_rows, "cc"))
     md += ("\n## Beyond the paper: MMEN with its two largest gate choices (`mmen_top2`)\n\n"
@@ -192,7 +196,7 @@ def table2(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str) -> list
     tex = ("\\begin{tabular}{|c|c|}\n\\hline\nCase & Test MSE loss (" + "/".join(TABLE2_LABELS) + ") \\\\\n"
            "\\hline\\hline\n" + tex_rows.replace("±", "$\\pm$") + " \\\\ \\hline\n\\end{tabular}\n")
     write_all(dict(zip(paths, (csv_doc, md, tex), strict=True)))  # all or none
-    return _finish(missing, paths)
+    return finish("table2", paths, missing)
 
 
 def paired_comparison(idx: RunIndex, metric: dict[str, str]) -> str:
@@ -228,12 +232,12 @@ def table3(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str) -> list
     paths = [out / "table3.csv", out / "table3.md"]
     csv_doc = csv_text(["network", "mse_mean", "mse_std", "mflops", "paper_mflops"], rows)
     md = ("# Table III: test MSE and FLOPs (`make table3`)\n\n"
-          + provenance(idx, profile_tag, fingerprint) + _banner(missing)
+          + provenance(idx, profile_tag, fingerprint) + banner(missing)
           + "\nReferences and LiDAR with gating: clean inputs (case 0); multi-modal networks: the mean "
             "over cases 1-5. FLOPs in the paper's convention (2 x MACs), batch 1.\n\n"
           + markdown_table(("Network", "id", "Test MSE", "FLOPs", "paper FLOPs"), md_rows, "llrrr"))
     write_all(dict(zip(paths, (csv_doc, md), strict=True)))  # all or none
-    return _finish(missing, paths)
+    return finish("table3", paths, missing)
 
 
 # --- wall time per stage ---------------------------------------------------------------------
