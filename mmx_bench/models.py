@@ -21,6 +21,7 @@ import torch
 from mmx_bench import tracking
 from mmx_bench.config import default_data_dir, profile_tag
 from mmx_bench.data.format import Dataset
+from mmx_bench.report.tables import TABLE2_NETWORKS
 from mmx_bench.sensors import CAMS_SHAPE, LIDAR_SHAPE
 
 if TYPE_CHECKING:
@@ -29,7 +30,7 @@ if TYPE_CHECKING:
     from mlflow.models import ModelSignature
 
 MODEL_NAME = "model"  # runs:/<id>/model
-REGISTERED = ("mmen", "baseline", "netgated", "sensor_dropout")
+REGISTERED = TABLE2_NETWORKS  # the registry holds the networks the paper compares: Ours, BL, NG, SD
 
 
 class SteeringModel(mlflow.pyfunc.PythonModel):
