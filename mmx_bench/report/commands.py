@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from mmx_bench.config import default_data_dir, profile_tag
+from mmx_bench.sensors import FAILURE_CASES
 
 if TYPE_CHECKING:  # the writers import their heavy modules only when they run
     from mmx_bench.data.format import Dataset
@@ -102,7 +103,7 @@ def _page(idx: RunIndex, out: Path, tag: str, ds: Dataset) -> list[Path]:
     return page.report_page(idx, out, tag, ds)
 
 
-_S21 = "s21_case1 s21_case2 s21_case3 s21_case4 s21_case5"
+_S21 = " ".join(f"s21_case{c}" for c in FAILURE_CASES)  # step 2.1: one network per failure case
 _CHECKS = "$(foreach s,$(CHECK_SEEDS),$(foreach st,$(CHECK_STAGES),$(RUNS)/seed$(s)/$(st).pt))"
 
 REPORTS: dict[str, Report] = {
