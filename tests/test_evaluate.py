@@ -59,11 +59,19 @@ def test_claims_hold_only_when_the_paired_interval_excludes_zero_on_the_claimed_
     assert "**holds**" in text[0] and "**holds**" in text[1]
     text = _claims([0.10, 0.11, 0.12], [0.20, 0.21, 0.22], [(0.5, 0.6), (0.4, 0.5), (0.3, 0.2)]).splitlines()
     assert "**contradicted**" in text[0] and "**not resolved**" in text[1]
-    # no step-2.1 cells, no windows-used numbers: nothing to judge, and the line says so
-    assert all("over 0 seed(s)" in line and "**not resolved**" in line for line in text[2:4])
+    # no step-2.1 cells, no windows-used numbers: nothing to judge, and the line says the runs are missing
+    assert all("n/a (missing runs)" in line and "**not resolved**" in line for line in text[2:4])
 
 
 def test_one_seed_reports_only_the_direction() -> None:
     text = _claims([0.3], [0.2], [(0.4, 0.5)]).splitlines()
     assert "over 1 seed(s)" in text[0] and "the direction agrees with the claim" in text[0]
     assert "does not agree" in text[1] and "holds" not in text[1]
+
+
+def test_one_seed_of_a_diverged_run_never_agrees_with_a_claim() -> None:
+    # a NaN difference (a run that diverged) has no direction: it agrees with neither sign of a claim
+    for sign in (+1, -1):
+        c = verdicts.pair_claim("x", "x", "-", {0: float("nan")}, {0: 0.5}, sign, "w")
+        assert "does not agree" in c.detail and c.verdict == "not resolved"
+    assert "the direction agrees" in verdicts.pair_claim("x", "x", "-", {0: 0.4}, {0: 0.5}, -1, "w").detail

@@ -44,7 +44,7 @@ def test_disk_full_while_writing_keeps_the_previous_file(tmp_path, monkeypatch) 
 
 def test_table_with_missing_cells_is_marked_and_fails(tmp_path) -> None:
     idx = tables.RunIndex()
-    with pytest.raises(tables.IncompleteTable, match=r"no finished run for .*mmen/case1"):
+    with pytest.raises(tables.IncompleteTable, match=r"table2: 24 without a finished run: .*mmen/case1"):
         tables.table2(idx, tmp_path, "tiny", "fp")
     assert "**Incomplete:**" in (tmp_path / "table2.md").read_text()
     assert "nan" not in (tmp_path / "table2.csv").read_text()

@@ -186,15 +186,18 @@ def _pct(s: Stat) -> str:
     return "missing" if s.n == 0 else f"{100 * s.mean:.0f}%"
 
 
-def s11_cells(idx: RunIndex) -> dict[str, Cell]:
-    """Every step-1.1 variant on clean inputs (case 0)."""
-    return {n: cell(idx, n, 0) for n in S11_VARIANTS}
+def s11_cells(idx: RunIndex, readings: bool = True) -> dict[str, Cell]:
+    """The step-1.1 variants on clean inputs (case 0): every one, or (``readings=False``) those the paper's
+    claims read (each cell reads its runs' predictions)."""
+    names = S11_VARIANTS if readings else ("s11", "s11_nosparsity", "s11_noentropy")
+    return {n: cell(idx, n, 0) for n in names}
 
 
-def s21_cells(idx: RunIndex) -> dict[str, Cell]:
-    """Every step-2.1 network, regular, without the sparsity loss or concatenating, each on its own case."""
+def s21_cells(idx: RunIndex, readings: bool = True) -> dict[str, Cell]:
+    """Each step-2.1 network, regular, without the sparsity loss and (``readings``) concatenating, on its own
+    case."""
     return {n: cell(idx, n, c) for c, (reg, noreg), concat in zip(FAILURE_CASES, S21_PAIRS, S21_CONCAT, strict=True)
-            for n in (reg, noreg, concat)}
+            for n in ((reg, noreg, concat) if readings else (reg, noreg))}
 
 
 def ablation_claims(idx: RunIndex, s11: dict[str, Cell], s21: dict[str, Cell], readings: bool = False) -> list[Claim]:
@@ -223,7 +226,9 @@ def ablation_claims(idx: RunIndex, s11: dict[str, Cell], s21: dict[str, Cell], r
            pair_claim("nentropy_prevents_collapse", "The negative-entropy loss keeps the step-1.1 selection from "
                       "collapsing onto fewer windows", "3 windows without it: left / center / rightmost",
                       metric("s11", "experts_used", s11), metric("s11_noentropy", "experts_used", s11), +1,
-                      "windows used (>= 5% of frames), with vs without it")]
+                      f"windows used (>= 5% of frames), with vs without it (the leftmost chosen on "
+                      f"{_pct(s11['s11_noentropy'].get('usage_leftmost')) if 's11_noentropy' in s11 else 'missing'}"
+                      " of frames without it)")]
     if readings:
         out += [pair_claim("mixture_confident_s11", "(Not the paper's claim: its reading.) Fusing as equation 4's "
                            "mixture makes the step-1.1 gate more confident than concatenating", "-",

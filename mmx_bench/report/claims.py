@@ -88,7 +88,7 @@ def build_claims(idx: RunIndex) -> list[Claim]:
                        "(case 2)", " / ".join(f"{LABEL[n]} {PAPER_CASE2[n]}" for n in PAPER_CASE2), parts, +1))
     out.append(_flops_claim(idx))
     # Section IV-D and Fig. 8.
-    out += ablation_claims(idx, s11_cells(idx), s21_cells(idx))
+    out += ablation_claims(idx, s11_cells(idx, readings=False), s21_cells(idx, readings=False))
     out += drive_claims(idx)
     return out
 

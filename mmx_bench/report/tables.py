@@ -117,8 +117,8 @@ def finish(what: str, paths: list[Path], missing: list[str], kind: str = "") -> 
     the runs it lacked (``kind``: "drive ", "robustness ") and where the table, with those cells marked missing,
     was written."""
     if missing:
-        raise IncompleteTable(f"{what}: no finished {kind}run for {'; '.join(missing)} (written, with what is "
-                              f"missing marked, to {', '.join(map(str, paths))})")
+        raise IncompleteTable(f"{what}: {len(missing)} without a finished {kind}run: {'; '.join(missing)} (written, "
+                              f"with what is missing marked, to {', '.join(map(str, paths))})")
     return paths
 
 

@@ -106,10 +106,12 @@ def pair_claim(cid: str, text: str, paper: str, a: dict[int, float], b: dict[int
     """``a`` against ``b`` paired by seed, claimed to differ with ``sign`` (+1: ``a`` larger). With one seed the
     detail says whether the direction agrees, which is all one seed can say."""
     p = paired(a, b)
+    if p.seeds == 0:  # never ran, which is not the same as undecided
+        return Claim(cid, text, paper, math.nan, math.nan, math.nan, NOT_RESOLVED, f"{what}: n/a (missing runs)")
     detail = (f"{what}: {p.a.cell(4)} vs {p.b.cell(4)}, paired difference {signed(p.diff.mean)} over "
               f"{p.seeds} seed(s)")
     if p.seeds == 1:
-        agrees = math.copysign(1, p.diff.mean) == sign and p.diff.mean != 0
+        agrees = p.diff.mean * sign > 0  # False for a NaN (a diverged run) and for no difference
         detail += f"; the direction {'agrees' if agrees else 'does not agree'} with the claim (no interval)"
     return Claim(cid, text, paper, p.diff.mean, p.diff.lo, p.diff.hi, directional(p, sign), detail)
 
