@@ -146,6 +146,9 @@ def test_fitness_rows_judge_each_band() -> None:
     rows = {r.id: r for r in fitness.fitness_rows(_index([0.1] * 2, [0.05] * 2, [0.01] * 2, [0.03] * 2), _DS())}
     assert rows["single_over_three"].ok == "no" and rows["lidar_over_single"].ok == "no"
     assert rows["best_window_over_lidar"].ok == "no"
+    # each seed's own ratio beside the ratio of the means, so one seed's luck against the band is visible
+    assert rows["single_over_three"].note.endswith("; per seed 2 / 2")
+    assert "per seed" not in one["single_over_three"].note  # one seed: its ratio is the measured value
 
 
 def test_schedule_row_compares_the_change_with_the_seed_spread() -> None:

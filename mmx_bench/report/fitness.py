@@ -53,13 +53,16 @@ class Row:
         return "yes" if self.low <= self.measured <= self.high else "no"
 
 
-def _ratio(idx: RunIndex, a: str, b: str) -> tuple[float, int]:
-    """Mean test MSE of ``a`` over that of ``b``, on the seeds both have."""
+def _ratio(idx: RunIndex, a: str, b: str, note: str) -> tuple[float, int, str]:
+    """Mean test MSE of ``a`` over that of ``b``, on the seeds both have; ``note`` with each seed's own ratio,
+    so a reader sees how far one seed's luck moves the measured value against its band."""
     pa, pb = idx.by_seed(*REFERENCES[a]), idx.by_seed(*REFERENCES[b])
     seeds = sorted(set(pa) & set(pb))
     if not seeds:
-        return math.nan, 0
-    return float(np.mean([pa[s] for s in seeds]) / np.mean([pb[s] for s in seeds])), len(seeds)
+        return math.nan, 0, note
+    if len(seeds) > 1:
+        note += "; per seed " + " / ".join(f"{pa[s] / pb[s]:.3g}" for s in seeds)
+    return float(np.mean([pa[s] for s in seeds]) / np.mean([pb[s] for s in seeds])), len(seeds), note
 
 
 def histogram_tv(ds: Dataset, split: str = "train") -> float:
@@ -70,15 +73,15 @@ def histogram_tv(ds: Dataset, split: str = "train") -> float:
 def fitness_rows(idx: RunIndex, ds: Dataset) -> list[Row]:
     rows = []
     nan, inf = math.nan, math.inf
-    r, n = _ratio(idx, "single_camera", "three_cameras")
+    r, n, note = _ratio(idx, "single_camera", "three_cameras", "one 60-degree view vs three")
     rows.append(Row("single_over_three", "single_camera / three_cameras test MSE", 0.048 / 0.036, 1.15, 1.55, r, n,
-                    "one 60-degree view vs three"))
-    r, n = _ratio(idx, "lidar_only", "single_camera")
+                    note))
+    r, n, note = _ratio(idx, "lidar_only", "single_camera", "LiDAR vs one camera")
     rows.append(Row("lidar_over_single", "lidar_only / single_camera test MSE", 0.020 / 0.048, 0.25, 0.65, r, n,
-                    "LiDAR vs one camera"))
-    r, n = _ratio(idx, "best_window", "lidar_only")
+                    note))
+    r, n, note = _ratio(idx, "best_window", "lidar_only", "the camera analogue is 1.33")
     rows.append(Row("best_window_over_lidar", "best fixed 60-degree LiDAR window / lidar_only test MSE", nan, 0.0,
-                    1.55, r, n, "the camera analogue is 1.33"))
+                    1.55, r, n, note))
     rows.append(Row("histogram_tv", "steering histogram vs the paper's 7 bins (total variation, train)", nan, 0.0,
                     0.15, histogram_tv(ds), 0, "paper: " + " / ".join(f"{p:g}" for p in PAPER_BIN_PERCENT) + " %"))
     clean = idx.values("baseline_clean", "test_mse_case0")
