@@ -98,14 +98,11 @@ def git_commit(root: Path = REPO_ROOT) -> str:
         return "unknown"
 
 
-def short_commit(commit: str) -> str:
-    """A commit's first 12 characters, keeping :func:`git_commit`'s "-dirty" mark of a run from a changed tree."""
-    return commit[:12] + ("-dirty" if commit.endswith("-dirty") else "")
-
-
 def run_commit(run: Run) -> str:
-    """The short commit (:func:`short_commit`) a finished run was made at, "?" if it has none."""
-    return short_commit(run.data.tags.get("mlflow.source.git.commit", "?"))
+    """The commit a finished run was made at, short (12 characters), keeping :func:`git_commit`'s "-dirty" mark of
+    a run from a changed tree; "?" if it has none."""
+    commit = run.data.tags.get("mlflow.source.git.commit", "?")
+    return commit[:12] + ("-dirty" if commit.endswith("-dirty") else "")
 
 
 # The mmx-bench subcommand that makes each kind of run: the MLflow UI's Source column names it.

@@ -17,7 +17,7 @@ from mmx_bench.nets import network_spec
 from mmx_bench.report import verdicts
 from mmx_bench.report.ablations import ablation_claims, s11_cells, s21_cells
 from mmx_bench.report.tables import RunIndex, csv_text, finish, provenance, stat
-from mmx_bench.report.verdicts import Claim, pair_claim, signed
+from mmx_bench.report.verdicts import Claim, pair_claim
 
 EQUIVALENCE_MARGIN = 0.10  # "MMEN equals BL": within +-10% of BL's mean test MSE
 ALWAYS = 0.95  # "always picks LiDAR": at least 95% of the frames
@@ -71,8 +71,8 @@ def build_claims(idx: RunIndex) -> list[Claim]:
     out.append(Claim("mmen_equals_baseline_avg", f"MMEN's average test MSE equals the baseline's (within "
                      f"+-{EQUIVALENCE_MARGIN:.0%})", f"{PAPER_AVG['mmen']} vs {PAPER_AVG['baseline']}",
                      p.diff.mean, p.diff.lo, p.diff.hi, v,
-                     f"MMEN {p.a.cell(4)} vs BL {p.b.cell(4)}, paired difference {signed(p.diff.mean)}, margin "
-                     f"+-{margin:.4f}{way}"))
+                     f"MMEN {p.a.cell(4)} vs BL {p.b.cell(4)}, paired difference "
+                     f"{fmt(p.diff.mean, '+.4f', 'n/a')}, margin +-{margin:.4f}{way}"))
     # Table II: NetGated is best on average.
     others = [n for n in PAPER_AVG if n != "netgated"]
     parts = [pair_claim(f"netgated_best_avg_vs_{n}", "", "", idx.by_seed("netgated", "test_mse_avg"),

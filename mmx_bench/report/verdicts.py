@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from mmx_bench.io import fmt
 from mmx_bench.report.tables import Stat, stat
 
 HOLDS, CONTRADICTED, NOT_RESOLVED = "holds", "contradicted", "not resolved"
@@ -97,10 +98,6 @@ class Claim:
     detail: str
 
 
-def signed(x: float) -> str:
-    return "n/a" if math.isnan(x) else f"{x:+.4f}"
-
-
 def pair_claim(cid: str, text: str, paper: str, a: dict[int, float], b: dict[int, float], sign: int,
                what: str) -> Claim:
     """``a`` against ``b`` paired by seed, claimed to differ with ``sign`` (+1: ``a`` larger). With one seed the
@@ -108,7 +105,7 @@ def pair_claim(cid: str, text: str, paper: str, a: dict[int, float], b: dict[int
     p = paired(a, b)
     if p.seeds == 0:  # never ran, which is not the same as undecided
         return Claim(cid, text, paper, math.nan, math.nan, math.nan, NOT_RESOLVED, f"{what}: n/a (missing runs)")
-    detail = (f"{what}: {p.a.cell(4)} vs {p.b.cell(4)}, paired difference {signed(p.diff.mean)} over "
+    detail = (f"{what}: {p.a.cell(4)} vs {p.b.cell(4)}, paired difference {fmt(p.diff.mean, '+.4f', 'n/a')} over "
               f"{p.seeds} seed(s)")
     if p.seeds == 1:
         agrees = p.diff.mean * sign > 0  # False for a NaN (a diverged run) and for no difference
