@@ -124,6 +124,10 @@ def test_mlflow_holds_every_stage_with_the_design_tags(smoke) -> None:
         assert {t.key: t.value for t in inp.tags} == {"mlflow.data.context": "train"}
     for r in runs:
         assert {"mmx.profile", "mmx.seed", "mmx.dataset", "mlflow.source.git.commit"} <= set(r.data.tags)
+    for r in runs:  # val_mse is the chosen checkpoint's (the best epoch), not the last epoch's
+        if "val_mse" in r.data.metrics:
+            history = c.get_metric_history(r.info.run_id, "val_mse")
+            assert r.data.metrics["val_mse"] == pytest.approx(min(h.value for h in history), abs=1e-7), r.data.tags
     m = by["mmen"].data.metrics
     assert {f"test_mse_case{c}" for c in range(6)} | {"test_mse_avg", "val_mse", "flops_paper", "params"} <= set(m)
     assert {f"select_case{c}_lidar" for c in FAILURE_CASES} <= set(m)

@@ -96,10 +96,10 @@ def run_stage(stage: str, profile_name: str, seed: int, data_dir: Path | None = 
     setup = _setup(stage, cfg, profile, seed, data_path, paths, fp)
     run_id = _open_run(c, job, cfg, setup.params) if rank0 else None
     try:
-        net, best_score = _fit(setup, job, run_id, rank0, clock)
+        net, best_score, step = _fit(setup, job, run_id, rank0, clock)
         if net is None:  # a DDP rank other than 0: its part is done
             return final
-        metrics = _record(c, run_id, setup, net, best_score, job, clock)
+        metrics = _record(c, run_id, setup, net, (best_score, step), job, clock)
     except BaseException:
         if rank0:
             c.set_terminated(run_id, "FAILED")
@@ -196,9 +196,9 @@ def _last_checkpoint(work: Path) -> Path:
 
 
 def _fit(setup: _Setup, job: _Job, run_id: str | None, rank0: bool,
-         clock: StageClock) -> tuple[nn.Module | None, float]:
+         clock: StageClock) -> tuple[nn.Module | None, float, int]:
     """Train (resuming from the last Lightning checkpoint if one is there); rank 0 gets the best-on-val
-    network back, in fp32 and the default memory layout, with its val score."""
+    network back, in fp32 and the default memory layout, with its val score and the last training step."""
     import lightning as L
     from lightning.pytorch.callbacks import ModelCheckpoint
 
@@ -219,25 +219,30 @@ def _fit(setup: _Setup, job: _Job, run_id: str | None, rank0: bool,
     last = _last_checkpoint(work)
     trainer.fit(setup.module, datamodule=setup.dm, ckpt_path=str(last) if last.is_file() else None)
     if trainer.global_rank != 0:
-        return None, float("nan")
+        return None, float("nan"), trainer.global_step
     best = torch.load(ckpt_cb.best_model_path, map_location="cpu", weights_only=False)["state_dict"]
     net = setup.net
     net.load_state_dict({k.removeprefix("net."): v for k, v in best.items() if k.startswith("net.")})
-    return net.float().cpu().to(memory_format=torch.contiguous_format), float(ckpt_cb.best_model_score)
+    net = net.float().cpu().to(memory_format=torch.contiguous_format)
+    return net, float(ckpt_cb.best_model_score), trainer.global_step
 
 
-def _record(c, run_id: str, setup: _Setup, net: nn.Module, best_score: float, job: _Job,
+def _record(c, run_id: str, setup: _Setup, net: nn.Module, best: tuple[float, int], job: _Job,
             clock: StageClock) -> dict[str, float]:
-    """Evaluate on test, log metrics and artifacts, mark the run FINISHED, and only then make the file."""
+    """Evaluate on test, log metrics and artifacts, mark the run FINISHED, and only then make the file.
+    ``best`` is the chosen checkpoint's val score and the last training step: logged at that step, the
+    score is the run's latest ``val_mse`` (MLflow's latest value is the one at the highest step, then the
+    newest), not the last epoch's, which Lightning logged there too."""
     from mlflow.entities import Metric
 
     cfg, fp, work = setup.cfg, job.ds.fingerprint, job.work
     metrics, artifacts = evaluate_stage(cfg, net, setup.dm, fp, work, setup.rt, setup.teachers)
     metrics |= flop_metrics(cfg, net, metrics)
+    best_score, step = best
     metrics["val_mse" if cfg.objective == "regress" else "val_loss"] = best_score
     metrics["wall_time_s"] = clock.elapsed()  # over every attempt, if the stage was killed and resumed
     now = int(time.time() * 1000)
-    c.log_batch(run_id, metrics=[Metric(a, float(v), now, 0) for a, v in metrics.items()])
+    c.log_batch(run_id, metrics=[Metric(a, float(v), now, step) for a, v in metrics.items()])
     meta = stage_meta(job.stage, cfg.network, fp, net, job.seed, job.tag, run_id, metrics)
     weights = work / "weights.pt"
     save_final(weights, net, meta)
