@@ -166,3 +166,16 @@ def test_ratios_use_the_seeds_both_networks_have_and_a_missing_case_is_missing()
     assert rows["single_over_three"].measured == pytest.approx(0.05 / 0.04) and rows["single_over_three"].n_seeds == 1
     del idx.runs[("baseline_clean", 0)].data.metrics["test_mse_case3"]
     assert math.isnan({r.id: r for r in fitness.fitness_rows(idx, _DS())}["clean_baseline_worst_over_clean"].measured)
+
+
+def test_fitness_reads_only_the_reference_networks_never_the_methods_under_test() -> None:
+    # the science rule: the references alone judge the simulator, so MMEN/BL/NG/SD runs beside them change nothing
+    idx = _index([0.05] * 3, [0.04] * 3, [0.02] * 3, [0.03] * 3)
+    before = fitness.fitness_rows(idx, _DS())
+    for net in ("mmen", "baseline", "netgated", "sensor_dropout", "mmen_top2"):
+        for s in range(3):
+            idx.runs[(net, s)] = _run({f"test_mse_case{k}": 9.0 for k in range(6)} | {"test_mse_window_best": 9.0})
+    idx.read.clear()
+    assert repr(fitness.fitness_rows(idx, _DS())) == repr(before)
+    refs = {key for key, _ in fitness.REFERENCES.values()}
+    assert idx.read <= refs | {f"{r}_2x" for r in refs} | {"baseline_clean"}, idx.read
