@@ -116,9 +116,9 @@ def _flops_claim(idx: RunIndex) -> Claim:
     weighted = b / float(np.mean(list(mixed.values())))
     return Claim("mmen_flops_fewer", FLOPS_TEXT, FLOPS_PAPER, weighted,
                  ratio["camera"], ratio["lidar"], verdicts.HOLDS if ok else verdicts.CONTRADICTED,
-                 f"camera route {ratio['camera']:.2f}x, LiDAR route {ratio['lidar']:.2f}x (each within "
-                 f"{FLOP_TOLERANCE:.0%} of the paper's?), {weighted:.2f}x weighted by the routes MMEN took on the "
-                 "test cases 1-5; the interval columns hold the two routes, not a confidence interval")
+                 f"camera route {ratio['camera']:.2f}x, LiDAR route {ratio['lidar']:.2f}x (it holds when each is"
+                 f" within {FLOP_TOLERANCE:.0%} of the paper's), {weighted:.2f}x weighted by the routes MMEN took on"
+                 " the test cases 1-5; the interval columns hold the two routes, not a confidence interval")
 
 
 def claims_table(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str) -> list[Path]:
