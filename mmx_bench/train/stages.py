@@ -96,10 +96,10 @@ def run_stage(stage: str, profile_name: str, seed: int, data_dir: Path | None = 
     setup = _setup(stage, cfg, profile, seed, data_path, paths, fp)
     run_id = _open_run(c, job, cfg, setup.params) if rank0 else None
     try:
-        net, best_score, step = _fit(setup, job, run_id, rank0, clock)
+        net, best = _fit(setup, job, run_id, rank0, clock)
         if net is None:  # a DDP rank other than 0: its part is done
             return final
-        metrics = _record(c, run_id, setup, net, (best_score, step), job, clock)
+        metrics = _record(c, run_id, setup, net, best, job, clock)
     except BaseException:
         if rank0:
             c.set_terminated(run_id, "FAILED")
@@ -196,7 +196,7 @@ def _last_checkpoint(work: Path) -> Path:
 
 
 def _fit(setup: _Setup, job: _Job, run_id: str | None, rank0: bool,
-         clock: StageClock) -> tuple[nn.Module | None, float, int]:
+         clock: StageClock) -> tuple[nn.Module | None, tuple[float, int]]:
     """Train (resuming from the last Lightning checkpoint if one is there); rank 0 gets the best-on-val
     network back, in fp32 and the default memory layout, with its val score and the last training step."""
     import lightning as L
@@ -219,12 +219,12 @@ def _fit(setup: _Setup, job: _Job, run_id: str | None, rank0: bool,
     last = _last_checkpoint(work)
     trainer.fit(setup.module, datamodule=setup.dm, ckpt_path=str(last) if last.is_file() else None)
     if trainer.global_rank != 0:
-        return None, float("nan"), trainer.global_step
+        return None, (float("nan"), trainer.global_step)
     best = torch.load(ckpt_cb.best_model_path, map_location="cpu", weights_only=False)["state_dict"]
     net = setup.net
     net.load_state_dict({k.removeprefix("net."): v for k, v in best.items() if k.startswith("net.")})
     net = net.float().cpu().to(memory_format=torch.contiguous_format)
-    return net, float(ckpt_cb.best_model_score), trainer.global_step
+    return net, (float(ckpt_cb.best_model_score), trainer.global_step)
 
 
 def _record(c, run_id: str, setup: _Setup, net: nn.Module, best: tuple[float, int], job: _Job,
