@@ -118,3 +118,36 @@ def test_verdicts_follow_the_paired_interval() -> None:
     assert verdicts.above(stat([-0.5, 0.6, 0.55]), 0.0) == verdicts.NOT_RESOLVED
     h, c, n = verdicts.HOLDS, verdicts.CONTRADICTED, verdicts.NOT_RESOLVED
     assert [verdicts.all_of(v) for v in ([h, h], [h, n], [h, c, n], [])] == [h, n, c, n]
+
+
+def test_window_best_keeps_each_window_from_its_own_best_epoch_and_resumes() -> None:
+    """Window j comes back as it was at the epoch of its own lowest val MSE, not the summed loss's epoch."""
+    from types import SimpleNamespace
+
+    from mmx_bench.sensors import WINDOW_NAMES
+    from mmx_bench.train.selection import WindowBest, window_metric
+
+    net = create_network("lidar_windows")
+    cb = WindowBest()
+    epochs = [[0.5, 0.9, 0.9, 0.9, 0.9], [0.9, 0.1, 0.1, 0.1, 0.1]]  # summed: epoch 2 wins; window 0: epoch 1
+    snapshots = []
+    for e, scores in enumerate(epochs):
+        with torch.no_grad():
+            for p in net.parameters():
+                p.fill_(float(e))
+        snapshots.append({k: v.clone() for k, v in net.state_dict().items()})
+        metrics = {window_metric(n): torch.tensor(s) for n, s in zip(WINDOW_NAMES, scores, strict=True)}
+        cb.on_validation_end(SimpleNamespace(sanity_checking=False, callback_metrics=metrics), SimpleNamespace(net=net))
+    resumed = WindowBest()
+    resumed.load_state_dict(cb.state_dict())  # as Lightning restores it from last.ckpt
+    for keeper in (cb, resumed):
+        with torch.no_grad():
+            for p in net.parameters():
+                p.fill_(7.0)
+        assert keeper.apply(net) == pytest.approx(0.5 + 4 * 0.1)
+        state = net.state_dict()
+        for k, v in state.items():
+            want = snapshots[0 if k.split(".")[1] == "0" else 1][k]
+            torch.testing.assert_close(v, want, msg=k)
+    with pytest.raises(RuntimeError, match="no validated epoch"):
+        WindowBest().apply(net)

@@ -20,7 +20,7 @@ from pathlib import Path
 import pytest
 
 from mmx_bench.config import REPO_ROOT
-from mmx_bench.sensors import FAILURE_CASES
+from mmx_bench.sensors import FAILURE_CASES, WINDOW_NAMES
 
 pytestmark = pytest.mark.slow
 
@@ -197,6 +197,9 @@ def test_fitness_diagnosis_and_claims_are_tabled_from_mlflow(smoke) -> None:
     c = tracking.client(smoke["env"]["MLFLOW_TRACKING_URI"])
     runs = tracking.find_runs(c, "mmx-tiny", "tags.`mmx.kind` = 'diagnosis'")
     assert {r.data.tags["mmx.network"] for r in runs} == set(list_stages("diagnosis"))
+    (w,) = [r for r in runs if r.data.tags["mmx.network"] == "windows"]  # each window from its own best epoch
+    mins = [min(h.value for h in c.get_metric_history(w.info.run_id, f"val_mse_window_{n}")) for n in WINDOW_NAMES]
+    assert w.data.metrics["val_mse"] == pytest.approx(sum(mins), abs=1e-6)
 
 
 def test_drive_is_tabled_from_its_runs_with_figures_and_animations(smoke) -> None:

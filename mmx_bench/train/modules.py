@@ -20,9 +20,10 @@ from torch import nn
 
 from mmx_bench.config import StageConfig
 from mmx_bench.nets.gates import window_gate_value
-from mmx_bench.sensors import apply_failure, eval_camera_choice, keyed_uniform_int, train_draws
+from mmx_bench.sensors import WINDOW_NAMES, apply_failure, eval_camera_choice, keyed_uniform_int, train_draws
 from mmx_bench.train import losses
 from mmx_bench.train.runtime import channels_last_inputs
+from mmx_bench.train.selection import window_metric
 
 
 # Cached outputs of a stage on cases 1-5 (the main-gate distillation's teachers) are held
@@ -94,6 +95,7 @@ class StageModule(L.LightningModule):
         if channels_last:
             self.net.to(memory_format=torch.channels_last)
         self._val: list[tuple[float, int]] = []
+        self._val_windows: list[torch.Tensor] = []  # the fixed-window diagnosis: each window's squared errors
 
     # Frozen parts (and frozen_bn's BatchNorm layers) stay in eval mode whatever Lightning does to the module's mode:
     # a whole-module train() and the start of every training epoch both put them back.
@@ -167,14 +169,16 @@ class StageModule(L.LightningModule):
         return loss
 
     def on_validation_epoch_start(self) -> None:
-        self._val = []
+        self._val, self._val_windows = [], []
 
     def validation_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
         idx = batch["index"]
         cam = eval_camera_choice(self.fingerprint, "val", idx).to(self.device)
         for c in self.cfg.cases:  # the mean over the cases the stage trains on
-            loss, _ = self.objective(batch, torch.full_like(idx, c), cam, "val", train=False)
+            loss, out = self.objective(batch, torch.full_like(idx, c), cam, "val", train=False)
             self._val.append((float(loss) * idx.shape[0], idx.shape[0]))
+            if "window_steer" in out:
+                self._val_windows.append(((out["window_steer"].float() - batch["steer"][:, None]) ** 2).detach())
 
     def on_validation_epoch_end(self) -> None:
         total = sum(n for _, n in self._val)
@@ -182,3 +186,7 @@ class StageModule(L.LightningModule):
         self.log("val_loss", val, prog_bar=True, sync_dist=True)
         if self.cfg.objective == "regress":
             self.log("val_mse", val, sync_dist=True)
+        if self._val_windows:  # each window's own val MSE: selection.WindowBest chooses each window's epoch by it
+            per = torch.cat(self._val_windows).mean(0)
+            for name, v in zip(WINDOW_NAMES, per, strict=True):
+                self.log(window_metric(name), v, sync_dist=True)

@@ -28,6 +28,7 @@ from mmx_bench.config import (
 )
 from mmx_bench.data.format import Dataset
 from mmx_bench.io import atomic_write_text
+from mmx_bench.nets.experts import FixedLidarWindows
 from mmx_bench.train.caches import load_teachers, teacher_cache
 from mmx_bench.train.checkpoints import (
     StageError,
@@ -203,13 +204,15 @@ def _fit(setup: _Setup, job: _Job, run_id: str | None, rank0: bool,
     from lightning.pytorch.callbacks import ModelCheckpoint
 
     from mmx_bench.train.progress import EpochPrinter, FaultInjection
+    from mmx_bench.train.selection import WindowBest
 
     profile, work = job.profile, job.work
     logger = StageLogger(experiment_name=tracking.experiment_name(profile.name), tracking_uri=job.uri,
                          run_id=run_id, log_model=False) if rank0 else False
     ckpt_cb = ModelCheckpoint(dirpath=work / "checkpoints", filename="best", monitor="val_loss", mode="min",
                               save_last=True)
-    callbacks = [ckpt_cb, EpochPrinter(job.stage, job.seed, clock)]
+    windows = WindowBest() if isinstance(setup.net, FixedLidarWindows) else None  # each window its own epoch
+    callbacks = [ckpt_cb, EpochPrinter(job.stage, job.seed, clock), *([windows] if windows else [])]
     if os.environ.get("MMX_FAULT"):
         callbacks.append(FaultInjection(os.environ["MMX_FAULT"]))
     trainer = L.Trainer(max_epochs=setup.epochs, logger=logger, callbacks=callbacks,
@@ -223,8 +226,9 @@ def _fit(setup: _Setup, job: _Job, run_id: str | None, rank0: bool,
     best = torch.load(ckpt_cb.best_model_path, map_location="cpu", weights_only=False)["state_dict"]
     net = setup.net
     net.load_state_dict({k.removeprefix("net."): v for k, v in best.items() if k.startswith("net.")})
+    score = windows.apply(net) if windows else float(ckpt_cb.best_model_score)
     net = net.float().cpu().to(memory_format=torch.contiguous_format)
-    return net, (float(ckpt_cb.best_model_score), trainer.global_step)
+    return net, (score, trainer.global_step)
 
 
 def _record(c, run_id: str, setup: _Setup, net: nn.Module, best: tuple[float, int], job: _Job,
