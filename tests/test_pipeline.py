@@ -378,31 +378,34 @@ def run_stage_cmd(smoke, stage: str, runs: Path, extra_env: dict[str, str] | Non
                           env=env, capture_output=True, text=True, timeout=300)
 
 
-def test_kill_9_then_rerun_resumes_the_same_run_and_matches_an_uninterrupted_one(smoke, tmp_path) -> None:
+# windows: its WindowBest (each window's best epoch so far) must come back from last.ckpt too
+@pytest.mark.parametrize("stage", ["s11", "windows"])
+def test_kill_9_then_rerun_resumes_the_same_run_and_matches_an_uninterrupted_one(smoke, tmp_path, stage) -> None:
     from mmx_bench import tracking
 
-    killed = run_stage_cmd(smoke, "s11", tmp_path / "runs", {"MMX_FAULT": "kill@5"})  # epoch 2 of 2
+    killed = run_stage_cmd(smoke, stage, tmp_path / "runs", {"MMX_FAULT": "kill@5"})  # epoch 2 of 2
     assert killed.returncode == -9
-    work = tmp_path / "runs" / "tiny" / "seed0" / "s11"
+    work = tmp_path / "runs" / "tiny" / "seed0" / stage
     run_id = (work / "mlflow_run_id").read_text()
-    assert (work / "checkpoints" / "last.ckpt").is_file() and not (work.parent / "s11.pt").exists()
+    assert (work / "checkpoints" / "last.ckpt").is_file() and not (work.parent / f"{stage}.pt").exists()
     c = tracking.client(smoke["env"]["MLFLOW_TRACKING_URI"])
     assert c.get_run(run_id).info.status == "RUNNING"  # a killed run never reaches a table (FINISHED only)
     assert float((work / "elapsed_s").read_text()) > 0  # the time up to epoch 1's checkpoint
     (work / "elapsed_s").write_text("10000.0\n")  # as if that attempt had been long: the resumed run must add it
 
-    resumed = run_stage_cmd(smoke, "s11", tmp_path / "runs")
+    resumed = run_stage_cmd(smoke, stage, tmp_path / "runs")
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     assert f"resuming MLflow run {run_id}" in resumed.stdout
     assert c.get_run(run_id).info.status == "FINISHED"
     assert c.get_run(run_id).data.metrics["wall_time_s"] >= 10000.0  # both attempts' time, not the last's
-    ours = [r for r in tracking.find_runs(c, "mmx-tiny", "tags.`mmx.network` = 's11'", ("FINISHED", "RUNNING"))
+    ours = [r for r in tracking.find_runs(c, "mmx-tiny", f"tags.`mmx.network` = '{stage}'", ("FINISHED", "RUNNING"))
             if r.info.run_id == run_id]
     assert len(ours) == 1
-    # The uninterrupted s11 of the matrix (same seed, data and threads) gave the same numbers.
-    matrix_run = torch_load_meta(smoke["root"] / "runs" / "tiny" / "seed0" / "s11.pt")["run_id"]
+    # The uninterrupted stage of the matrix (same seed, data and threads) gave the same numbers.
+    matrix_run = torch_load_meta(smoke["root"] / "runs" / "tiny" / "seed0" / f"{stage}.pt")["run_id"]
     a, b = c.get_run(run_id).data.metrics, c.get_run(matrix_run).data.metrics
-    assert a["test_mse_case0"] == b["test_mse_case0"] and a["val_mse"] == b["val_mse"]
+    same = [k for k in b if k.startswith("test_mse")]
+    assert same and {k: a[k] for k in same} == {k: b[k] for k in same} and a["val_mse"] == b["val_mse"]
 
 
 def torch_load_meta(path: Path) -> dict:
