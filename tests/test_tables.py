@@ -155,6 +155,9 @@ def test_precision_check_judges_the_difference_against_fp32s_seed_spread(tmp_pat
     # a steady offset of 0.001 (its interval excludes 0) is far inside fp32's seed std of 0.01: kept
     assert "**within seed noise**" in verdict([0.051, 0.061, 0.071], [0.05, 0.06, 0.07])
     assert "**outside seed noise**" in verdict([0.08, 0.09, 0.10], [0.05, 0.06, 0.07])
+    assert "interval" not in verdict([0.08, 0.09, 0.10], [0.05, 0.06, 0.07]).split("**")[-1]  # resolved: excludes 0
+    # outside fp32's (two-seed) spread, yet the paired interval includes zero: said, not hidden behind the rule
+    assert verdict([0.07, 0.05], [0.05, 0.051]).endswith("the difference itself is not resolved")
     # seeds whose runs lack the metric do not count: one seed left, nothing to judge (not "outside")
     assert "not resolved" in verdict([0.05, None, None], [0.05, 0.06, 0.07])
 

@@ -41,7 +41,9 @@ def precision_table(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str
     else:  # the rule of the module docstring: the difference against fp32's own seed spread
         within = abs(diff) <= ref_std
         verdict = (f"paired difference {diff:+.4f} (95% interval [{lo:+.4f}, {hi:+.4f}]) against fp32's seed "
-                   f"std {ref_std:.4f}: **{'within' if within else 'outside'} seed noise**")
+                   f"std {ref_std:.4f} ({n} seeds): **{'within' if within else 'outside'} seed noise**")
+        if not within and lo <= 0 <= hi:  # a spread of few seeds is itself noisy: say what the interval says too
+            verdict += ", but the interval includes zero, so the difference itself is not resolved"
     md = ("# Precision check: the profile's precision against fp32 (`make table-precision`)\n\n"
           + provenance(idx, profile_tag, fingerprint)
           + f"\n`{FAST}` trains and evaluates in `{fast_prec}` (the profile's setting), `{REFERENCE}` in "
@@ -49,8 +51,9 @@ def precision_table(idx: RunIndex, out: Path, profile_tag: str, fingerprint: str
             f"Differences are paired by seed (fast minus fp32).\n\n"
           + markdown_table(("metric", f"{FAST} ({fast_prec})", f"{REFERENCE}", "mean diff.", "95% interval"),
                            md_rows, "lrrrr")
-          + f"\nAverage test MSE: {verdict}. Stage wall time (training + evaluation) {wall[1]:.0f} s vs "
-            f"{wall[3]:.0f} s: {wall[3] / wall[1]:.2f}x faster.\n")
+          + f"\nAverage test MSE: {verdict}. Stage wall time (training + evaluation, as recorded, beside "
+            f"whatever else ran; `make bench` measures speed): {wall[1]:.0f} s against fp32's {wall[3]:.0f} s, "
+            f"a ratio fp32 / profile of {wall[3] / wall[1]:.2f}.\n")
     paths = [out / "precision.csv", out / "precision.md"]
     csv_doc = csv_text(["metric", "fast_mean", "fast_std", "fp32_mean", "fp32_std", "diff_mean",
                         "diff_ci95_low", "diff_ci95_high", "n_seeds"], rows)
