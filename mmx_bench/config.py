@@ -64,6 +64,9 @@ class SimConfig:
     width_hi: float = 3.0
     leg_lo: float = 3.0  # corridor legs between turns (m)
     leg_hi: float = 7.0
+    obstacle_min_leg_m: float = 5.5  # boxes and pillars stand only on legs longer than this
+    obstacle_margin_m: float = 2.5  # ... and at least this far from the leg's ends
+    obstacle_every_m: float = 6.0  # one obstacle per this many metres of such a leg, on average (Poisson)
 
 
 @dataclass

@@ -269,3 +269,21 @@ def test_the_simulator_warns_when_numpy_runs_its_avx512_math(monkeypatch: pytest
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # any warning fails the test
         generate._warn_if_avx512()
+
+
+def test_obstacle_settings_place_more_obstacles_and_default_to_version_5s_constants() -> None:
+    """Obstacle density is a lever of the calibration: lower thresholds put boxes and pillars on the short legs too."""
+    from dataclasses import replace
+
+    from mmx_bench.config import SimConfig
+    from mmx_bench.sim.textures import FAMILY_WALL, make_style
+    from mmx_bench.sim.world import make_world
+
+    def obstacle_segments(sim: SimConfig) -> int:
+        st = make_style(np.random.default_rng(0), sim)
+        return sum(int(np.sum(make_world(np.random.default_rng(k), st, 100.0).family != FAMILY_WALL)) for k in range(6))
+
+    default = SimConfig()
+    assert (default.obstacle_min_leg_m, default.obstacle_margin_m, default.obstacle_every_m) == (5.5, 2.5, 6.0)
+    more = replace(default, obstacle_min_leg_m=3.0, obstacle_margin_m=1.0, obstacle_every_m=3.0)
+    assert obstacle_segments(more) > 2 * obstacle_segments(default) > 0

@@ -169,7 +169,10 @@ def place_obstacles(rng: np.random.Generator, st: Style, legs: list[Leg], free: 
     for i, leg in enumerate(legs):
         d, left = DIRS[leg.d], DIRS[(leg.d + 1) % 4]
         last = -10.0
-        for s in np.sort(rng.uniform(2.5, leg.length - 2.5, rng.poisson(leg.length / 6.0))) if leg.length > 5.5 else []:
+        m = st.obstacle_margin_m  # the defaults (5.5, 2.5, 6) draw exactly what the constants of version 5 did
+        placed = leg.length > max(st.obstacle_min_leg_m, 2 * m)
+        along = rng.uniform(m, leg.length - m, rng.poisson(leg.length / st.obstacle_every_m)) if placed else []
+        for s in np.sort(along):
             if s - last < 4.0:
                 continue
             kind = rng.choice(["box", "pillar", "round"], p=[0.55, 0.25, 0.2])

@@ -25,6 +25,9 @@ class Style:
     width_hi: float
     leg_lo: float  # corridor legs between turns (m)
     leg_hi: float
+    obstacle_min_leg_m: float  # obstacles: on legs longer than this, this far from their ends, one per every_m
+    obstacle_margin_m: float
+    obstacle_every_m: float
     wall_paints: np.ndarray  # [3, 3] RGB in [0, 1], one per wing
     baseboard: np.ndarray  # [3]
     door: np.ndarray  # [3]
@@ -63,6 +66,9 @@ def make_style(rng: np.random.Generator, sim: SimConfig | None = None) -> Style:
         width_hi=sim.width_hi,
         leg_lo=sim.leg_lo,
         leg_hi=sim.leg_hi,
+        obstacle_min_leg_m=sim.obstacle_min_leg_m,
+        obstacle_margin_m=sim.obstacle_margin_m,
+        obstacle_every_m=sim.obstacle_every_m,
         wall_paints=paints,
         baseboard=_hsv(rng.uniform(), rng.uniform(0, 0.4), rng.uniform(0.05, 0.3)),
         door=_hsv(rng.uniform(0.05, 0.12) if rng.uniform() < 0.6 else rng.uniform(), rng.uniform(0.3, 0.7),
