@@ -47,9 +47,14 @@ def sensor_dropout_loss(
     return F.mse_loss(pred_subset, y) + lam * F.mse_loss(pred_subset, pred_full.detach())
 
 
+def window_errors(window_pred: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """Each fixed window's squared error per sample, ``[B, k]`` (``window_pred`` is ``[B, k]``)."""
+    return (window_pred - y[:, None]) ** 2
+
+
 def windows_loss(window_pred: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-    """The fixed-window diagnosis: the sum over windows of each window's MSE (``[B, k]`` predictions)."""
-    return ((window_pred - y[:, None]) ** 2).mean(0).sum()
+    """The fixed-window diagnosis: the sum over windows of each window's MSE."""
+    return window_errors(window_pred, y).mean(0).sum()
 
 
 def regression_loss(out: dict[str, torch.Tensor], y: torch.Tensor, alpha: float, beta: float, sd_lambda: float,

@@ -178,7 +178,7 @@ class StageModule(L.LightningModule):
             loss, out = self.objective(batch, torch.full_like(idx, c), cam, "val", train=False)
             self._val.append((float(loss) * idx.shape[0], idx.shape[0]))
             if "window_steer" in out:
-                self._val_windows.append(((out["window_steer"].float() - batch["steer"][:, None]) ** 2).detach())
+                self._val_windows.append(losses.window_errors(out["window_steer"].float(), batch["steer"]).detach())
 
     def on_validation_epoch_end(self) -> None:
         total = sum(n for _, n in self._val)
