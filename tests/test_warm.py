@@ -92,9 +92,11 @@ def test_edited_sources_are_never_served_stale() -> None:
 
 
 def simulate(sock: Path, out: Path) -> subprocess.Popen:
-    """A command that runs for some seconds, through the server at ``sock``."""
+    """A command that runs for a minute or more, through the server at ``sock``: the tiny profile's sizes
+    with 20,000 training frames, so that no machine finishes it before the tests stop it (CI's simulated
+    the tiny profile's 304 frames in 1.0 s, inside the tests' one-second wait)."""
     return subprocess.Popen([PY, "-m", "mmx_bench.warm", "run", str(sock), PY, "-m", "mmx_bench", "data", "simulate",
-                             "--profile", "tiny", "--out", str(out)], cwd=REPO_ROOT,
+                             "--profile", "tiny", "--train", "20000", "--out", str(out)], cwd=REPO_ROOT,
                             env={**os.environ, "PYTHONHASHSEED": "0"}, stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True)
 
