@@ -125,7 +125,7 @@ def _index(single: list[float], three: list[float], lidar: list[float], window: 
         runs[("single_camera", s)] = _run({"test_mse_case0": a})
         runs[("three_cameras", s)] = _run({"test_mse_case0": b})
         runs[("lidar_only", s)] = _run({"test_mse_case0": c})
-        runs[("windows", s)] = _run({"test_mse_window_best": d})
+        runs[("windows", s)] = _run({"test_mse_window_chosen": d})
         runs[("baseline_clean", s)] = _run({"test_mse_case0": 0.02, **{f"test_mse_case{k}": 0.02 + 0.01 * k
                                                                         for k in range(1, 6)}})
     runs[("lidar_only_2x", 0)] = _run({"test_mse_case0": lidar[0] * 1.01})
@@ -174,7 +174,7 @@ def test_fitness_reads_only_the_reference_networks_never_the_methods_under_test(
     before = fitness.fitness_rows(idx, _DS())
     for net in ("mmen", "baseline", "netgated", "sensor_dropout", "mmen_top2"):
         for s in range(3):
-            idx.runs[(net, s)] = _run({f"test_mse_case{k}": 9.0 for k in range(6)} | {"test_mse_window_best": 9.0})
+            idx.runs[(net, s)] = _run({f"test_mse_case{k}": 9.0 for k in range(6)} | {"test_mse_window_chosen": 9.0})
     idx.read.clear()
     assert repr(fitness.fitness_rows(idx, _DS())) == repr(before)
     refs = {key for key, _ in fitness.REFERENCES.values()}

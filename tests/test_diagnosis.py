@@ -151,3 +151,14 @@ def test_window_best_keeps_each_window_from_its_own_best_epoch_and_resumes() -> 
             torch.testing.assert_close(v, want, msg=k)
     with pytest.raises(RuntimeError, match="no validated epoch"):
         WindowBest().apply(net)
+
+
+def test_the_best_window_is_the_one_with_the_lowest_validation_mse_not_test() -> None:
+    from mmx_bench.sensors import WINDOW_NAMES
+    from mmx_bench.train.selection import chosen_window_metrics, window_metric
+
+    val = [0.3, 0.2, 0.1, 0.4, 0.5]  # the centre window validates best
+    test = {f"test_mse_window_{n}": t for n, t in zip(WINDOW_NAMES, [0.05, 0.9, 0.7, 0.8, 0.6], strict=True)}
+    m = chosen_window_metrics(val, test)
+    assert m["test_mse_window_chosen"] == 0.7  # the centre's test MSE, not the lowest test MSE (0.05)
+    assert [m[window_metric(n)] for n in WINDOW_NAMES] == val

@@ -187,7 +187,8 @@ def test_fitness_diagnosis_and_claims_are_tabled_from_mlflow(smoke) -> None:
     diag = read_csv(out / "diagnosis.csv")
     assert {r["part"] for r in diag} == {"a", "a_bin", "b", "c", "d", "e", "f"}
     metrics = {(r["network"], r["metric"]) for r in diag if r["n_seeds"] == "1"}
-    assert {("windows", "test_mse_window_best"), ("teacher_crop", "test_mse_teacher_crop"),
+    assert {("windows", "test_mse_window_best"), ("windows", "test_mse_window_chosen"),
+            ("teacher_crop", "test_mse_teacher_crop"),
             ("mmen_routes", "test_regret_case2"), ("mmen_routes", "test_lidar_routed_case4"),
             ("s3_lr", "test_mse_case1"), ("s3_bn", "test_mse_case1"), ("mmen", "test_mse_avg")} <= metrics
     claims = read_csv(out / "claims.csv")
@@ -200,6 +201,10 @@ def test_fitness_diagnosis_and_claims_are_tabled_from_mlflow(smoke) -> None:
     (w,) = [r for r in runs if r.data.tags["mmx.network"] == "windows"]  # each window from its own best epoch
     mins = [min(h.value for h in c.get_metric_history(w.info.run_id, f"val_mse_window_{n}")) for n in WINDOW_NAMES]
     assert w.data.metrics["val_mse"] == pytest.approx(sum(mins), abs=1e-6)
+    # the latest val_mse_window_* is each window's chosen epoch's; the best window is picked by it
+    assert [w.data.metrics[f"val_mse_window_{n}"] for n in WINDOW_NAMES] == pytest.approx(mins, abs=1e-6)
+    chosen = WINDOW_NAMES[mins.index(min(mins))]
+    assert w.data.metrics["test_mse_window_chosen"] == w.data.metrics[f"test_mse_window_{chosen}"]
 
 
 def test_drive_is_tabled_from_its_runs_with_figures_and_animations(smoke) -> None:

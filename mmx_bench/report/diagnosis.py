@@ -59,7 +59,8 @@ def _fixed_windows(cell: _Cells) -> str:
     """(a) Each fixed LiDAR window against the full scan and the learned crop, overall and per steering bin."""
     t = [(f"window r = {r:+g} ({name})", cell("windows", f"test_mse_window_{name}", "a"))
          for r, name in zip(WINDOW_R, WINDOW_NAMES, strict=True)]
-    t += [("best of the five", cell("windows", "test_mse_window_best", "a")),
+    t += [("the window with the lowest validation MSE", cell("windows", "test_mse_window_chosen", "a")),
+          ("the lowest of the five test MSEs (picked on test: a bound)", cell("windows", "test_mse_window_best", "a")),
           ("learned crop (s13, LiDAR with gating)", cell("lidar_gating", "test_mse_case0", "a")),
           ("full scan (lidar_only)", cell("lidar_only", "test_mse_case0", "a"))]
     return ("\n## (a) Fixed 60-degree LiDAR windows (LiDAR expert + head), clean test inputs\n\n"
@@ -77,7 +78,7 @@ def _choosing_the_window(cell: _Cells) -> str:
         ("the crop toward the true turn side (rightmost if steer > 0.33, leftmost if < -0.33, else centre; reads "
          "the label)", cell("windows", "test_mse_window_rule", "b")),
         ("the mean of the five windows' predictions", cell("windows", "test_mse_window_mean5", "b")),
-        ("best fixed window", cell("windows", "test_mse_window_best", "b"))], "lr")
+        ("best fixed window (chosen on validation)", cell("windows", "test_mse_window_chosen", "b"))], "lr")
 
 
 def _distillation(cell: _Cells) -> str:

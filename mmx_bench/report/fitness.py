@@ -28,7 +28,7 @@ REFERENCES = {
     "lidar_only": ("lidar_only", "test_mse_case0"),
     "single_camera": ("single_camera", "test_mse_case0"),
     "three_cameras": ("three_cameras", "test_mse_case0"),
-    "best_window": ("windows", "test_mse_window_best"),
+    "best_window": ("windows", "test_mse_window_chosen"),  # the window with the lowest val MSE, not test
 }
 SCHEDULE_FACTOR = 2  # the checks <stage>_2x train with this many times the profile's epochs
 
@@ -80,8 +80,8 @@ def fitness_rows(idx: RunIndex, ds: Dataset) -> list[Row]:
     rows.append(Row("lidar_over_single", "lidar_only / single_camera test MSE", 0.020 / 0.048, 0.25, 0.65, r, n,
                     note))
     r, n, note = _ratio(idx, "best_window", "lidar_only", "the camera analogue is 1.33")
-    rows.append(Row("best_window_over_lidar", "best fixed 60-degree LiDAR window / lidar_only test MSE", nan, 0.0,
-                    1.55, r, n, note))
+    rows.append(Row("best_window_over_lidar", "best fixed 60-degree LiDAR window (chosen on val) / lidar_only "
+                    "test MSE", nan, 0.0, 1.55, r, n, note))
     rows.append(Row("histogram_tv", "steering histogram vs the paper's 7 bins (total variation, train)", nan, 0.0,
                     0.15, histogram_tv(ds), 0, "paper: " + " / ".join(f"{p:g}" for p in PAPER_BIN_PERCENT) + " %"))
     clean = idx.values("baseline_clean", "test_mse_case0")

@@ -6,6 +6,7 @@ the same epoch, and a window's test MSE would then move with the others' luck on
 maps (docs/calibration.md: with twice the epochs, the summed loss picked epoch 22 instead of 9 and
 the five windows' test MSEs moved by -0.0096 to +0.0041). ``WindowBest`` keeps each pair as it was
 at the epoch of its own lowest validation MSE, as if each had been trained and chosen alone.
+``chosen_window_metrics`` then names the best window as a user would pick it: on validation, not test.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from __future__ import annotations
 import math
 
 import lightning as L
+import numpy as np
 import torch
 from torch import nn
 
@@ -22,6 +24,15 @@ from mmx_bench.sensors import WINDOW_NAMES
 def window_metric(name: str) -> str:
     """The validation metric of one fixed window, logged by ``StageModule`` each epoch."""
     return f"val_mse_window_{name}"
+
+
+def chosen_window_metrics(val: list[float], test: dict[str, float]) -> dict[str, float]:
+    """Each window's validation MSE at its chosen epoch (``val``, in ``WINDOW_NAMES`` order), and as
+    ``test_mse_window_chosen`` the test MSE of the window whose validation MSE is lowest (``test`` holds
+    each window's ``test_mse_window_<name>``). The lowest of the five test MSEs would pick on test."""
+    out = {window_metric(name): float(v) for name, v in zip(WINDOW_NAMES, val, strict=True)}
+    out["test_mse_window_chosen"] = test[f"test_mse_window_{WINDOW_NAMES[int(np.argmin(val))]}"]
+    return out
 
 
 def _window_state(net: nn.Module, j: int) -> dict[str, torch.Tensor]:

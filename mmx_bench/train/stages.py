@@ -46,6 +46,7 @@ from mmx_bench.train.modules import StageModule
 from mmx_bench.train.preflight import StageRequest, open_request
 from mmx_bench.train.progress import StageClock
 from mmx_bench.train.runtime import Runtime, quiet_lightning, trainer_kwargs
+from mmx_bench.train.selection import chosen_window_metrics
 
 if TYPE_CHECKING:
     from mlflow import MlflowClient
@@ -197,9 +198,10 @@ def _last_checkpoint(work: Path) -> Path:
 
 
 def _fit(setup: _Setup, job: _Job, run_id: str | None, rank0: bool,
-         clock: StageClock) -> tuple[nn.Module | None, tuple[float, int]]:
+         clock: StageClock) -> tuple[nn.Module | None, tuple[float, int, list[float]]]:
     """Train (resuming from the last Lightning checkpoint if one is there); rank 0 gets the best-on-val
-    network back, in fp32 and the default memory layout, with its val score and the last training step."""
+    network back, in fp32 and the default memory layout, with its val score, the last training step and
+    (the fixed windows only) each window's own val score."""
     import lightning as L
     from lightning.pytorch.callbacks import ModelCheckpoint
 
@@ -222,27 +224,28 @@ def _fit(setup: _Setup, job: _Job, run_id: str | None, rank0: bool,
     last = _last_checkpoint(work)
     trainer.fit(setup.module, datamodule=setup.dm, ckpt_path=str(last) if last.is_file() else None)
     if trainer.global_rank != 0:
-        return None, (float("nan"), trainer.global_step)
+        return None, (float("nan"), trainer.global_step, [])
     best = torch.load(ckpt_cb.best_model_path, map_location="cpu", weights_only=False)["state_dict"]
     net = setup.net
     net.load_state_dict({k.removeprefix("net."): v for k, v in best.items() if k.startswith("net.")})
     score = windows.apply(net) if windows else float(ckpt_cb.best_model_score)
     net = net.float().cpu().to(memory_format=torch.contiguous_format)
-    return net, (score, trainer.global_step)
+    return net, (score, trainer.global_step, windows.scores if windows else [])
 
 
-def _record(c, run_id: str, setup: _Setup, net: nn.Module, best: tuple[float, int], job: _Job,
+def _record(c, run_id: str, setup: _Setup, net: nn.Module, best: tuple[float, int, list[float]], job: _Job,
             clock: StageClock) -> dict[str, float]:
     """Evaluate on test, log metrics and artifacts, mark the run FINISHED, and only then make the file.
-    ``best`` is the chosen checkpoint's val score and the last training step: logged at that step, the
-    score is the run's latest ``val_mse`` (MLflow's latest value is the one at the highest step, then the
-    newest), not the last epoch's, which Lightning logged there too."""
+    ``best`` is the chosen checkpoint's val score, the last training step and the windows' own val scores:
+    logged at that step, they are the run's latest ``val_mse`` and ``val_mse_window_*`` (MLflow's latest
+    value is the one at the highest step, then the newest), not the last epoch's, logged there too."""
     from mlflow.entities import Metric
 
     cfg, fp, work = setup.cfg, job.ds.fingerprint, job.work
     metrics, artifacts = evaluate_stage(cfg, net, setup.dm, fp, work, setup.rt, setup.teachers)
     metrics |= flop_metrics(cfg, net, metrics)
-    best_score, step = best
+    best_score, step, window_val = best
+    metrics |= chosen_window_metrics(window_val, metrics) if window_val else {}
     metrics["val_mse" if cfg.objective == "regress" else "val_loss"] = best_score
     metrics["wall_time_s"] = clock.elapsed()  # over every attempt, if the stage was killed and resumed
     now = int(time.time() * 1000)
