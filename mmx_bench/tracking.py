@@ -142,7 +142,16 @@ def log_dataset(c: MlflowClient, run_id: str, ds: Dataset, context: str) -> None
     entry = MlflowDataset(name=ds.path.name, digest=ds.fingerprint[:DIGEST_CHARS], source_type="local",
                           source=json.dumps({"uri": ds.path.resolve().as_uri()}),
                           profile=json.dumps({"frames": ds.frames}))
-    c.log_inputs(run_id, [DatasetInput(entry, [InputTag("mlflow.data.context", context)])])
+    inputs = [DatasetInput(entry, [InputTag("mlflow.data.context", context)])]
+    try:
+        c.log_inputs(run_id, inputs)
+    except Exception as e:
+        # MLflow's SQL store looks for the dataset's row and then inserts it, not in one step: two stages that
+        # start at the same moment on data new to the experiment both insert, and the second is refused by the
+        # table's unique key (seen in `make -j2 smoke`). The row is there now, so a second try only links it.
+        if "unique constraint" not in str(e).lower():
+            raise
+        c.log_inputs(run_id, inputs)
 
 
 def client(uri: str | None = None) -> MlflowClient:  # mlflow imported lazily: it is slow to import

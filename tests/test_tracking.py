@@ -23,6 +23,39 @@ def test_a_run_names_its_source_and_its_dataset_input(tmp_path: Path) -> None:
     assert {t.key: t.value for t in inp.tags} == {"mlflow.data.context": "test"}
 
 
+def test_a_dataset_input_that_lost_the_insert_race_is_linked_on_a_second_try(tmp_path: Path) -> None:
+    """Two stages that start at once on new data both insert its dataset row; MLflow refuses the second
+    with the table's unique key (``make -j2 smoke`` on a fast machine). The loser's run still gets its input."""
+    import pytest
+    from mlflow.exceptions import MlflowException
+
+    c = tracking.client(f"sqlite:///{tmp_path}/mlflow.db")
+    exp = c.create_experiment("mmx-test")
+    winner, loser = (c.create_run(exp).info.run_id for _ in range(2))
+    fp = "0123456789abcdef" * 4
+    ds = Dataset(tmp_path / "tiny", {"fingerprint": fp, "splits": {"train": {"n": 4}}})
+
+    class Racing:  # the real store, but the first call loses the race that the winner's insert won
+        def __init__(self, error: str) -> None:
+            self.error, self.calls = error, 0
+
+        def log_inputs(self, run_id, inputs) -> None:
+            self.calls += 1
+            if self.calls == 1:
+                tracking.log_dataset(c, winner, ds, "train")
+                raise MlflowException(self.error)
+            c.log_inputs(run_id, inputs)
+
+    racing = Racing("(sqlite3.IntegrityError) UNIQUE constraint failed: datasets.experiment_id, datasets.name")
+    tracking.log_dataset(racing, loser, ds, "train")
+    assert racing.calls == 2
+    for rid in (winner, loser):
+        (inp,) = c.get_run(rid).inputs.dataset_inputs
+        assert inp.dataset.digest == fp[:36]
+    with pytest.raises(MlflowException, match="disk I/O error"):  # any other failure is not retried
+        tracking.log_dataset(Racing("(sqlite3.OperationalError) disk I/O error"), loser, ds, "train")
+
+
 def test_a_stage_run_is_described_by_its_stage_files_comment() -> None:
     assert stage_description("s3").startswith("Step 3: MMEN. LiDAR gate and expert from s13")
     assert stage_description("s21_case3").endswith("(this run: case 3)")
