@@ -145,11 +145,8 @@ def log_dataset(c: MlflowClient, run_id: str, ds: Dataset, context: str) -> None
     inputs = [DatasetInput(entry, [InputTag("mlflow.data.context", context)])]
     try:
         c.log_inputs(run_id, inputs)
-    except Exception as e:
-        # MLflow's SQL store looks for the dataset's row and then inserts it, not in one step: two stages that
-        # start at the same moment on data new to the experiment both insert, and the second is refused by the
-        # table's unique key (seen in `make -j2 smoke`). The row is there now, so a second try only links it.
-        if "unique constraint" not in str(e).lower():
+    except Exception as e:  # lost MLflow's look-then-insert race for the dataset's row (make -j2, new data):
+        if "unique constraint" not in str(e).lower():  # the winner's row is there now, so a retry only links it
             raise
         c.log_inputs(run_id, inputs)
 
