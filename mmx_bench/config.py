@@ -60,6 +60,9 @@ class SimConfig:
     steer_trim: float = 0.03  # the truck's steering pulls by this much (+ = right) when the stick is released
     camera_noise: float = 3.0  # the cameras' sensor noise, std in grey levels (a dim indoor scene is noisier)
     camera_blur_px: float = 0.0  # the cameras' defocus, Gaussian sigma in pixels (0 = sharp)
+    # how far the floor's and the baseboards' colours stand from the wall paint, as the cameras see them
+    # (1 = their own colours, 0 = the paint's); the LiDAR's reflectivity is the materials' own either way
+    wall_floor_contrast: float = 1.0
     width_lo: float = 1.2  # corridor widths (m); round 4 (docs/calibration.md): 1.5-3 m kept LiDAR too near a camera
     width_hi: float = 2.2
     leg_lo: float = 3.0  # corridor legs between turns (m)

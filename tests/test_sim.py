@@ -17,6 +17,7 @@ from conftest_data import TINY
 from scipy.ndimage import gaussian_filter
 
 from mmx_bench import sensors
+from mmx_bench.config import SimConfig
 from mmx_bench.data.bins import bin_counts
 from mmx_bench.data.format import open_dataset
 from mmx_bench.sim import layout, rays, render, textures, world
@@ -133,6 +134,26 @@ def test_camera_quality_settings_change_the_cameras_only() -> None:
     assert np.abs(left_blurred - expected).max() <= 2  # uint8 rounding before and after the blur
 
 
+def test_wall_floor_contrast_changes_what_the_cameras_see_only() -> None:
+    """A low-contrast building: floor and baseboards take the walls' paint for the cameras; the LiDAR is unchanged."""
+    def frame(contrast: float) -> tuple[np.ndarray, np.ndarray]:
+        style = textures.make_style(np.random.default_rng(0), SimConfig(wall_floor_contrast=contrast))
+        w = world.make_world(np.random.default_rng(1), style, 60.0)
+        d = w.path[10] - w.path[0]
+        return render.Renderer(w, np.random.default_rng(0), noise_std=0.0).frame(
+            np.array([*w.path[0], np.arctan2(d[1], d[0])]))
+
+    def edges_below(cams: np.ndarray) -> float:  # vertical grey-level steps in the images' lower half
+        grey = cams.astype(np.float32).mean(axis=1)[:, sensors.CAM_H // 2 :]
+        return float(np.abs(np.diff(grey, axis=1)).mean())
+
+    own, lidar = frame(1.0)
+    low, lidar_low = frame(0.2)
+    np.testing.assert_array_equal(lidar_low, lidar)  # ranges and reflectivities are the materials' own
+    # the wall's foot (baseboard, floor tiles) fades: the lower half's edges weaken (measured 9.5 -> 2.5)
+    assert edges_below(low) < 0.5 * edges_below(own)
+
+
 def test_expert_steering_looks_like_the_papers() -> None:
     style = textures.make_style(np.random.default_rng(0))
     steer = np.concatenate([drive(world.make_world(np.random.default_rng(m), style, 120.0), 500,
@@ -153,7 +174,6 @@ def test_expert_stays_in_free_space() -> None:
 
 def test_a_changed_habit_leaves_the_episode_starts_alone() -> None:
     # separate random streams: a probe that changes the swerve rate changes only the swerves
-    from mmx_bench.config import SimConfig
 
     style = textures.make_style(np.random.default_rng(0))
     w = world.make_world(np.random.default_rng(2), style, 40.0)

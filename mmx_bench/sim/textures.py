@@ -43,6 +43,7 @@ class Style:
     light_tiles: int  # a light panel every n x n ceiling tiles
     poster_rate: float
     door_rate: float
+    wall_floor_contrast: float = 1.0  # SimConfig.wall_floor_contrast
 
 
 def _hsv(h: float, s: float, v: float) -> np.ndarray:
@@ -85,6 +86,7 @@ def make_style(rng: np.random.Generator, sim: SimConfig | None = None) -> Style:
         light_tiles=int(rng.integers(3, 6)),
         poster_rate=float(rng.uniform(0.15, 0.35)),
         door_rate=float(rng.uniform(0.15, 0.35)),
+        wall_floor_contrast=sim.wall_floor_contrast,
     )
 
 
@@ -99,6 +101,11 @@ def _noise(rng: np.random.Generator, amp: float, shape: tuple[int, int] = (TEX_H
 def _lum(rgb: np.ndarray) -> np.ndarray:
     # not ``rgb @ weights``: BLAS kernels round per CPU, and the bytes must not (layout.rotate)
     return rgb[..., 0] * np.float32(0.3) + rgb[..., 1] * np.float32(0.59) + rgb[..., 2] * np.float32(0.11)
+
+
+def _towards(rgb: np.ndarray, paint: np.ndarray, contrast: float) -> np.ndarray:
+    """``rgb`` with its difference from the wall ``paint`` scaled by ``contrast`` (1: unchanged, the same bytes)."""
+    return rgb if contrast == 1.0 else paint + np.float32(contrast) * (rgb - paint)
 
 
 def _wall_texture(rng: np.random.Generator, st: Style, paint: np.ndarray, kind: str) -> tuple[np.ndarray, np.ndarray]:
@@ -137,7 +144,7 @@ def _wall_texture(rng: np.random.Generator, st: Style, paint: np.ndarray, kind: 
                 rgb[a : a + 8, b : b + 6] = 0.95
         refl[r0:r1, c0:c1] = 15.0 + 80.0 * _lum(rgb[r0:r1, c0:c1])
     base = row(0.1)
-    rgb[base:] = st.baseboard
+    rgb[base:] = _towards(st.baseboard, paint, st.wall_floor_contrast)
     refl[base:] = 8.0  # dark rubber baseboard
     return np.ascontiguousarray(rgb, dtype=np.float32), refl.astype(np.float32)
 
@@ -180,6 +187,7 @@ def _floor_texture(rng: np.random.Generator, st: Style) -> tuple[np.ndarray, np.
     rgb[grout] = st.grout
     rgb[:, grout] = st.grout
     refl = 5.0 + 45.0 * _lum(rgb)
+    rgb = _towards(rgb, st.wall_paints.mean(0), st.wall_floor_contrast)  # after refl: the cameras' view only
     return np.ascontiguousarray(rgb, dtype=np.float32), refl.astype(np.float32), st.tile_m * n
 
 
