@@ -123,6 +123,7 @@ class StageConfig:
     frozen_bn: list[str] = field(default_factory=list)  # prefixes whose BatchNorm keeps its statistics; weights train
     lr: float = 1e-3
     lr_schedule: str = "constant"  # constant (the paper names no schedule) | cosine (decays to 0 over the stage)
+    lr_warmup_epochs: float = 1.0  # linear warm-up of the lr over the first epochs (0 = none); before either schedule
     alpha: float = 0.0  # weight of the sparsity loss (gated stages)
     beta: float = 0.0  # weight of the negative-entropy loss (gated stages)
     kd_temperature: float = 1.0

@@ -66,7 +66,7 @@ RANGES: dict[str, dict[str, Range]] = {
                     "heading_limit_deg": Range(0.0, 180.0, open_lo=True), "mixed_lo_s": _POS, "mixed_hi_s": _POS,
                     "seed": _NONNEG},
     "RobustnessConfig": {"test_samples": _ONE_UP},
-    "StageConfig": {"lr": _POS, "alpha": _NONNEG, "beta": _NONNEG, "kd_temperature": _POS,
+    "StageConfig": {"lr": _POS, "lr_warmup_epochs": _NONNEG, "alpha": _NONNEG, "beta": _NONNEG, "kd_temperature": _POS,
                     "kd_weight": Range(0.0, 1.0), "sd_lambda": _NONNEG, "epochs": _ONE_UP, "schedule_factor": _ONE_UP,
                     "samples_per_bin": _ONE_UP},
 }

@@ -146,3 +146,15 @@ def test_a_malformed_stage_file_breaks_only_the_stages_that_read_it(tmp_path, mo
         config.list_stages("matrix")
     with pytest.raises(ConfigError, match=r"bad.yaml: malformed YAML"):
         config.load_stage("bad")
+
+
+def test_the_lr_warms_up_over_the_first_epoch_then_follows_its_schedule() -> None:
+    from mmx_bench.train.modules import lr_factor
+
+    steps, epochs = 100, 10  # 10 steps an epoch
+    warm = lr_factor(config.StageConfig(), steps, epochs)
+    assert [warm(s) for s in (0, 4, 9, 10, 99)] == pytest.approx([0.1, 0.5, 1.0, 1.0, 1.0])
+    cosine = lr_factor(config.StageConfig(lr_schedule="cosine"), steps, epochs)
+    assert cosine(0) == pytest.approx(0.1) and cosine(50) == pytest.approx(0.5) and cosine(99) < 0.01
+    assert lr_factor(config.StageConfig(lr_warmup_epochs=0), steps, epochs)(0) == 1.0
+    assert lr_factor(config.StageConfig(lr_warmup_epochs=2.5), steps, epochs)(12) == pytest.approx(13 / 25)

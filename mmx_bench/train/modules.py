@@ -13,6 +13,9 @@ draws depend on (seed, epoch, index), validation draws on (dataset, split, index
 
 from __future__ import annotations
 
+import math
+from collections.abc import Callable
+
 import lightning as L
 import torch
 import torch.nn.functional as F
@@ -77,6 +80,19 @@ def batchnorms(net: nn.Module, prefixes: list[str]) -> list[nn.Module]:
             if isinstance(m, nn.modules.batchnorm._BatchNorm)]
 
 
+def lr_factor(cfg: StageConfig, steps: int, epochs: int) -> Callable[[int], float]:
+    """The learning rate at optimizer step ``s``, as a fraction of ``cfg.lr``: a linear warm-up over the first
+    ``cfg.lr_warmup_epochs`` epochs (Adam's first steps, unwarmed, threw a seed into a plateau:
+    docs/calibration.md), then constant or a cosine decay to 0 at the stage's last step."""
+    warm = cfg.lr_warmup_epochs * steps / epochs
+
+    def factor(s: int) -> float:
+        f = min(1.0, (s + 1) / warm) if warm > 0 else 1.0
+        return f * 0.5 * (1.0 + math.cos(math.pi * s / steps)) if cfg.lr_schedule == "cosine" else f
+
+    return factor
+
+
 class StageModule(L.LightningModule):
     def __init__(
         self,
@@ -115,11 +131,11 @@ class StageModule(L.LightningModule):
     def configure_optimizers(self) -> torch.optim.Optimizer | dict:
         params = [p for p in self.net.parameters() if p.requires_grad]
         opt = torch.optim.Adam(params, lr=self.cfg.lr)
-        if self.cfg.lr_schedule == "constant":
+        if self.cfg.lr_schedule == "constant" and self.cfg.lr_warmup_epochs == 0:
             return opt
-        # cosine: the stage's lr decays to 0 over its whole schedule, step by step
         steps = max(int(self.trainer.estimated_stepping_batches), 1)
-        sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=steps)
+        factor = lr_factor(self.cfg, steps, max(int(self.trainer.max_epochs or 1), 1))
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, factor)
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
 
     # --- one objective, used by training and validation alike -------------------------
