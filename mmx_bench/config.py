@@ -62,9 +62,9 @@ class SimConfig:
     camera_blur_px: float = 0.0  # the cameras' defocus, Gaussian sigma in pixels (0 = sharp)
     # how far the floor's and the baseboards' colours stand from the wall paint, as the cameras see them
     # (1 = their own colours, 0 = the paint's); the LiDAR's reflectivity is the materials' own either way
-    wall_floor_contrast: float = 1.0
-    width_lo: float = 1.2  # corridor widths (m); round 4 (docs/calibration.md): 1.5-3 m kept LiDAR too near a camera
-    width_hi: float = 2.2
+    wall_floor_contrast: float = 0.1  # round 5 (docs/calibration.md): the cameras' main cue, muted as in a pale hallway
+    width_lo: float = 1.35  # corridor widths (m); round 5 (docs/calibration.md): 1.2-2.2 m cost one window too much
+    width_hi: float = 2.6
     leg_lo: float = 3.0  # corridor legs between turns (m)
     leg_hi: float = 7.0
     obstacle_min_leg_m: float = 5.5  # boxes and pillars stand only on legs longer than this

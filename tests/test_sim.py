@@ -96,8 +96,11 @@ def test_left_turn_ahead_shows_on_the_left_in_lidar_and_cameras() -> None:
     assert np.median(rng2[ring, 300:375]) > 2.0 * np.median(rng2[ring, 75:150])
 
 
+OWN_COLOURS = SimConfig(wall_floor_contrast=1.0)  # floors and baseboards in their own colours, not the pale default
+
+
 def test_camera_images_are_textured_and_exposed() -> None:
-    w = world.make_world(np.random.default_rng(1), textures.make_style(np.random.default_rng(0)), 60.0)
+    w = world.make_world(np.random.default_rng(1), textures.make_style(np.random.default_rng(0), OWN_COLOURS), 60.0)
     r = render.Renderer(w, np.random.default_rng(0))
     d = w.path[10] - w.path[0]
     cams = r.cameras(np.array([*w.path[0], np.arctan2(d[1], d[0])]))
@@ -109,7 +112,7 @@ def test_camera_images_are_textured_and_exposed() -> None:
 
 
 def test_camera_quality_settings_change_the_cameras_only() -> None:
-    w = world.make_world(np.random.default_rng(1), textures.make_style(np.random.default_rng(0)), 60.0)
+    w = world.make_world(np.random.default_rng(1), textures.make_style(np.random.default_rng(0), OWN_COLOURS), 60.0)
     d = w.path[10] - w.path[0]
     pose = np.array([*w.path[0], np.arctan2(d[1], d[0])])
 
