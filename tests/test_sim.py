@@ -24,6 +24,8 @@ from mmx_bench.sim import layout, rays, render, textures, world
 from mmx_bench.sim.driver import drive
 from mmx_bench.sim.generate import plan, simulate_dataset
 
+OWN_COLOURS = SimConfig(wall_floor_contrast=1.0)  # floors and baseboards in their own colours, not the pale default
+
 tiny_dataset = conftest_data.tiny_dataset  # the session fixture (tests/conftest_data.py)
 
 
@@ -94,9 +96,6 @@ def test_left_turn_ahead_shows_on_the_left_in_lidar_and_cameras() -> None:
     w2 = _world_from_grid(*_grid([(-5.0, -1.0, 11.0, 1.0), (9.0, -15.0, 11.0, 1.0)]))
     rng2 = render.Renderer(w2, np.random.default_rng(0)).lidar(pose)[0] * render.MAX_RANGE_M
     assert np.median(rng2[ring, 300:375]) > 2.0 * np.median(rng2[ring, 75:150])
-
-
-OWN_COLOURS = SimConfig(wall_floor_contrast=1.0)  # floors and baseboards in their own colours, not the pale default
 
 
 def test_camera_images_are_textured_and_exposed() -> None:
@@ -177,7 +176,6 @@ def test_expert_stays_in_free_space() -> None:
 
 def test_a_changed_habit_leaves_the_episode_starts_alone() -> None:
     # separate random streams: a probe that changes the swerve rate changes only the swerves
-
     style = textures.make_style(np.random.default_rng(0))
     w = world.make_world(np.random.default_rng(2), style, 40.0)
 

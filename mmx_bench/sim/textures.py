@@ -43,7 +43,7 @@ class Style:
     light_tiles: int  # a light panel every n x n ceiling tiles
     poster_rate: float
     door_rate: float
-    wall_floor_contrast: float = 1.0  # SimConfig.wall_floor_contrast (1: the materials' own colours)
+    wall_floor_contrast: float  # SimConfig.wall_floor_contrast (1: the materials' own colours)
 
 
 def _hsv(h: float, s: float, v: float) -> np.ndarray:
