@@ -145,7 +145,7 @@ class DriveConfig:
     starts_per_map: int = 2  # seeded start poses per test map; every schedule drives from each
     duration_s: float = 20.0  # an episode's length (it ends earlier at the end of the route)
     takeover_s: float = 3.0  # the expert drives this long after each intervention
-    clearance_m: float = 0.3  # rig or rear axle closer to a wall or obstacle: an intervention (the expert keeps 0.45)
+    clearance_m: float = 0.3  # rig or rear axle closer to a wall or obstacle: an intervention
     heading_limit_deg: float = 45.0  # heading further off the path's direction than this: an intervention
     mixed_lo_s: float = 4.0  # mixed schedules: a new failure case every lo..hi seconds
     mixed_hi_s: float = 8.0

@@ -50,9 +50,9 @@ def test_schedules_are_seeded_whole_or_mixed_in_4_to_8_s_segments() -> None:
         make_schedule("case9", 10, HZ, np.random.default_rng(0))
 
 
-@pytest.mark.xfail(strict=True, reason="known defect (session 22, docs/calibration.md round 5): pure pursuit cuts "
-                   "inner corners to 0.15 m of the wall, inside drive.clearance_m (0.3 m); on round 5's maps one of "
-                   "these four episodes intervenes once (cpu test maps: 11 in 24 x 30 s; 8-11 at every width tried)")
+@pytest.mark.xfail(strict=True, reason="known defect (docs/calibration.md round 5): the expert keeps its "
+                   "tolerated offset while passing obstacles (0.17-0.27 m, inside drive.clearance_m 0.3 m) and "
+                   "misses gaps just past corners; on round 5's maps one of these four episodes intervenes once")
 def test_the_expert_as_driver_never_intervenes(maps) -> None:
     logs, _ = run_episodes(expert_policy, maps, only(plan_episodes(maps, CFG), "case0"), CFG, PROFILE.data.sim)
     assert len(logs) == 2 * len(maps)
