@@ -55,6 +55,9 @@ class SimConfig:
     look_ahead_scale: float = 1.5  # pure-pursuit look-ahead, times the speed-dependent 0.9-1.4 m
     swerve_every_s: float = 20.0  # mean time between recovery swerves; 0 = none
     offset_tolerance_m: float = 0.35  # offsets up to this are left alone (aim at the centre line shifted by them)
+    # the share of that tolerance kept while an obstacle's offset lies within the look-ahead (0: aim at the gap
+    # itself). 1 in round 5's data, where the expert passed obstacles within 0.3 m (docs/calibration.md)
+    tolerance_near_obstacles: float = 1.0
     lag_s: float = 0.3  # first-order reaction time of the hand
     saturate_above: float = 0.6  # a demand beyond this pushes the stick to its stop (a game pad's habit)
     steer_trim: float = 0.03  # the truck's steering pulls by this much (+ = right) when the stick is released

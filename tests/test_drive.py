@@ -51,14 +51,22 @@ def test_schedules_are_seeded_whole_or_mixed_in_4_to_8_s_segments() -> None:
 
 
 @pytest.mark.xfail(strict=True, reason="known defect (docs/calibration.md round 5): the expert keeps its "
-                   "tolerated offset while passing obstacles (0.17-0.27 m, inside drive.clearance_m 0.3 m) and "
-                   "misses gaps just past corners; on round 5's maps one of these four episodes intervenes once")
+                   "tolerated offset while passing obstacles (0.17-0.27 m, inside drive.clearance_m 0.3 m); on "
+                   "round 5's maps one of these four episodes intervenes once (the test below mends it)")
 def test_the_expert_as_driver_never_intervenes(maps) -> None:
     logs, _ = run_episodes(expert_policy, maps, only(plan_episodes(maps, CFG), "case0"), CFG, PROFILE.data.sim)
     assert len(logs) == 2 * len(maps)
     s = summarise(logs, CFG.takeover_s)
     assert s["interventions"] == 0 and s["collisions"] == 0 and s["autonomy_mean"] == 1.0
     assert s["distance_m"] > 10 * len(logs) and s["mean_abs_offset_m"] < 0.4
+
+
+def test_the_expert_aiming_at_obstacle_gaps_needs_no_intervention_on_these_maps(maps) -> None:
+    # SimConfig.tolerance_near_obstacles 0 (not yet the data's): the episode above that intervened does not
+    habits = replace(PROFILE.data.sim, tolerance_near_obstacles=0.0)
+    logs, _ = run_episodes(expert_policy, maps, only(plan_episodes(maps, CFG), "case0"), CFG, habits)
+    s = summarise(logs, CFG.takeover_s)
+    assert s["interventions"] == 0 and s["collisions"] == 0 and s["distance_m"] > 10 * len(logs)
 
 
 def test_a_constant_zero_policy_intervenes_at_the_first_turn(maps) -> None:

@@ -21,7 +21,7 @@ from mmx_bench.config import SimConfig
 from mmx_bench.data.bins import bin_counts
 from mmx_bench.data.format import open_dataset
 from mmx_bench.sim import layout, rays, render, textures, world
-from mmx_bench.sim.driver import drive
+from mmx_bench.sim.driver import RIG_AHEAD, Route, drive
 from mmx_bench.sim.generate import plan, simulate_dataset
 
 OWN_COLOURS = SimConfig(wall_floor_contrast=1.0)  # floors and baseboards in their own colours, not the pale default
@@ -172,6 +172,31 @@ def test_expert_stays_in_free_space() -> None:
     w = world.make_world(np.random.default_rng(5), style, 120.0)
     rec = drive(w, 800, np.random.default_rng(5))
     assert np.mean([w.free_at(float(x), float(y)) for x, y in rec.pose[:, :2]]) > 0.99
+
+
+def test_near_an_obstacle_the_expert_may_aim_at_the_gap_itself() -> None:
+    w = world.make_world(np.random.default_rng(5), textures.make_style(np.random.default_rng(0)), 120.0)
+    r = Route(w)
+    shifted = np.flatnonzero(w.path_offset != 0)
+    assert len(shifted) > 0  # this map has obstacles
+    rng = np.random.default_rng(0)
+    for lo, hi in rng.integers(-20, r.n + 20, (200, 2)):
+        assert r.obstacle_between(lo, hi) == bool(((shifted >= lo) & (shifted <= hi)).any())
+    keep, attend = SimConfig(), SimConfig(tolerance_near_obstacles=0.0)
+
+    def demands(idx: int) -> tuple[float, float]:
+        # the rig 0.2 m left of the path, heading along it: a tolerated offset
+        (px, py), h = r.ref_xy[idx], r.head[idx]
+        rx, ry = px - 0.2 * np.sin(h), py + 0.2 * np.cos(h)
+        bx, by = rx - RIG_AHEAD * np.cos(h), ry - RIG_AHEAD * np.sin(h)
+        return tuple(r.pursuit(idx, bx, by, h, rx, ry, 1.0, habits) for habits in (keep, attend))
+
+    at, away = int(shifted[len(shifted) // 2]), int(np.argmax(np.abs(np.arange(r.n) - shifted[:, None]).min(0)))
+    a, b = demands(at)
+    assert a != b  # passing the obstacle: the expert gives up the offset
+    a, b = demands(away)
+    assert a == b  # far from any obstacle the share changes nothing
+    assert SimConfig().tolerance_near_obstacles == 1.0  # round 5's labels: the whole tolerance everywhere
 
 
 def test_a_changed_habit_leaves_the_episode_starts_alone() -> None:

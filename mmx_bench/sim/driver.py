@@ -82,6 +82,13 @@ class Route:
         self.ref, self.heading = _path_frame(w)
         self.n = len(self.ref)
         self.ref_xy, self.head, self.widths = self.ref.tolist(), self.heading.tolist(), w.path_width.tolist()
+        # path points with an obstacle's offset before each index: any between two indices in O(1)
+        self._obstacles_before = np.concatenate([[0], np.cumsum(w.path_offset != 0)]).tolist()
+
+    def obstacle_between(self, lo: int, hi: int) -> bool:
+        """Whether an obstacle's offset shifts the path anywhere from index ``lo`` to ``hi`` (inclusive)."""
+        lo, hi = max(lo, 0), min(hi, self.n - 1)
+        return hi >= lo and self._obstacles_before[hi + 1] > self._obstacles_before[lo]
 
     def nearest(self, idx: int, bx: float, by: float) -> int:
         """The path index nearest the rear axle, searched around the previous ``idx``."""
@@ -101,9 +108,12 @@ class Route:
         j = min(idx + int(look / PATH_DS), self.n - 1)
         tx, ty = self.ref_xy[j]
         if habits.offset_tolerance_m > 0:
-            # a person lets a small offset be: aim at the path shifted by the offset, up to the tolerance
+            # a person lets a small offset be: aim at the path shifted by the offset, up to the tolerance;
+            # passing an obstacle (from 0.5 m behind the axle to the aim point) they may aim at the gap itself
             off = self.offset(idx, rx, ry)
             tol = min(habits.offset_tolerance_m, max(0.5 * self.widths[idx] - 0.45, 0.0))
+            if self.obstacle_between(idx - int(0.5 / PATH_DS), j):
+                tol *= habits.tolerance_near_obstacles
             shift = min(max(off, -tol), tol)
             tx, ty = tx - math.sin(self.head[j]) * shift, ty + math.cos(self.head[j]) * shift
         alpha = math.atan2(ty - by, tx - bx) - yaw
