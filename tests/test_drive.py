@@ -9,9 +9,11 @@ import numpy as np
 import pytest
 import torch
 
+from mmx_bench.cli import main
 from mmx_bench.config import DriveConfig, load_profile
 from mmx_bench.data.format import Dataset, DatasetError
 from mmx_bench.drive.episodes import DriveMap, EpisodeLog, heading_error, plan_episodes, run_episodes
+from mmx_bench.drive.expert import expert_logs, least_clearance, where_it_intervened
 from mmx_bench.drive.metrics import episode_metrics, summarise
 from mmx_bench.drive.policies import constant_policy, expert_policy, network_policy
 from mmx_bench.drive.run import drive_networks, family_metrics, simulated_config
@@ -67,6 +69,21 @@ def test_the_expert_aiming_at_obstacle_gaps_needs_no_intervention_on_these_maps(
     logs, _ = run_episodes(expert_policy, maps, only(plan_episodes(maps, CFG), "case0"), CFG, habits)
     s = summarise(logs, CFG.takeover_s)
     assert s["interventions"] == 0 and s["collisions"] == 0 and s["distance_m"] > 10 * len(logs)
+
+
+def test_the_expert_alone_logs_what_run_episodes_logs_and_says_where_it_intervened(maps, capsys) -> None:
+    eps = only(plan_episodes(maps, CFG), "case0")
+    slow, _ = run_episodes(expert_policy, maps, eps, CFG, PROFILE.data.sim)
+    fast = expert_logs(maps, eps, CFG, PROFILE.data.sim)
+    for a, b in zip(slow, fast, strict=True):
+        for f in ("pose", "after", "command", "executed", "expert", "intervention", "collision", "offset", "speed"):
+            np.testing.assert_array_equal(getattr(a, f), getattr(b, f), err_msg=f)
+    places = where_it_intervened(maps, fast)
+    assert sum(places.values()) == sum(int(g.intervention.sum()) for g in fast) == 1  # the known defect
+    assert places["at an obstacle"] == 1  # cpu test map 0 (docs/calibration.md round 5)
+    assert 0.0 < least_clearance(maps, fast) < CFG.clearance_m
+    assert main(["data", "expert-drive", "--profile", "tiny", "--starts", "1", "--seconds", "4"]) == 0
+    assert "test: 1 episodes of 4 s on 1 maps" in capsys.readouterr().out
 
 
 def test_a_constant_zero_policy_intervenes_at_the_first_turn(maps) -> None:

@@ -1,4 +1,4 @@
-"""``mmx-bench data simulate | steering | validate | show | import-bag | import-pcap``."""
+"""``mmx-bench data simulate | steering | expert-drive | validate | show | import-bag | import-pcap``."""
 
 from __future__ import annotations
 
@@ -65,6 +65,30 @@ def _steering(args: argparse.Namespace) -> int:
     return 0
 
 
+def _expert_drive(args: argparse.Namespace) -> int:
+    """The expert alone in closed loop on a profile's maps, without rendering: its interventions and where."""
+    from mmx_bench.drive.episodes import DriveMap, plan_episodes
+    from mmx_bench.drive.expert import expert_logs, least_clearance, where_it_intervened
+    from mmx_bench.drive.metrics import summarise
+    from mmx_bench.sim.generate import split_maps
+
+    profile = load_profile(args.profile)
+    cfg = profile.data
+    cfg.sim = sim_overrides(cfg.sim, args.sim)
+    drive_cfg = dataclasses.replace(profile.drive, starts_per_map=args.starts or profile.drive.starts_per_map,
+                        duration_s=args.seconds or profile.drive.duration_s)
+    maps = [DriveMap(w, pace) for w, pace in split_maps(cfg, args.split)]
+    episodes = [e for e in plan_episodes(maps, drive_cfg) if e.schedule.name == "case0"]
+    logs = expert_logs(maps, episodes, drive_cfg, cfg.sim)
+    s = summarise(logs, drive_cfg.takeover_s)
+    places = ", ".join(f"{n} {k}" for k, n in sorted(where_it_intervened(maps, logs).items())) or "none"
+    print(f"{args.split}: {len(logs)} episodes of {drive_cfg.duration_s:g} s on {len(maps)} maps, "
+          f"{s['distance_m'] / 1000:.2f} km; interventions {s['interventions']:.0f} ({places}); "
+          f"collisions {s['collisions']:.0f}; least clearance {least_clearance(maps, logs):.2f} m "
+          f"(drive.clearance_m {drive_cfg.clearance_m:g})")
+    return 0
+
+
 def _validate(args: argparse.Namespace) -> int:
     from mmx_bench.data.bins import bin_counts
     from mmx_bench.data.validate import validate_dataset
@@ -111,6 +135,15 @@ def add_data_commands(subparsers: argparse._SubParsersAction) -> None:
     st.add_argument("--split", default="train", choices=["train", "val", "test"])
     st.add_argument("--sim", action="append", metavar="KEY=VALUE", help="override a world / driver setting")
     st.set_defaults(func=_steering)
+
+    ex = sub.add_parser("expert-drive", help="the expert alone in closed loop on a profile's maps, without rendering: "
+                        "its own interventions and where they happen")
+    ex.add_argument("--profile", default="cpu")
+    ex.add_argument("--split", default="test", choices=["train", "val", "test"])
+    ex.add_argument("--starts", type=int, help="start poses per map (default: the profile's drive.starts_per_map)")
+    ex.add_argument("--seconds", type=float, help="episode length (default: the profile's drive.duration_s)")
+    ex.add_argument("--sim", action="append", metavar="KEY=VALUE", help="override a world / driver setting")
+    ex.set_defaults(func=_expert_drive)
 
     val = sub.add_parser("validate", help="check a dataset; explains the first fault")
     val.add_argument("path")
