@@ -58,6 +58,9 @@ class SimConfig:
     # the share of that tolerance kept while an obstacle's offset lies within the look-ahead (0: aim at the gap
     # itself). 1 in round 5's data, where the expert passed obstacles within 0.3 m (docs/calibration.md)
     tolerance_near_obstacles: float = 1.0
+    # a planning expert drives each of a few lines this far ahead (s) in its head and takes the first that keeps
+    # 0.45 m from everything (sim/route.py); 0 = pure pursuit alone, as in round 5's data
+    plan_horizon_s: float = 0.0
     lag_s: float = 0.3  # first-order reaction time of the hand
     saturate_above: float = 0.6  # a demand beyond this pushes the stick to its stop (a game pad's habit)
     steer_trim: float = 0.03  # the truck's steering pulls by this much (+ = right) when the stick is released

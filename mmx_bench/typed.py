@@ -56,7 +56,7 @@ RANGES: dict[str, dict[str, Range]] = {
     "SimConfig": {"look_ahead_scale": _POS, "swerve_every_s": _NONNEG, "offset_tolerance_m": _NONNEG, "lag_s": _POS,
                   "saturate_above": Range(0.0, 1.0, open_lo=True), "steer_trim": Range(-1.0, 1.0),
                   "camera_noise": _NONNEG, "camera_blur_px": _NONNEG, "wall_floor_contrast": Range(0.0, 1.0),
-                  "tolerance_near_obstacles": Range(0.0, 1.0),
+                  "tolerance_near_obstacles": Range(0.0, 1.0), "plan_horizon_s": _NONNEG,
                   "width_lo": _POS, "width_hi": _POS, "leg_lo": _POS, "leg_hi": _POS,
                   "obstacle_min_leg_m": _NONNEG, "obstacle_margin_m": _NONNEG, "obstacle_every_m": _POS},
     "DataConfig": {"train": _NONNEG, "val": _NONNEG, "test": _NONNEG, "seed": _NONNEG, "maps_train": _ONE_UP,

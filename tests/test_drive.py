@@ -20,8 +20,9 @@ from mmx_bench.drive.run import drive_networks, family_metrics, simulated_config
 from mmx_bench.drive.schedules import SCHEDULES, make_schedule
 from mmx_bench.nets import create_network
 from mmx_bench.sensors import NO_CAMERA
-from mmx_bench.sim.driver import HZ, PATH_DS
 from mmx_bench.sim.generate import split_maps
+from mmx_bench.sim.route import PATH_DS, PLAN_CLEARANCE_M
+from mmx_bench.sim.truck import HZ
 
 PROFILE = load_profile("tiny")
 CFG = DriveConfig(starts_per_map=2, duration_s=12.0, takeover_s=1.0)
@@ -63,12 +64,16 @@ def test_the_expert_as_driver_never_intervenes(maps) -> None:
     assert s["distance_m"] > 10 * len(logs) and s["mean_abs_offset_m"] < 0.4
 
 
-def test_the_expert_aiming_at_obstacle_gaps_needs_no_intervention_on_these_maps(maps) -> None:
-    # SimConfig.tolerance_near_obstacles 0 (not yet the data's): the episode above that intervened does not
-    habits = replace(PROFILE.data.sim, tolerance_near_obstacles=0.0)
-    logs, _ = run_episodes(expert_policy, maps, only(plan_episodes(maps, CFG), "case0"), CFG, habits)
+@pytest.mark.parametrize("mend", [{"tolerance_near_obstacles": 0.0},
+                                  {"plan_horizon_s": 3.2}])
+def test_the_mended_expert_needs_no_intervention_on_these_maps(maps, mend) -> None:
+    # not yet the data's settings (docs/calibration.md round 5): the episode above that intervened does not
+    habits = replace(PROFILE.data.sim, **mend)
+    logs = expert_logs(maps, only(plan_episodes(maps, CFG), "case0"), CFG, habits)
     s = summarise(logs, CFG.takeover_s)
     assert s["interventions"] == 0 and s["collisions"] == 0 and s["distance_m"] > 10 * len(logs)
+    if "plan_horizon_s" in mend:  # the planning expert keeps its clearance, to the grid's 0.1 m
+        assert least_clearance(maps, logs) >= PLAN_CLEARANCE_M - 0.1
 
 
 def test_the_expert_alone_logs_what_run_episodes_logs_and_says_where_it_intervened(maps, capsys) -> None:

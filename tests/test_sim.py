@@ -21,8 +21,10 @@ from mmx_bench.config import SimConfig
 from mmx_bench.data.bins import bin_counts
 from mmx_bench.data.format import open_dataset
 from mmx_bench.sim import layout, rays, render, textures, world
-from mmx_bench.sim.driver import RIG_AHEAD, Route, drive
+from mmx_bench.sim.driver import drive
 from mmx_bench.sim.generate import plan, simulate_dataset
+from mmx_bench.sim.route import Route
+from mmx_bench.sim.truck import RIG_AHEAD, truck_speed
 
 OWN_COLOURS = SimConfig(wall_floor_contrast=1.0)  # floors and baseboards in their own colours, not the pale default
 
@@ -197,6 +199,25 @@ def test_near_an_obstacle_the_expert_may_aim_at_the_gap_itself() -> None:
     a, b = demands(away)
     assert a == b  # far from any obstacle the share changes nothing
     assert SimConfig().tolerance_near_obstacles == 1.0  # round 5's labels: the whole tolerance everywhere
+
+
+def test_a_planning_expert_takes_the_first_line_it_foresees_to_keep_clear(monkeypatch) -> None:
+    w = world.make_world(np.random.default_rng(5), textures.make_style(np.random.default_rng(0)), 120.0)
+    r = Route(w)
+    k = r.n // 2
+    (px, py), h = r.ref_xy[k], r.head[k]
+    state = (k, px - RIG_AHEAD * np.cos(h), py - RIG_AHEAD * np.sin(h), h, px, py, 0.0, 1.2)
+    plan = SimConfig(plan_horizon_s=3.2)
+
+    def on_line(shift: float) -> float:
+        return r.pursuit(*state[:6], truck_speed(1.2, 0.0), plan, shift)
+
+    assert r.demand(*state, SimConfig()) == on_line(0.0)  # no planning: pure pursuit on the path
+    foreseen = {0.0: 0.2, 0.15: 0.3, -0.15: 0.5, 0.3: 0.9}  # each line's least clearance (m); others 0.1
+    monkeypatch.setattr(Route, "_foreseen_clearance", lambda self, *a: foreseen.get(a[-2], 0.1))
+    assert r.demand(*state, plan) == on_line(-0.15) != on_line(0.0)  # the first that keeps 0.45 m
+    foreseen = {0.3: 0.4, -0.6: 0.42}
+    assert r.demand(*state, plan) == on_line(-0.6)  # none keeps clear: the one that keeps the most
 
 
 def test_a_changed_habit_leaves_the_episode_starts_alone() -> None:

@@ -14,7 +14,7 @@ import numpy as np
 
 from mmx_bench.drive.episodes import EpisodeLog
 from mmx_bench.sensors import LIDAR_INDEX, N_CAMS, SENSOR_NAMES
-from mmx_bench.sim.driver import HZ
+from mmx_bench.sim.truck import HZ
 
 YELLOW = np.array([255, 220, 0], np.uint8)
 

@@ -3,7 +3,7 @@
 All episodes of one policy step together: at each 5 Hz step every running episode's frame is
 rendered at its truck's pose, its schedule's failure masks are applied (docs/design.md section 2),
 and one batched forward gives every episode's command. The truck is the recording's kinematic
-bicycle with the same steering trim and pace (``mmx_bench.sim.driver``).
+bicycle with the same steering trim and pace (``mmx_bench.sim.truck``).
 
 Interventions (Bojarski et al. 2016, PilotNet): after a step that brings the sensor rig or the rear
 axle closer than ``clearance_m`` to a wall or obstacle (a distance field of the map's occupancy grid,
@@ -29,9 +29,10 @@ from torch import Tensor
 from mmx_bench.config import DriveConfig, SimConfig
 from mmx_bench.drive.schedules import SCHEDULES, Schedule, make_schedule
 from mmx_bench.sensors import apply_failure
-from mmx_bench.sim.driver import HZ, MAX_PACE, PATH_DS, RIG_AHEAD, Route, rig, truck_speed, truck_step
 from mmx_bench.sim.render import Renderer
-from mmx_bench.sim.world import CELL, World
+from mmx_bench.sim.route import PATH_DS, Route
+from mmx_bench.sim.truck import HZ, MAX_PACE, RIG_AHEAD, rig, truck_speed, truck_step
+from mmx_bench.sim.world import World
 
 CONTACT_M = 0.12  # the recording's "touched something"
 HEADING_DS = 1.0  # the path's direction is taken over this far ahead (smooths the corners)
@@ -55,21 +56,13 @@ class DriveMap:
     world: World
     speed_map: float
     route: Route = field(init=False)
-    clearance: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
-        from scipy.ndimage import distance_transform_edt
-
         self.route = Route(self.world)
-        # cell centre to the nearest occupied cell's centre, less half a cell: to its edge
-        self.clearance = distance_transform_edt(self.world.free) * CELL - CELL / 2
 
     def clearance_at(self, x: float, y: float) -> float:
         """Distance (m) from a point to the nearest wall or obstacle, at the grid's resolution (0 outside)."""
-        w = self.world
-        i, j = math.floor((x - float(w.origin[0])) / CELL), math.floor((y - float(w.origin[1])) / CELL)
-        gy, gx = self.clearance.shape
-        return float(self.clearance[j, i]) if 0 <= i < gx and 0 <= j < gy else 0.0
+        return self.route.clearance_at(x, y)
 
 
 @dataclass(frozen=True)
@@ -210,8 +203,7 @@ class _Drive:
             dm = self.maps[ep.map_index]
             rx, ry = rig(tr.bx, tr.by, tr.yaw)
             poses.append((rx, ry, tr.yaw))
-            speed = truck_speed(dm.speed_map, tr.u)
-            expert.append(dm.route.pursuit(tr.idx, tr.bx, tr.by, tr.yaw, rx, ry, speed, self.habits))
+            expert.append(dm.route.demand(tr.idx, tr.bx, tr.by, tr.yaw, rx, ry, tr.u, dm.speed_map, self.habits))
             rendered.append(self.renderers[ep.map_index].frame(np.array(poses[-1]), self.streams[e]))
         cams = torch.from_numpy(np.stack([c for c, _ in rendered]))
         # quantised as the dataset stores the scan (float16)

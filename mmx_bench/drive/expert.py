@@ -13,7 +13,8 @@ from collections import Counter
 
 from mmx_bench.config import DriveConfig, SimConfig
 from mmx_bench.drive.episodes import END_OF_ROUTE_M, DriveMap, Episode, EpisodeLog, _log, _on_path, _step, _Truck
-from mmx_bench.sim.driver import HZ, PATH_DS, rig, truck_speed
+from mmx_bench.sim.route import PATH_DS
+from mmx_bench.sim.truck import HZ, rig
 
 NEAR_OBSTACLE_M = 0.5  # an intervention "at an obstacle": an obstacle's offset shifts the path this close
 PAST_CORNER_M, CORNER_DEG = 2.5, 20.0  # "past a corner": the path turned this much in this distance behind
@@ -29,7 +30,7 @@ def expert_logs(maps: list[DriveMap], episodes: list[Episode], cfg: DriveConfig,
         tr = _Truck(*_on_path(r, ep.start, ep.lat, ep.dyaw), idx=ep.start)
         for t in range(round(cfg.duration_s * HZ)):
             rx, ry = rig(tr.bx, tr.by, tr.yaw)
-            e = r.pursuit(tr.idx, tr.bx, tr.by, tr.yaw, rx, ry, truck_speed(dm.speed_map, tr.u), habits)
+            e = r.demand(tr.idx, tr.bx, tr.by, tr.yaw, rx, ry, tr.u, dm.speed_map, habits)
             tr.rows.append(_step(tr, dm, cfg, habits, e, e, (rx, ry, tr.yaw), -1, int(ep.schedule.case[t])))
             if tr.idx >= r.n - int(END_OF_ROUTE_M / PATH_DS):
                 break

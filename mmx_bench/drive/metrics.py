@@ -11,7 +11,7 @@ import numpy as np
 
 from mmx_bench.drive.episodes import EpisodeLog
 from mmx_bench.sensors import CASES
-from mmx_bench.sim.driver import DT
+from mmx_bench.sim.truck import DT
 
 
 def episode_metrics(log: EpisodeLog, takeover_s: float, mask: np.ndarray | None = None) -> dict[str, float]:

@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from mmx_bench.sensors import CASES, SENSOR_NAMES
-from mmx_bench.sim.driver import DT
+from mmx_bench.sim.truck import DT
 from mmx_bench.sim.world import World
 
 if TYPE_CHECKING:

@@ -29,8 +29,8 @@ from mmx_bench.drive.policies import network_policy
 from mmx_bench.drive.schedules import WHOLE
 from mmx_bench.io import short_digest
 from mmx_bench.nets import list_networks, network_spec
-from mmx_bench.sim.driver import HZ
 from mmx_bench.sim.generate import SIM_VERSION, split_maps
+from mmx_bench.sim.truck import HZ
 
 
 def drive_networks() -> list[str]:

@@ -1,9 +1,8 @@
-"""The 1/6-scale truck and its human-like expert driver, at the paper's 5 Hz.
+"""The human-like expert driver's recording of a map, at the paper's 5 Hz.
 
-The truck is a kinematic bicycle (wheelbase 0.55 m, steering limited to +-30 deg).
-The expert is pure pursuit on the route's centre line, shifted sideways to pass
-obstacles, with what makes a person's game-pad recording look like the paper's
-(section IV-B histogram: many exact zeros, saturation in sharp turns):
+The expert steers the truck (``sim/truck.py``) by its demand on the route (``sim/route.py``: pure pursuit on
+the centre line, shifted sideways to pass obstacles), with what makes a person's game-pad recording look
+like the paper's (section IV-B histogram: many exact zeros, saturation in sharp turns):
 
 - a released stick: below a small demand the command is exactly 0, with hysteresis;
 - a push to the end stop in sharp turns (the demand saturates at +-1);
@@ -24,14 +23,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from mmx_bench.config import SimConfig
+from mmx_bench.sim.route import PATH_DS, Route
+from mmx_bench.sim.truck import DT, RIG_AHEAD, draw_pace, rig, truck_speed, truck_step
 from mmx_bench.sim.world import World
-
-HZ = 5.0
-DT = 1.0 / HZ
-WHEELBASE = 0.55  # m (a 1/6-scale pickup)
-MAX_STEER = np.radians(30.0)
-RIG_AHEAD = 0.35  # sensors sit this far ahead of the rear axle
-PATH_DS = 0.05  # spacing of World.path
 
 
 @dataclass
@@ -60,94 +54,6 @@ def habit_floor(steer: np.ndarray, demand: np.ndarray, n_bins: int = 200) -> flo
     b = np.clip(np.searchsorted(edges, d, side="right") - 1, 0, n_bins - 1)
     mean = np.bincount(b, steer, n_bins) / np.maximum(np.bincount(b, None, n_bins), 1)
     return float(np.mean((steer - mean[b]) ** 2))
-
-
-def _path_frame(w: World) -> tuple[np.ndarray, np.ndarray]:
-    """The expert's reference path (centre line plus obstacle offsets) and its headings."""
-    tangent = np.gradient(w.path, axis=0)
-    tangent /= np.linalg.norm(tangent, axis=1, keepdims=True) + 1e-12
-    left = np.stack([-tangent[:, 1], tangent[:, 0]], 1)
-    # a sharp corner has no left vector: keep the centre line there (offsets are 0 at corners)
-    ref = w.path + left * w.path_offset[:, None]
-    return ref, np.arctan2(tangent[:, 1], tangent[:, 0])
-
-
-class Route:
-    """A world's reference path as the expert follows it; shared by the recording and closed-loop driving.
-
-    The per-step maths is scalar Python (``math``, lists): small numpy calls would cost more than the maths.
-    """
-
-    def __init__(self, w: World) -> None:
-        self.ref, self.heading = _path_frame(w)
-        self.n = len(self.ref)
-        self.ref_xy, self.head, self.widths = self.ref.tolist(), self.heading.tolist(), w.path_width.tolist()
-        # path points with an obstacle's offset before each index: any between two indices in O(1)
-        self._obstacles_before = np.concatenate([[0], np.cumsum(w.path_offset != 0)]).tolist()
-
-    def obstacle_between(self, lo: int, hi: int) -> bool:
-        """Whether an obstacle's offset shifts the path anywhere from index ``lo`` to ``hi`` (inclusive)."""
-        lo, hi = max(lo, 0), min(hi, self.n - 1)
-        return hi >= lo and self._obstacles_before[hi + 1] > self._obstacles_before[lo]
-
-    def nearest(self, idx: int, bx: float, by: float) -> int:
-        """The path index nearest the rear axle, searched around the previous ``idx``."""
-        lo, hi = max(idx - 20, 0), min(idx + 60, self.n)
-        win = self.ref[lo:hi]
-        return lo + int(np.argmin((win[:, 0] - bx) ** 2 + (win[:, 1] - by) ** 2))
-
-    def offset(self, idx: int, rx: float, ry: float) -> float:
-        """The rig's lateral offset from the reference path at ``idx`` (m, left positive)."""
-        (px, py), h = self.ref_xy[idx], self.head[idx]
-        return (rx - px) * -math.sin(h) + (ry - py) * math.cos(h)
-
-    def pursuit(self, idx: int, bx: float, by: float, yaw: float, rx: float, ry: float, speed: float,
-                habits: SimConfig) -> float:
-        """The expert's steering demand (+1 = right): pure pursuit on the reference path."""
-        look = min(max(0.7 + 0.45 * speed, 0.9), 1.4) * habits.look_ahead_scale
-        j = min(idx + int(look / PATH_DS), self.n - 1)
-        tx, ty = self.ref_xy[j]
-        if habits.offset_tolerance_m > 0:
-            # a person lets a small offset be: aim at the path shifted by the offset, up to the tolerance;
-            # passing an obstacle (from 0.5 m behind the axle to the aim point) they may aim at the gap itself
-            off = self.offset(idx, rx, ry)
-            tol = min(habits.offset_tolerance_m, max(0.5 * self.widths[idx] - 0.45, 0.0))
-            if self.obstacle_between(idx - int(0.5 / PATH_DS), j):
-                tol *= habits.tolerance_near_obstacles
-            shift = min(max(off, -tol), tol)
-            tx, ty = tx - math.sin(self.head[j]) * shift, ty + math.cos(self.head[j]) * shift
-        alpha = math.atan2(ty - by, tx - bx) - yaw
-        alpha = (alpha + math.pi) % (2 * math.pi) - math.pi
-        delta_left = math.atan2(2.0 * WHEELBASE * math.sin(alpha), look)
-        return min(max(-1.15 * delta_left / MAX_STEER, -1.0), 1.0)
-
-
-def truck_step(bx: float, by: float, yaw: float, executed: float, speed: float) -> tuple[float, float, float]:
-    """One 5 Hz step of the kinematic bicycle (4 sub-steps) under the executed command: the new rear axle
-    (x, y) and yaw. The rig sits :data:`RIG_AHEAD` ahead of the axle (:func:`rig`)."""
-    d_left = -min(max(executed, -1.0), 1.0) * MAX_STEER
-    for _ in range(4):
-        bx, by = bx + speed * DT / 4 * math.cos(yaw), by + speed * DT / 4 * math.sin(yaw)
-        yaw += speed * DT / 4 * math.tan(d_left) / WHEELBASE
-    return bx, by, yaw
-
-
-def rig(bx: float, by: float, yaw: float) -> tuple[float, float]:
-    """The sensors' position, :data:`RIG_AHEAD` ahead of the rear axle."""
-    return bx + RIG_AHEAD * math.cos(yaw), by + RIG_AHEAD * math.sin(yaw)
-
-
-MAX_PACE = 1.4  # m/s, the fastest operator's pace
-
-
-def draw_pace(rng: np.random.Generator) -> float:
-    """The operator's pace on a map (m/s), the first draw of its recording."""
-    return float(rng.uniform(0.9, MAX_PACE))
-
-
-def truck_speed(speed_map: float, u: float) -> float:
-    """The operator's pace on a map, slower in turns (``u`` the current command)."""
-    return speed_map * (1.0 - 0.35 * abs(u))
 
 
 @dataclass
@@ -241,7 +147,7 @@ def drive(w: World, n_frames: int, rng: np.random.Generator, habits: SimConfig |
             if idx >= route.n - int(1.5 / PATH_DS):
                 break  # the end of the route
             speed = truck_speed(speed_map, hand.u)
-            demand = route.pursuit(idx, bx, by, yaw, rx, ry, speed, habits)
+            demand = route.demand(idx, bx, by, yaw, rx, ry, hand.u, speed_map, habits)
             label = hand.label(demand)
             poses.append((rx, ry, yaw))
             labels.append(label)

@@ -26,9 +26,10 @@ from tqdm import tqdm
 from mmx_bench import sensors
 from mmx_bench.config import DataConfig
 from mmx_bench.data.format import SPLITS, DatasetError, DatasetWriter, open_dataset
-from mmx_bench.sim.driver import Drive, draw_pace, drive
+from mmx_bench.sim.driver import Drive, drive
 from mmx_bench.sim.render import Renderer, geometry
 from mmx_bench.sim.textures import make_style
+from mmx_bench.sim.truck import draw_pace
 from mmx_bench.sim.world import World, make_world
 
 SIM_VERSION = 5  # bump when the simulator's output changes for the same config
