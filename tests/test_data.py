@@ -177,6 +177,15 @@ def test_simulate_returns_existing_same_settings_and_refuses_others(tiny_dataset
         simulate_dataset(tiny_dataset, other, workers=1, progress=False)
 
 
+# The simulator's defaults make round 5's data (docs/calibration.md). A new SimConfig field must keep these
+# bytes at its default; a new round of data changes them on purpose, and this constant with it.
+ROUND_5_TINY_FINGERPRINT = "57a407e0e0b6c5a7c1cae78eaf89e07cbe62e076c6eb6f4708c257c3a16a30d3"
+
+
+def test_the_defaults_make_round_5_bytes(tiny_dataset: Path) -> None:
+    assert open_dataset(tiny_dataset).fingerprint == ROUND_5_TINY_FINGERPRINT
+
+
 def test_show_writes_montage_and_histogram(tiny_dataset: Path, tmp_path: Path) -> None:
     assert cli_main(["data", "show", str(tiny_dataset), "--out", str(tmp_path), "--frames", "3"]) == 0
     for name in ("montage_test.png", "steering_histogram.png"):

@@ -213,11 +213,12 @@ def test_a_planning_expert_takes_the_first_line_it_foresees_to_keep_clear(monkey
         return r.pursuit(*state[:6], truck_speed(1.2, 0.0), plan, shift)
 
     assert r.demand(*state, SimConfig()) == on_line(0.0)  # no planning: pure pursuit on the path
-    foreseen = {0.0: 0.2, 0.15: 0.3, -0.15: 0.5, 0.3: 0.9}  # each line's least clearance (m); others 0.1
-    monkeypatch.setattr(Route, "_foreseen_clearance", lambda self, *a: foreseen.get(a[-2], 0.1))
-    assert r.demand(*state, plan) == on_line(-0.15) != on_line(0.0)  # the first that keeps 0.45 m
-    foreseen = {0.3: 0.4, -0.6: 0.42}
-    assert r.demand(*state, plan) == on_line(-0.6)  # none keeps clear: the one that keeps the most
+    steps = round(3.2 * 5)
+    clear = {0.0: 3, 0.15: 9, -0.15: steps, 0.3: steps}  # steps each line keeps 0.45 m; the others none
+    monkeypatch.setattr(Route, "_steps_clear", lambda self, *a: clear.get(a[-2], 0))
+    assert r.demand(*state, plan) == on_line(-0.15) != on_line(0.0)  # the first that keeps clear throughout
+    clear = {0.0: 3, 0.3: 7, -0.45: 11, -0.6: 11}
+    assert r.demand(*state, plan) == on_line(-0.45)  # none does: the first of those that keep clear longest
 
 
 def test_a_changed_habit_leaves_the_episode_starts_alone() -> None:

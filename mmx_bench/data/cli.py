@@ -75,8 +75,14 @@ def _expert_drive(args: argparse.Namespace) -> int:
     profile = load_profile(args.profile)
     cfg = profile.data
     cfg.sim = sim_overrides(cfg.sim, args.sim)
-    drive_cfg = dataclasses.replace(profile.drive, starts_per_map=args.starts or profile.drive.starts_per_map,
-                        duration_s=args.seconds or profile.drive.duration_s)
+    drive_cfg = profile.drive
+    if args.starts is not None:
+        drive_cfg = dataclasses.replace(drive_cfg, starts_per_map=args.starts)
+    if args.seconds is not None:
+        drive_cfg = dataclasses.replace(drive_cfg, duration_s=args.seconds)
+    if drive_cfg.starts_per_map < 1 or not drive_cfg.duration_s > 0:
+        raise ConfigError(f"expert-drive: --starts must be at least 1 and --seconds above 0 (got "
+                          f"{drive_cfg.starts_per_map} and {drive_cfg.duration_s:g})")
     maps = [DriveMap(w, pace) for w, pace in split_maps(cfg, args.split)]
     episodes = [e for e in plan_episodes(maps, drive_cfg) if e.schedule.name == "case0"]
     logs = expert_logs(maps, episodes, drive_cfg, cfg.sim)

@@ -9,8 +9,8 @@ Interventions (Bojarski et al. 2016, PilotNet): after a step that brings the sen
 axle closer than ``clearance_m`` to a wall or obstacle (a distance field of the map's occupancy grid,
 0.1 m cells), heads the truck more than ``heading_limit_deg`` off the path's direction, or when the
 policy answered with a non-finite command, the expert takes over: the truck is put back on the
-reference path at the rig's nearest point, heading along it, and the expert (pure pursuit, no human
-habits) drives ``round(takeover_s x 5)`` steps before the policy has the wheel again. Contact with a
+reference path at the rig's nearest point, heading along it, and the expert (its demand, ``Route.demand``,
+without the human habits) drives ``round(takeover_s x 5)`` steps before the policy has the wheel again. Contact with a
 wall (the recording's 0.12 m at the rig) is also counted as a collision. The step log records where
 each command took the truck (before any reset), so an intervention is drawn where it happened.
 """
@@ -50,8 +50,8 @@ Policy = Callable[[torch.Tensor, torch.Tensor, np.ndarray], dict[str, np.ndarray
 
 @dataclass
 class DriveMap:
-    """A test map ready to drive: the world, the expert's route on it, the operator's pace (m/s) and the
-    distance (m) from every occupancy cell to the nearest occupied one."""
+    """A test map ready to drive: the world, the expert's route on it (with the distance from every point to
+    the nearest wall or obstacle) and the operator's pace (m/s)."""
 
     world: World
     speed_map: float

@@ -22,7 +22,7 @@ PAST_CORNER_M, CORNER_DEG = 2.5, 20.0  # "past a corner": the path turned this m
 
 def expert_logs(maps: list[DriveMap], episodes: list[Episode], cfg: DriveConfig,
                 habits: SimConfig) -> list[EpisodeLog]:
-    """Each episode driven by the expert (pure pursuit at the true state), as ``run_episodes`` logs it."""
+    """Each episode driven by the expert (its demand at the true state), as ``run_episodes`` logs it."""
     logs = []
     for ep in episodes:
         dm = maps[ep.map_index]
@@ -41,6 +41,7 @@ def expert_logs(maps: list[DriveMap], episodes: list[Episode], cfg: DriveConfig,
 def where_it_intervened(maps: list[DriveMap], logs: list[EpisodeLog]) -> Counter[str]:
     """Every intervention of ``logs`` by place: "at an obstacle", "past a corner", "both" or "elsewhere"."""
     out: Counter[str] = Counter()
+    near, behind = int(NEAR_OBSTACLE_M / PATH_DS), int(PAST_CORNER_M / PATH_DS)
     for g in logs:
         r = maps[g.episode.map_index].route
         idx = g.episode.start
@@ -48,9 +49,8 @@ def where_it_intervened(maps: list[DriveMap], logs: list[EpisodeLog]) -> Counter
             idx = r.nearest(idx, float(x), float(y))
             if not g.intervention[t]:
                 continue
-            near = int(NEAR_OBSTACLE_M / PATH_DS)
             obstacle = r.obstacle_between(idx - near, idx + near)
-            back = max(idx - int(PAST_CORNER_M / PATH_DS), 0)
+            back = max(idx - behind, 0)
             corner = abs((r.head[idx] - r.head[back] + math.pi) % (2 * math.pi) - math.pi) > math.radians(CORNER_DEG)
             out["both" if obstacle and corner else "at an obstacle" if obstacle else
                 "past a corner" if corner else "elsewhere"] += 1

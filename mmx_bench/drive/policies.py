@@ -14,7 +14,7 @@ from mmx_bench.drive.episodes import Policy
 
 
 def expert_policy(cams: torch.Tensor, lidar: torch.Tensor, expert: np.ndarray) -> dict[str, np.ndarray]:
-    """The expert itself (pure pursuit at the true state): the reference for what a policy could do."""
+    """The expert itself (its demand at the true state): the reference for what a policy could do."""
     return {"steer": expert}
 
 

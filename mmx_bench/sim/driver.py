@@ -35,7 +35,7 @@ class Drive:
     pose: np.ndarray  # [N, 3] float64
     steer: np.ndarray  # [N] float32
     time: np.ndarray  # [N] float64
-    demand: np.ndarray  # [N] float32: pure pursuit's command from the true pose, before the hand's habits
+    demand: np.ndarray  # [N] float32: the expert's demand from the true pose, before the hand's habits
 
 
 def habit_floor(steer: np.ndarray, demand: np.ndarray, n_bins: int = 200) -> float:

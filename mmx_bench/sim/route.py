@@ -84,35 +84,33 @@ class Route:
                habits: SimConfig) -> float:
         """The expert's steering demand (+1 = right) for a truck (rear axle, yaw, rig; ``u`` its last command)
         on a map driven at ``speed_map``: pure pursuit on the reference path or, for a planning expert, on
-        the first line of :data:`PLAN_SHIFTS` that it foresees to keep :data:`PLAN_CLEARANCE_M`."""
+        the first line of :data:`PLAN_SHIFTS` that it foresees to keep :data:`PLAN_CLEARANCE_M` (where none
+        does, the first of those that keep it longest)."""
         shift = 0.0
         if habits.plan_horizon_s > 0:
             # as a person picks a line: drive each one ahead in the head, take the first that keeps clear
-            steps, safest = max(round(habits.plan_horizon_s * HZ), 1), -math.inf
+            steps, longest = max(round(habits.plan_horizon_s * HZ), 1), -1
             for line in PLAN_SHIFTS:
-                least = self._foreseen_clearance(idx, bx, by, yaw, u, speed_map, habits, line, steps)
-                if least >= PLAN_CLEARANCE_M:
-                    shift = line
+                clear = self._steps_clear(idx, bx, by, yaw, u, speed_map, habits, line, steps)
+                if clear > longest:
+                    shift, longest = line, clear
+                if clear == steps:
                     break
-                if least > safest:  # none keeps clear: the one that keeps the most
-                    shift, safest = line, least
         return self.pursuit(idx, bx, by, yaw, rx, ry, truck_speed(speed_map, u), habits, shift)
 
-    def _foreseen_clearance(self, idx: int, bx: float, by: float, yaw: float, u: float, speed_map: float,
-                            habits: SimConfig, shift: float, steps: int) -> float:
-        """The least clearance of rig and axle over ``steps`` steps of pursuit on the path shifted by ``shift``
-        (stops once below :data:`PLAN_CLEARANCE_M`)."""
-        least = math.inf
-        for _ in range(steps):
+    def _steps_clear(self, idx: int, bx: float, by: float, yaw: float, u: float, speed_map: float,
+                     habits: SimConfig, shift: float, steps: int) -> int:
+        """How many of ``steps`` steps of pursuit on the path shifted by ``shift`` keep rig and axle
+        :data:`PLAN_CLEARANCE_M` from every wall and obstacle, before the first that does not."""
+        for n in range(steps):
             rx, ry = rig(bx, by, yaw)
             speed = truck_speed(speed_map, u)
             u = self.pursuit(idx, bx, by, yaw, rx, ry, speed, habits, shift)
             bx, by, yaw = truck_step(bx, by, yaw, u + habits.steer_trim, speed)
             idx = self.nearest(idx, bx, by)
-            least = min(least, self.clearance_at(*rig(bx, by, yaw)), self.clearance_at(bx, by))
-            if least < PLAN_CLEARANCE_M:
-                break
-        return least
+            if min(self.clearance_at(*rig(bx, by, yaw)), self.clearance_at(bx, by)) < PLAN_CLEARANCE_M:
+                return n
+        return steps
 
     def pursuit(self, idx: int, bx: float, by: float, yaw: float, rx: float, ry: float, speed: float,
                 habits: SimConfig, shift_m: float = 0.0) -> float:
@@ -121,7 +119,7 @@ class Route:
         j = min(idx + int(look / PATH_DS), self.n - 1)
         tx, ty = self.ref_xy[j]
         shift = shift_m
-        if habits.offset_tolerance_m > 0 and not shift_m:  # a line picked to keep clear is followed exactly
+        if habits.offset_tolerance_m > 0 and not shift_m:  # a shifted line, picked to keep clear, exactly
             # a person lets a small offset be: aim at the path shifted by the offset, up to the tolerance;
             # passing an obstacle (from 0.5 m behind the axle to the aim point) they may aim at the gap itself
             off = self.offset(idx, rx, ry)
