@@ -324,7 +324,7 @@ def test_ui_serves_the_runs_metrics_and_artifacts(smoke) -> None:
                             start_new_session=True)  # its own group: the server's workers go with it
     base = f"http://127.0.0.1:{port}"
     try:
-        deadline = time.time() + 60
+        deadline = time.time() + 300  # a hang guard: MLflow's server took over 60 s to start on a loaded 2-core machine
         while True:
             try:
                 urllib.request.urlopen(f"{base}/health", timeout=2)
