@@ -43,9 +43,9 @@ HEADING_WINDOW = tuple(range(-int(1.0 / PATH_DS), int(2.0 / PATH_DS) + 1, int(0.
 START_LAT_M, START_YAW_SD_DEG, START_MARGIN_M, START_DRAWS = 0.1, 4.0, 0.1, 100
 END_OF_ROUTE_M = 1.5  # an episode ends this close to its route's end
 
-# A policy maps the masked raw batch (cams uint8 [E, 3, 3, H, W], lidar float32 [E, 2, 16, 450]) and the
-# expert's command at each truck's true state (numpy [E]) to {"steer": [E]} and optionally {"route": [E]}.
-Policy = Callable[[torch.Tensor, torch.Tensor, np.ndarray], dict[str, np.ndarray]]
+# A policy maps the masked raw batch (cams uint8 [E, 3, 3, H, W], lidar float32 [E, 2, 16, 450]; None unrendered)
+# and the expert's command at each truck's true state (numpy [E]) to {"steer": [E]} and optionally {"route": [E]}.
+Policy = Callable[[Tensor | None, Tensor | None, np.ndarray], dict[str, np.ndarray]]
 
 
 @dataclass
@@ -175,7 +175,8 @@ class _Row(NamedTuple):
 
 @dataclass
 class _Drive:
-    """What stays fixed while a policy drives: the maps, their renderers, one noise stream per episode."""
+    """What stays fixed while a policy drives: the maps, their renderers (none where nothing is rendered), one
+    noise stream per episode."""
 
     maps: list[DriveMap]
     episodes: list[Episode]
@@ -186,17 +187,18 @@ class _Drive:
 
     @classmethod
     def of(cls, maps: list[DriveMap], episodes: list[Episode], cfg: DriveConfig, habits: SimConfig,
-           render_seed: int) -> _Drive:
+           render_seed: int, render: bool = True) -> _Drive:
         renderers = [Renderer(dm.world, np.random.default_rng(np.random.SeedSequence([render_seed, m])),
                               noise_std=habits.camera_noise, blur_px=habits.camera_blur_px)
-                     for m, dm in enumerate(maps)]
+                     for m, dm in enumerate(maps)] if render else []
         # one stream per episode, keyed by what the episode is (map, start, schedule), not by its place in the list
         streams = [np.random.default_rng(np.random.SeedSequence(
             [render_seed, ep.map_index, ep.start, SCHEDULES.index(ep.schedule.name)])) for ep in episodes]
         return cls(maps, episodes, cfg, habits, renderers, streams)
 
-    def observe(self, trucks: list[_Truck], live: list[int], t: int) -> tuple[list, np.ndarray, Tensor, Tensor]:
-        """Each live truck's rig pose and expert command, and the masked sensor batch rendered there."""
+    def observe(self, trucks: list[_Truck], live: list[int],
+                t: int) -> tuple[list, np.ndarray, Tensor | None, Tensor | None]:
+        """Each live truck's rig pose and expert command, and the masked sensor batch rendered there (if any)."""
         poses, expert, rendered = [], [], []
         for e in live:
             tr, ep = trucks[e], self.episodes[e]
@@ -204,7 +206,10 @@ class _Drive:
             rx, ry = rig(tr.bx, tr.by, tr.yaw)
             poses.append((rx, ry, tr.yaw))
             expert.append(dm.route.demand(tr.idx, tr.bx, tr.by, tr.yaw, rx, ry, tr.u, dm.speed_map, self.habits))
-            rendered.append(self.renderers[ep.map_index].frame(np.array(poses[-1]), self.streams[e]))
+            if self.renderers:
+                rendered.append(self.renderers[ep.map_index].frame(np.array(poses[-1]), self.streams[e]))
+        if not self.renderers:
+            return poses, np.array(expert), None, None
         cams = torch.from_numpy(np.stack([c for c, _ in rendered]))
         # quantised as the dataset stores the scan (float16)
         lidar = torch.from_numpy(np.stack([lv for _, lv in rendered]).astype(np.float16).astype(np.float32))
@@ -216,15 +221,20 @@ class _Drive:
 
 def run_episodes(policy: Policy, maps: list[DriveMap], episodes: list[Episode], cfg: DriveConfig,
                  habits: SimConfig, render_seed: int = 0, on_step: Callable[[int, int], None] | None = None,
-                 keep_frames: int | None = None) -> tuple[list[EpisodeLog], list[tuple[np.ndarray, np.ndarray]]]:
+                 keep_frames: int | None = None, render: bool = True) -> tuple[list[EpisodeLog], list[tuple]]:
     """Drive every episode with ``policy``; returns their logs and, if ``keep_frames`` names an episode,
     that episode's masked inputs at each step (for the animation).
+
+    ``render=False`` renders no frame and hands the policy None for both inputs: for a policy that needs
+    none (the expert), the same logs in a small part of the time.
 
     ``render_seed`` fixes the cameras' noise, one stream per episode: the same policy, seed and episode
     give the same log, whichever other episodes drive beside it.
     """
+    if keep_frames is not None and not render:
+        raise ValueError("run_episodes: keep_frames needs render=True (the frames are what is rendered)")
     n_steps = round(cfg.duration_s * HZ)
-    drive = _Drive.of(maps, episodes, cfg, habits, render_seed)
+    drive = _Drive.of(maps, episodes, cfg, habits, render_seed, render)
     trucks = [_Truck(*_on_path(maps[ep.map_index].route, ep.start, ep.lat, ep.dyaw), idx=ep.start) for ep in episodes]
     frames: list[tuple[np.ndarray, np.ndarray]] = []
     for t in range(n_steps):

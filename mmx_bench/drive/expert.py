@@ -2,8 +2,8 @@
 habits trigger an intervention, and where. ``mmx-bench data expert-drive`` prints it, so a change to the
 world or the driver can be checked before a dataset is simulated (docs/calibration.md, round 5).
 
-The expert needs no frame, so these logs are :func:`run_episodes` with ``expert_policy``, step for step
-(a test), at a small part of its cost.
+The expert needs no frame, so these are :func:`run_episodes`' logs with ``expert_policy`` and nothing
+rendered: the same logs step for step (a test), at a small part of the cost.
 """
 
 from __future__ import annotations
@@ -12,9 +12,9 @@ import math
 from collections import Counter
 
 from mmx_bench.config import DriveConfig, SimConfig
-from mmx_bench.drive.episodes import END_OF_ROUTE_M, DriveMap, Episode, EpisodeLog, _log, _on_path, _step, _Truck
+from mmx_bench.drive.episodes import DriveMap, Episode, EpisodeLog, run_episodes
+from mmx_bench.drive.policies import expert_policy
 from mmx_bench.sim.route import PATH_DS
-from mmx_bench.sim.truck import HZ, rig
 
 NEAR_OBSTACLE_M = 0.5  # an intervention "at an obstacle": an obstacle's offset shifts the path this close
 PAST_CORNER_M, CORNER_DEG = 2.5, 20.0  # "past a corner": the path turned this much in this distance behind
@@ -22,20 +22,8 @@ PAST_CORNER_M, CORNER_DEG = 2.5, 20.0  # "past a corner": the path turned this m
 
 def expert_logs(maps: list[DriveMap], episodes: list[Episode], cfg: DriveConfig,
                 habits: SimConfig) -> list[EpisodeLog]:
-    """Each episode driven by the expert (its demand at the true state), as ``run_episodes`` logs it."""
-    logs = []
-    for ep in episodes:
-        dm = maps[ep.map_index]
-        r = dm.route
-        tr = _Truck(*_on_path(r, ep.start, ep.lat, ep.dyaw), idx=ep.start)
-        for t in range(round(cfg.duration_s * HZ)):
-            rx, ry = rig(tr.bx, tr.by, tr.yaw)
-            e = r.demand(tr.idx, tr.bx, tr.by, tr.yaw, rx, ry, tr.u, dm.speed_map, habits)
-            tr.rows.append(_step(tr, dm, cfg, habits, e, e, (rx, ry, tr.yaw), -1, int(ep.schedule.case[t])))
-            if tr.idx >= r.n - int(END_OF_ROUTE_M / PATH_DS):
-                break
-        logs.append(_log(ep, tr.rows))
-    return logs
+    """Each episode driven by the expert (its demand at the true state), without rendering a frame."""
+    return run_episodes(expert_policy, maps, episodes, cfg, habits, render=False)[0]
 
 
 def where_it_intervened(maps: list[DriveMap], logs: list[EpisodeLog]) -> Counter[str]:
