@@ -199,17 +199,16 @@ class _Drive:
     def observe(self, trucks: list[_Truck], live: list[int],
                 t: int) -> tuple[list, np.ndarray, Tensor | None, Tensor | None]:
         """Each live truck's rig pose and expert command, and the masked sensor batch rendered there (if any)."""
-        poses, expert, rendered = [], [], []
+        poses, expert = [], []
         for e in live:
-            tr, ep = trucks[e], self.episodes[e]
-            dm = self.maps[ep.map_index]
+            tr, dm = trucks[e], self.maps[self.episodes[e].map_index]
             rx, ry = rig(tr.bx, tr.by, tr.yaw)
             poses.append((rx, ry, tr.yaw))
             expert.append(dm.route.demand(tr.idx, tr.bx, tr.by, tr.yaw, rx, ry, tr.u, dm.speed_map, self.habits))
-            if self.renderers:
-                rendered.append(self.renderers[ep.map_index].frame(np.array(poses[-1]), self.streams[e]))
         if not self.renderers:
             return poses, np.array(expert), None, None
+        rendered = [self.renderers[self.episodes[e].map_index].frame(np.array(pose), self.streams[e])
+                    for e, pose in zip(live, poses, strict=True)]
         cams = torch.from_numpy(np.stack([c for c, _ in rendered]))
         # quantised as the dataset stores the scan (float16)
         lidar = torch.from_numpy(np.stack([lv for _, lv in rendered]).astype(np.float16).astype(np.float32))
